@@ -1,0 +1,3 @@
+from dronehold.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,378 @@
+"""Typed, frozen settings loaded from `etc/dronehold.toml`.
+
+Every section is a frozen dataclass below; every field has a default, a type and
+(where it has one) a range, declared with `setting(...)`. `load(path)` reads TOML
+with `tomllib`, rejects unknown sections and keys, wrong types and out-of-range
+values with a `ConfigError` naming the file, the key and what was expected, and
+returns a `Settings`. Any key left out keeps its default, so a user's file only
+needs what it changes. `dronehold config check [FILE]` validates a file and
+prints the effective settings.
+
+Units are in the key names (`_s`, `_m`, `_deg`, `_hz`, `_pct`) and converted at
+the edge that needs another unit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dronehold.errors import ConfigError
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_CONFIG = REPO_ROOT / "etc" / "dronehold.toml"
+SCENES_DIR = REPO_ROOT / "etc" / "scenes"
+
+
+def setting(default: Any, *, min: float | None = None, max: float | None = None,
+            choices: tuple | None = None, length: int | None = None, doc: str = "") -> Any:
+    """A settings field: default plus the constraints the loader checks."""
+    meta = {"min": min, "max": max, "choices": choices, "length": length, "doc": doc}
+    if isinstance(default, (list, dict)):
+        raise TypeError("use a tuple default for sequences")
+    return field(default=default, metadata=meta)
+
+
+# --------------------------------------------------------------------------- sections
+
+@dataclass(frozen=True)
+class DroneSettings:
+    """Where the drone is and how its firmware is configured at connection."""
+    host: str = setting("127.0.0.1", doc="drone address: 192.168.1.1 for a real drone, 127.0.0.1 for `dronehold sim`")
+    at_port: int = setting(5556, min=1, max=65535, doc="UDP port for AT commands")
+    navdata_port: int = setting(5554, min=1, max=65535, doc="UDP port for navdata")
+    video_port: int = setting(5555, min=1, max=65535, doc="TCP port for PaVE/H.264 video")
+    control_port: int = setting(5559, min=1, max=65535, doc="TCP port for config read-back")
+    navdata_demo: bool = setting(False, doc="true: demo navdata at 15 Hz; false: full navdata at 200 Hz (the EKF wants >100 Hz)")
+    video_fps: int = setting(30, choices=(15, 30), doc="front camera frame rate")
+    euler_angle_max_rad: float = setting(0.21, min=0.05, max=0.52, doc="control:euler_angle_max, the tilt a PCMD of 1.0 asks for")
+    control_vz_max_mm_s: float = setting(700.0, min=200.0, max=2000.0, doc="control:control_vz_max")
+    control_yaw_rad_s: float = setting(1.75, min=0.7, max=6.11, doc="control:control_yaw")
+    outdoor: bool = setting(False, doc="control:outdoor (firmware wind compensation)")
+
+
+@dataclass(frozen=True)
+class LinkSettings:
+    """The client side of the AR.Drone 2 protocol."""
+    send_period_s: float = setting(0.03, min=0.005, max=0.05, doc="AT send cadence; must stay under the drone's 50 ms watchdog")
+    ack_timeout_s: float = setting(0.5, min=0.05, max=5.0, doc="how long to wait for the CONFIG ACK bit before resending")
+    navdata_timeout_s: float = setting(0.5, min=0.05, max=10.0, doc="navdata silence after which the link restarts navdata")
+    reconnect_s: float = setting(1.0, min=0.1, max=30.0, doc="pause before reconnecting a dropped video socket")
+    video_threads: int = setting(1, min=1, max=4, doc="H.264 slice threads")
+
+
+@dataclass(frozen=True)
+class DelaySettings:
+    """Latencies of the drone's paths, relative to the host clock at arrival.
+
+    Measure them on your drone with `dronehold bench delays` or from a recording
+    (README: "Measuring the delays")."""
+    video_s: float = setting(0.125, min=0.0, max=1.0, doc="camera capture -> frame arrives at the link")
+    navdata_s: float = setting(0.03, min=0.0, max=0.5, doc="navdata sample -> packet arrives at the link")
+    control_s: float = setting(0.1, min=0.0, max=0.5, doc="command sent -> the drone acts on it")
+
+
+@dataclass(frozen=True)
+class CameraSettings:
+    """AR.Drone 2 front camera at 640x360, plumb-bob (radial-tangential) model.
+
+    Defaults: ardrone_autonomy's calibration. Override with `calib_file` (the
+    format `dronehold calibrate` writes) or these keys."""
+    width: int = setting(640, min=16, max=4096)
+    height: int = setting(360, min=16, max=4096)
+    fx: float = setting(569.883, min=1.0)
+    fy: float = setting(568.007, min=1.0)
+    cx: float = setting(331.403)
+    cy: float = setting(135.879)
+    k1: float = setting(-0.52663)
+    k2: float = setting(0.27436)
+    p1: float = setting(0.02114)
+    p2: float = setting(-0.00639)
+    k3: float = setting(0.0)
+    offset_m: float = setting(0.2, min=0.0, max=1.0, doc="camera centre ahead of the body centre")
+    calib_file: str = setting("", doc="optional calibration file; relative paths are relative to this config file")
+
+
+@dataclass(frozen=True)
+class EkfSettings:
+    """Noise models of the 10-state EKF (see dronehold/ekf)."""
+    predict_dt_s: float = setting(0.01, min=0.001, max=0.05, doc="largest prediction step")
+    accel_sigma_xy: float = setting(8.0, min=0.01, doc="process noise, horizontal acceleration (m/s^2)")
+    accel_sigma_z: float = setting(2.0, min=0.01, doc="process noise, vertical acceleration (m/s^2)")
+    attitude_sigma_deg_s: float = setting(60.0, min=0.01, doc="process noise on roll/pitch rate")
+    yaw_rate_sigma_deg_s2: float = setting(200.0, min=0.01, doc="process noise on yaw acceleration")
+    nav_velocity_sigma_m_s: float = setting(0.1, min=0.001, doc="navdata body velocity noise while vision is good")
+    nav_velocity_lost_sigma_m_s: float = setting(0.05, min=0.001, doc="navdata body velocity noise while vision is lost")
+    nav_attitude_sigma_deg: float = setting(1.0, min=0.01)
+    nav_yaw_sigma_deg: float = setting(2.0, min=0.01)
+    nav_altitude_sigma_m: float = setting(0.03, min=0.001)
+    floor_step_m: float = setting(0.12, min=0.02, max=1.0, doc="ultrasonic jump treated as a floor step, not motion")
+    vision_xy_sigma_m: float = setting(0.05, min=0.001, doc="visual position noise at good tracking")
+    vision_z_sigma_m: float = setting(0.05, min=0.001)
+    vision_gate_sigma: float = setting(6.0, min=1.0, doc="Mahalanobis gate for visual poses")
+    history_s: float = setting(1.0, min=0.2, max=5.0, doc="how far back a late measurement may be applied")
+    scale_window_s: float = setting(2.0, min=0.5, max=10.0, doc="length of a visual/metric displacement pair")
+    publish_hz: float = setting(100.0, min=10.0, max=400.0)
+
+
+@dataclass(frozen=True)
+class TrackerSettings:
+    levels: int = setting(4, min=1, max=5)
+    fast_thresholds: tuple[int, ...] = setting((10, 15, 15, 10), doc="FAST threshold per pyramid level")
+    coarse_points: int = setting(50, min=0, max=200)
+    coarse_radius_px: float = setting(30.0, min=2.0)
+    fine_points: int = setting(1000, min=10, max=5000)
+    fine_radius_px: float = setting(10.0, min=1.0)
+    max_ssd_per_pixel: float = setting(500.0, min=1.0)
+    quality_good: float = setting(0.3, min=0.0, max=1.0)
+    quality_lost: float = setting(0.13, min=0.0, max=1.0)
+    lost_frames_before_reloc: int = setting(3, min=1, max=100)
+
+
+@dataclass(frozen=True)
+class MapperSettings:
+    init_baseline_m: float = setting(0.1, min=0.01, max=2.0, doc="assumed translation between the two initial keyframes")
+    auto_init: bool = setting(True, doc="choose the second initial keyframe by parallax")
+    auto_keyframes: bool = setting(True, doc="add keyframes automatically (distance / quality rules)")
+    keyframe_min_interval_s: float = setting(0.5, min=0.0)
+    keyframe_distance_ratio: float = setting(0.075, min=0.0, doc="distance to nearest keyframe / scene depth")
+    max_keyframes: int = setting(200, min=3)
+    local_ba_keyframes: int = setting(5, min=2, max=50)
+    ba_iterations: int = setting(20, min=1, max=200)
+    map_file: str = setting("", doc="load this map at start and save to it at shutdown")
+
+
+@dataclass(frozen=True)
+class ControlSettings:
+    """PID position hold. `pid` is the seed's `[control] pid = [P I D]`; the
+    per-axis keys override it for one axis each when non-empty."""
+    pid: tuple[float, ...] = setting((0.5, 0.0, 0.35), length=3, doc="P, I, D for x and y (the seed's key)")
+    pid_z: tuple[float, ...] = setting((0.6, 0.001, 0.1), length=3)
+    pid_yaw: tuple[float, ...] = setting((0.05, 0.0, 0.0), length=3, doc="per degree")
+    print_control: bool = setting(False, doc="print the controller's terms every step")
+    max_tilt: float = setting(0.5, min=0.0, max=1.0, doc="|roll|, |pitch| command limit")
+    max_gaz_up: float = setting(0.8, min=0.0, max=1.0)
+    max_gaz_down: float = setting(0.25, min=0.0, max=1.0)
+    max_yaw: float = setting(0.5, min=0.0, max=1.0)
+    integral_limit: float = setting(0.2, min=0.0, max=1.0)
+    goto_tolerance_m: float = setting(0.2, min=0.01)
+    goto_tolerance_deg: float = setting(5.0, min=0.1)
+    teleop_expiry_s: float = setting(0.3, min=0.05, max=2.0, doc="teleop input stops this long after its last repeat")
+    teleop_tilt: float = setting(0.3, min=0.0, max=1.0)
+
+
+@dataclass(frozen=True)
+class FailsafeSettings:
+    stale_state_s: float = setting(0.15, min=0.02, max=2.0, doc="no fresh state for this long -> hover command")
+    vision_coast_s: float = setting(1.0, min=0.0, max=30.0, doc="vision lost in HOLD: hold on the filter for this long, then hover")
+    link_lost_s: float = setting(0.5, min=0.05, max=10.0, doc="navdata silent for this long -> link lost -> hover")
+    link_lost_land_s: float = setting(5.0, min=0.5, max=120.0, doc="link lost for this long -> land")
+    low_battery_pct: int = setting(15, min=0, max=100, doc="land below this battery level")
+    stage_dead_s: float = setting(1.0, min=0.1, max=30.0, doc="no heartbeat for this long -> the stage is dead")
+
+
+@dataclass(frozen=True)
+class ApplicationSettings:
+    """The seed's [application] keys."""
+    replay_file: str = setting("replay123", doc="default recording name")
+    print_navdata: bool = setting(False, doc="print every navdata packet received")
+    slowdown_times: float = setting(2.0, min=0.01, max=100.0, doc="replay this many times slower than real time")
+    no_interactive: bool = setting(False, doc="skip the start screen")
+
+
+@dataclass(frozen=True)
+class RuntimeSettings:
+    """Processes and ZeroMQ endpoints of the daemon."""
+    runtime_dir: str = setting("", doc="ipc sockets live here; empty = $RUNTIME_DIRECTORY or /tmp/dronehold-$UID")
+    bus_endpoint: str = setting("", doc="stage bus; empty = ipc in runtime_dir; tcp://ADDR:PORT to let remote stages join")
+    api_endpoint: str = setting("", doc="operator API (ROUTER); empty = ipc in runtime_dir")
+    telemetry_endpoint: str = setting("", doc="telemetry (PUB); empty = ipc in runtime_dir")
+    curve_keys_dir: str = setting("", doc="CURVE keys for tcp endpoints (dronehold keys); required for non-loopback binds")
+    heartbeat_s: float = setting(0.2, min=0.01, max=5.0)
+    restart_backoff_s: float = setting(0.5, min=0.0, max=60.0)
+    restart_backoff_max_s: float = setting(10.0, min=0.0, max=600.0)
+    telemetry_hz: float = setting(10.0, min=0.5, max=60.0)
+    remote_stages: tuple[str, ...] = setting((), doc="stages the daemon does not start because they run on another host")
+
+
+@dataclass(frozen=True)
+class RecorderSettings:
+    enabled: bool = setting(True)
+    directory: str = setting("", doc="empty = $STATE_DIRECTORY/recordings or ./recordings")
+    chunk_size: int = setting(65536, min=1024, max=64 * 1024 * 1024, doc="small chunks keep a crash's loss under a second")
+    keep: int = setting(50, min=1, doc="keep this many recordings, delete the oldest")
+    max_total_mb: float = setting(20000.0, min=1.0)
+
+
+@dataclass(frozen=True)
+class Settings:
+    drone: DroneSettings = field(default_factory=DroneSettings)
+    link: LinkSettings = field(default_factory=LinkSettings)
+    delays: DelaySettings = field(default_factory=DelaySettings)
+    camera: CameraSettings = field(default_factory=CameraSettings)
+    ekf: EkfSettings = field(default_factory=EkfSettings)
+    tracker: TrackerSettings = field(default_factory=TrackerSettings)
+    mapper: MapperSettings = field(default_factory=MapperSettings)
+    control: ControlSettings = field(default_factory=ControlSettings)
+    failsafe: FailsafeSettings = field(default_factory=FailsafeSettings)
+    application: ApplicationSettings = field(default_factory=ApplicationSettings)
+    runtime: RuntimeSettings = field(default_factory=RuntimeSettings)
+    recorder: RecorderSettings = field(default_factory=RecorderSettings)
+    source: str = field(default="<defaults>", compare=False)
+
+    def replace(self, **sections: Any) -> "Settings":
+        """A copy with whole sections or `section={key: value}` dicts replaced."""
+        new = {}
+        for name, value in sections.items():
+            if isinstance(value, dict):
+                value = _build_section(getattr(type(self), "__dataclass_fields__")[name].default_factory,
+                                       name, {**dataclasses.asdict(getattr(self, name)), **value}, "<override>")
+            new[name] = value
+        return dataclasses.replace(self, **new)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        return {f.name: dataclasses.asdict(getattr(self, f.name)) for f in dataclasses.fields(self) if f.name != "source"}
+
+
+SECTIONS: dict[str, type] = {f.name: f.default_factory for f in dataclasses.fields(Settings) if f.name != "source"}
+
+
+# --------------------------------------------------------------------------- loading
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _check_value(where: str, key: str, tp: Any, value: Any, meta: dict) -> Any:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        item_tp = typing.get_args(tp)[0]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: key '{key}' must be a list of {_type_name(item_tp)}, got {value!r}")
+        items = tuple(_check_value(where, f"{key}[{i}]", item_tp, v, {}) for i, v in enumerate(value))
+        if meta.get("length") is not None and len(items) != meta["length"]:
+            raise ConfigError(f"{where}: key '{key}' must have {meta['length']} items, got {len(items)}")
+        return items
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: key '{key}' must be true or false, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: key '{key}' must be a number, got {value!r}")
+        value = float(value)
+    elif tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: key '{key}' must be an integer, got {value!r}")
+    elif tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: key '{key}' must be a string, got {value!r}")
+    if meta.get("min") is not None and value < meta["min"]:
+        raise ConfigError(f"{where}: key '{key}' = {value!r} is below the minimum {meta['min']}")
+    if meta.get("max") is not None and value > meta["max"]:
+        raise ConfigError(f"{where}: key '{key}' = {value!r} is above the maximum {meta['max']}")
+    if meta.get("choices") is not None and value not in meta["choices"]:
+        raise ConfigError(f"{where}: key '{key}' = {value!r} is not one of {list(meta['choices'])}")
+    return value
+
+
+def _build_section(cls: type, name: str, raw: dict, where: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(raw) - set(fields))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key '{name}.{unknown[0]}' (known keys: {', '.join(sorted(fields))})")
+    values = {k: _check_value(where, f"{name}.{k}", hints[k], v, dict(fields[k].metadata)) for k, v in raw.items()}
+    return cls(**values)
+
+
+def from_dict(raw: dict, where: str = "<dict>") -> Settings:
+    """Build settings from a parsed TOML document (dict of sections)."""
+    unknown = sorted(set(raw) - set(SECTIONS))
+    if unknown:
+        raise ConfigError(f"{where}: unknown section [{unknown[0]}] (known sections: {', '.join(SECTIONS)})")
+    sections = {}
+    for name, cls in SECTIONS.items():
+        body = raw.get(name, {})
+        if not isinstance(body, dict):
+            raise ConfigError(f"{where}: '{name}' must be a table [{name}]")
+        sections[name] = _build_section(cls, name, body, where)
+    settings = Settings(**sections, source=where)
+    _check_cross(settings, where)
+    return settings
+
+
+def _check_cross(s: Settings, where: str) -> None:
+    if s.tracker.quality_lost >= s.tracker.quality_good:
+        raise ConfigError(f"{where}: tracker.quality_lost ({s.tracker.quality_lost}) must be below tracker.quality_good ({s.tracker.quality_good})")
+    if len(s.tracker.fast_thresholds) < s.tracker.levels:
+        raise ConfigError(f"{where}: tracker.fast_thresholds needs one value per level ({s.tracker.levels})")
+    if s.failsafe.link_lost_land_s <= s.failsafe.link_lost_s:
+        raise ConfigError(f"{where}: failsafe.link_lost_land_s must exceed failsafe.link_lost_s")
+
+
+def load(path: str | os.PathLike | None = None) -> Settings:
+    """Load settings from `path` (default: $DRONEHOLD_CONFIG or etc/dronehold.toml).
+    A missing default file means built-in defaults; a missing named file is an error."""
+    explicit = path is not None or "DRONEHOLD_CONFIG" in os.environ
+    p = Path(path if path is not None else os.environ.get("DRONEHOLD_CONFIG", DEFAULT_CONFIG))
+    if not p.exists():
+        if explicit:
+            raise ConfigError(f"{p}: configuration file not found")
+        return Settings()
+    try:
+        raw = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read: {exc.strerror}") from None
+    return from_dict(raw, str(p))
+
+
+def resolve_path(settings: Settings, value: str) -> Path:
+    """A path from the config, relative to the config file's folder."""
+    p = Path(value).expanduser()
+    if p.is_absolute() or settings.source.startswith("<"):
+        return p
+    return Path(settings.source).parent / p
+
+
+def render_toml(settings: Settings) -> str:
+    """The effective settings as TOML text (what `config check` prints)."""
+    def fmt(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, (tuple, list)):
+            return "[" + ", ".join(fmt(x) for x in v) + "]"
+        return repr(v)
+    out = [f"# effective settings from {settings.source}"]
+    for name, body in settings.to_dict().items():
+        out.append(f"\n[{name}]")
+        out += [f"{k} = {fmt(v)}" for k, v in body.items()]
+    return "\n".join(out) + "\n"
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="dronehold config", description="Validate a configuration file and print the effective settings.")
+    sub = ap.add_subparsers(dest="action", required=True)
+    chk = sub.add_parser("check", help="validate FILE (default etc/dronehold.toml) and print the effective settings")
+    chk.add_argument("file", nargs="?", default=None)
+    args = ap.parse_args(argv)
+    try:
+        settings = load(args.file)
+    except ConfigError as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        return 1
+    sys.stdout.write(render_toml(settings))
+    print(f"# ok: {settings.source}", file=sys.stderr)
+    return 0

@@ -1,0 +1,34 @@
+"""Shared fixtures: where the real AR.Drone 2 captures are, and default settings."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from dronehold import config
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _find_shared() -> Path:
+    # CI puts shared/ beside the clone; developers have ../shared from the repo root.
+    env = os.environ.get("DRONEHOLD_SHARED")
+    candidates = [Path(env)] if env else []
+    candidates += [REPO.parent / "shared", REPO.parent.parent / "shared", Path("/work/shared")]
+    for c in candidates:
+        if (c / "data" / "ardrone2").is_dir():
+            return c
+    raise RuntimeError("cannot find ../shared/data/ardrone2 (set DRONEHOLD_SHARED)")
+
+
+@pytest.fixture(scope="session")
+def ardrone_data() -> Path:
+    """Folder with the real captures navdata-full.bin and video-pave64.bin."""
+    return _find_shared() / "data" / "ardrone2"
+
+
+@pytest.fixture
+def settings() -> config.Settings:
+    return config.load(config.DEFAULT_CONFIG)
