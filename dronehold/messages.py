@@ -12,7 +12,7 @@ count and drop bad input. Numbers: a float field accepts an int; sequences are
 lists of numbers (no numpy arrays on the wire — convert with `.tolist()`).
 
 Flow (see README, ARCHITECTURE):
-  link      -> Navdata, Frame, Event
+  link      -> Navdata, Frame, LinkBytes (recorder), Event
   tracker   -> VisualPose, Keyframe (to the mapper)
   mapper    -> MapUpdate (to the tracker's replica), Event
   ekf       -> State (now), PredictedState (now + control delay)
@@ -97,6 +97,17 @@ class Frame(Message):
     width: int = 0
     height: int = 0
     image: bytes = b""          # width*height bytes, uint8 gray
+
+
+@dataclass(frozen=True, kw_only=True)
+class LinkBytes(Message):
+    """Raw bytes crossing the link boundary, for the recorder and replay:
+    channel "navdata" (one UDP datagram), "video" (one PaVE record: header +
+    payload), "at" (one AT datagram sent), "control" (TCP 5559 text).
+    t = t_arrival (host monotonic) for inbound, send time for outbound."""
+    TYPE: ClassVar[str] = "link_bytes"
+    channel: str = ""
+    data: bytes = b""
 
 
 # --------------------------------------------------------------------------- vision

@@ -1,0 +1,28 @@
+"""`dronehold bench NAME`: benchmarks that print figures (never timed assertions).
+Each benchmark lives with the code it measures; this table dispatches to it."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+BENCHMARKS: dict[str, tuple[str, str]] = {
+    "ekf": ("dronehold.ekf.bench", "EKF accuracy vs ground truth, delay compensation, scale, timing"),
+    "tracker": ("dronehold.tracker.bench", "tracker ms/frame by step at 1k/5k/20k map points; local BA time"),
+    "hold": ("dronehold.runtime.bench_hold", "the seed's experiment: hold, push, deviation after 20 s, vs baselines"),
+    "sim": ("dronehold.sim.bench", "simulator render/encode ms per frame and CPU at 30 fps"),
+    "recorder": ("dronehold.recorder.bench", "recording overhead and lockstep replay speed"),
+}
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] in ("-h", "--help"):
+        print("usage: dronehold bench NAME [options]\n\nbenchmarks:")
+        for name, (_, text) in BENCHMARKS.items():
+            print(f"  {name:<9} {text}")
+        return 0
+    name = argv[0]
+    if name not in BENCHMARKS:
+        print(f"dronehold bench: unknown benchmark {name!r} (one of {', '.join(BENCHMARKS)})", file=sys.stderr)
+        return 2
+    return int(importlib.import_module(BENCHMARKS[name][0]).main(argv[1:]) or 0)
