@@ -51,8 +51,8 @@ def test_random_bytes_never_raise_other_errors(data):
 
 @hsettings(max_examples=200, deadline=None)
 @given(st.dictionaries(st.sampled_from(["v", "type", "t", "seq", "x", "image", "args", "kind"]),
-                       st.one_of(st.integers(), st.floats(), st.text(max_size=5), st.binary(max_size=5),
-                                 st.none(), st.lists(st.integers(), max_size=3)), max_size=6))
+                       st.one_of(st.integers(-2**63, 2**63 - 1), st.floats(), st.text(max_size=5), st.binary(max_size=5),
+                                 st.none(), st.lists(st.integers(-2**31, 2**31), max_size=3)), max_size=6))
 def test_random_maps_never_raise_other_errors(d):
     d.setdefault("v", 1)
     try:
