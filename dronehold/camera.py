@@ -94,3 +94,86 @@ class Camera:
     def in_image(self, uv: np.ndarray, border: float = 0.0) -> np.ndarray:
         u, v = uv[..., 0], uv[..., 1]
         return (u >= border) & (v >= border) & (u <= self.width - 1 - border) & (v <= self.height - 1 - border)
+
+
+# ----------------------------------------------------------------------------- calibration files
+#
+# A calibration file is TOML with one [camera] table (what `dronehold calibrate`
+# writes, what `dronehold vo --calib` and `[camera] calib_file` read):
+#
+#   [camera]
+#   width = 640          # image size the calibration is for
+#   height = 360
+#   fx = 569.883         # focal lengths and principal point, pixels
+#   fy = 568.007
+#   cx = 331.403
+#   cy = 135.879
+#   k1 = -0.52663        # radial-tangential distortion, OpenCV order k1 k2 p1 p2 k3
+#   k2 = 0.27436
+#   p1 = 0.02114
+#   p2 = -0.00639
+#   k3 = 0.0
+#   rms_px = 0.31        # optional: reprojection RMS of the calibration
+#   views = 24           # optional: number of views used
+#   flip_y = false       # optional: the dataset's images are upside down (fy sign convention)
+
+CALIBRATION_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+_OPTIONAL_KEYS = ("rms_px", "views", "flip_y")
+
+
+def load_calibration(path) -> "Camera":
+    """Read a calibration file (format above); errors name the file and the key."""
+    import tomllib
+    from pathlib import Path
+
+    from dronehold.errors import ConfigError
+
+    p = Path(path)
+    try:
+        raw = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: calibration file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: cannot read calibration: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    cam = raw.get("camera")
+    if not isinstance(cam, dict):
+        raise ConfigError(f"{p}: a calibration file needs a [camera] table")
+    unknown = sorted(set(cam) - set(CALIBRATION_KEYS) - set(_OPTIONAL_KEYS))
+    if unknown:
+        raise ConfigError(f"{p}: unknown key 'camera.{unknown[0]}'")
+    values = {}
+    for key in CALIBRATION_KEYS:
+        if key not in cam:
+            if key in ("k1", "k2", "p1", "p2", "k3"):
+                values[key] = 0.0
+                continue
+            raise ConfigError(f"{p}: missing key 'camera.{key}'")
+        v = cam[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ConfigError(f"{p}: key 'camera.{key}' must be a number, got {v!r}")
+        values[key] = int(v) if key in ("width", "height") else float(v)
+    if values["width"] <= 0 or values["height"] <= 0 or values["fx"] <= 0 or abs(values["fy"]) <= 0:
+        raise ConfigError(f"{p}: image size and focal lengths must be positive")
+    return Camera(**values)
+
+
+def calibration_toml(camera: "Camera", **extra) -> str:
+    """A calibration file's text for `camera` (+ rms_px, views, ...)."""
+    lines = ["[camera]"]
+    for key in CALIBRATION_KEYS:
+        v = getattr(camera, key)
+        lines.append(f"{key} = {v if isinstance(v, int) else repr(float(v))}")
+    for key, v in extra.items():
+        lines.append(f"{key} = {str(v).lower() if isinstance(v, bool) else repr(v)}")
+    return "\n".join(lines) + "\n"
+
+
+def camera_from_settings_or_file(settings) -> "Camera":
+    """The camera the pipeline uses: `[camera] calib_file` when set, else the [camera] keys."""
+    from dronehold.config import resolve_path
+
+    if settings.camera.calib_file:
+        return load_calibration(resolve_path(settings, settings.camera.calib_file))
+    return Camera.from_settings(settings.camera)

@@ -58,3 +58,16 @@ def test_world_from_map_inverse():
     b = WorldFromMap.from_list(a.to_list())
     T = g.T_world_from_cam(np.array([0.3, 0.2, 1.0]), 0.0, 0.1, 0.4, 0.2)
     assert np.allclose(b.world_from_map_pose(b.map_from_world_pose(T, 0.8), 0.8), T)
+
+
+def test_calibration_file_round_trip(tmp_path):
+    import pytest
+    from dronehold.camera import calibration_toml, load_calibration
+    from dronehold.errors import ConfigError
+    cam = Camera.from_settings(CameraSettings())
+    p = tmp_path / "cal.toml"
+    p.write_text(calibration_toml(cam, rms_px=0.3, views=20))
+    assert load_calibration(p) == cam
+    p.write_text("[camera]\nwidth = 640\n")
+    with pytest.raises(ConfigError, match="camera.height"):
+        load_calibration(p)
