@@ -303,6 +303,21 @@ class Heartbeat(Message):
     info: dict = field(default_factory=dict)
 
 
+# ------------------------------------------------------------------------- ground truth
+
+@dataclass(frozen=True, kw_only=True)
+class Truth(Message):
+    """The simulator's true state, for benchmarks and recordings ONLY: no pipeline
+    stage may consume it (the recorder stores it so `dronehold log export` can
+    write ground truth next to the estimate). World frame as in State; radians."""
+    TYPE: ClassVar[str] = "truth"
+    position_m: list[float] = field(default_factory=list)     # x, y, z
+    velocity_m_s: list[float] = field(default_factory=list)
+    roll: float = 0.0
+    pitch: float = 0.0
+    yaw: float = 0.0
+
+
 # ----------------------------------------------------------------------------- codec
 
 def _valid(tp: Any, value: Any) -> bool:
