@@ -213,6 +213,17 @@ class RecorderSettings:
 
 
 @dataclass(frozen=True)
+class TuiSettings:
+    """The operator's terminal: `dronehold tui` and `dronehold teleop` (dronehold/tui)."""
+    teleop_gaz: float = setting(0.5, min=0.0, max=1.0, doc="Q/Y (Z) climb and descend command while the key is held")
+    teleop_yaw: float = setting(0.5, min=0.0, max=1.0, doc="E/R yaw command while the key is held")
+    release_s: float = setting(0.3, min=0.05, max=2.0, doc="no key repeat for this long -> the client sends a zero teleop")
+    no_telemetry_s: float = setting(1.0, min=0.2, max=30.0, doc="no telemetry for this long -> NO TELEMETRY / DISCONNECTED")
+    request_timeout_s: float = setting(1.0, min=0.05, max=10.0, doc="API request timeout (teleop requests use release_s)")
+    show_points: bool = setting(True, doc="overlay the tracked points on the camera view (key P toggles)")
+
+
+@dataclass(frozen=True)
 class Settings:
     drone: DroneSettings = field(default_factory=DroneSettings)
     link: LinkSettings = field(default_factory=LinkSettings)
@@ -226,6 +237,7 @@ class Settings:
     application: ApplicationSettings = field(default_factory=ApplicationSettings)
     runtime: RuntimeSettings = field(default_factory=RuntimeSettings)
     recorder: RecorderSettings = field(default_factory=RecorderSettings)
+    tui: TuiSettings = field(default_factory=TuiSettings)
     source: str = field(default="<defaults>", compare=False)
 
     def replace(self, **sections: Any) -> "Settings":
