@@ -167,6 +167,8 @@ class ControlSettings:
     goto_tolerance_deg: float = setting(5.0, min=0.1)
     teleop_expiry_s: float = setting(0.3, min=0.05, max=2.0, doc="teleop input stops this long after its last repeat")
     teleop_tilt: float = setting(0.3, min=0.0, max=1.0)
+    steer_on: str = setting("predicted", choices=("predicted", "state"), doc="predicted: steer on the delay-compensated PredictedState; state: on the latest State (the seed's way)")
+    command_period_s: float = setting(0.02, min=0.005, max=0.1, doc="shortest interval between two commands")
 
 
 @dataclass(frozen=True)

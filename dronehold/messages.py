@@ -222,6 +222,7 @@ class Command(Message):
     cause: str = ""             # why (failsafe name, operator request id, ...)
     state_t: float = 0.0        # t of the state it was computed from (latency accounting)
     frame_t_arrival: float = 0.0  # arrival time of the newest frame behind that state
+    target: list[float] = field(default_factory=list)  # x, y, z, yaw_deg the mode steers to (HOLD/GOTO), else empty
 
 
 # ---------------------------------------------------------------------------- operator
