@@ -1,0 +1,171 @@
+"""8x8 image patches: extraction, affine warping, zero-mean SSD, sub-pixel refinement.
+
+A map point carries a reference patch from its source keyframe. To find it in a
+new frame, the tracker warps that patch by the local affine change between the
+two views (`affine_warps`), scores it by zero-mean SSD against patches at FAST
+corners near the predicted position (`extract_patches`, `zmssd`), then refines
+the best match to sub-pixel accuracy (`refine_subpixel`). The mapper uses the
+same functions for the epipolar search of new points.
+
+Patch geometry: a patch of size S holds the samples at integer offsets
+o = -S/2 .. S/2-1 (x and y) from its centre; `border` adds rings around that
+(used for template gradients). Everything is vectorised over N patches; images
+are 2-D uint8 or float32 arrays; positions are (x, y) pixels.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dronehold.errors import DroneholdError
+
+PATCH_SIZE = 8
+
+
+def patch_offsets(size: int = PATCH_SIZE, border: int = 0) -> np.ndarray:
+    """(K, K, 2) float offsets (x, y) of a patch's samples, K = size + 2*border."""
+    r = np.arange(-size // 2 - border, size // 2 + border, dtype=np.float32)
+    ox, oy = np.meshgrid(r, r)
+    return np.stack([ox, oy], axis=-1)
+
+
+def sample_bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of `image` at float positions (any matching shapes);
+    positions outside are clamped to the border."""
+    h, w = image.shape
+    x = np.clip(np.asarray(x, np.float32), 0.0, w - 1.001)
+    y = np.clip(np.asarray(y, np.float32), 0.0, h - 1.001)
+    x0 = x.astype(np.int32)
+    y0 = y.astype(np.int32)
+    fx, fy = x - x0, y - y0
+    flat = image.reshape(-1)
+    i00 = y0 * w + x0
+    a = flat[i00].astype(np.float32)
+    b = flat[i00 + 1].astype(np.float32)
+    c = flat[i00 + w].astype(np.float32)
+    d = flat[i00 + w + 1].astype(np.float32)
+    top = a + (b - a) * fx
+    bot = c + (d - c) * fx
+    return top + (bot - top) * fy
+
+
+def extract_patches(image: np.ndarray, centres: np.ndarray, size: int = PATCH_SIZE) -> np.ndarray:
+    """(N, size*size) float32 patches at integer centres (N, 2) x, y, which must be at
+    least size/2 + 1 pixels inside the image (FAST corners from `pyramid` are)."""
+    c = np.asarray(centres, np.int64)
+    if len(c) == 0:
+        return np.zeros((0, size * size), np.float32)
+    h, w = image.shape
+    half = size // 2
+    if c[:, 0].min() < half or c[:, 1].min() < half or c[:, 0].max() > w - half or c[:, 1].max() > h - half:
+        raise DroneholdError("patch centre too close to the image border")
+    r = np.arange(-half, half)
+    idx = (c[:, 1, None, None] + r[None, :, None]) * w + (c[:, 0, None, None] + r[None, None, :])
+    return image.reshape(-1)[idx.reshape(len(c), -1)].astype(np.float32)
+
+
+def warp_patches(image: np.ndarray, centres: np.ndarray, warps: np.ndarray, size: int = PATCH_SIZE,
+                 border: int = 0) -> np.ndarray:
+    """(N, K, K) float32 patches sampled from `image` at centre + warp @ o for each
+    patch offset o (K = size + 2*border). warps (N, 2, 2) map patch offsets to
+    image-pixel displacements (identity = a plain sub-pixel extraction)."""
+    c = np.asarray(centres, np.float32).reshape(-1, 2)
+    A = np.asarray(warps, np.float32).reshape(-1, 2, 2)
+    if len(c) != len(A):
+        raise DroneholdError(f"{len(c)} centres but {len(A)} warps")
+    o = patch_offsets(size, border)                              # (K, K, 2)
+    pos = c[:, None, None, :] + np.einsum("nij,abj->nabi", A, o)  # (N, K, K, 2)
+    return sample_bilinear(image, pos[..., 0], pos[..., 1])
+
+
+def zero_mean(patches: np.ndarray) -> np.ndarray:
+    """Patches (..., P) minus their mean over the last axis."""
+    p = np.asarray(patches, np.float32)
+    return p - p.mean(axis=-1, keepdims=True)
+
+
+def zmssd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Zero-mean sum of squared differences between patches (..., P) (flattened);
+    invariant to a brightness offset between the two."""
+    a = np.asarray(a, np.float32)
+    b = np.asarray(b, np.float32)
+    a = a.reshape(a.shape[0], -1) if a.ndim > 2 else a
+    b = b.reshape(b.shape[0], -1) if b.ndim > 2 else b
+    d = zero_mean(a) - zero_mean(b)
+    return (d * d).sum(axis=-1)
+
+
+def refine_subpixel(image: np.ndarray, templates: np.ndarray, start: np.ndarray, iterations: int = 6,
+                    max_shift_px: float = 3.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sub-pixel positions of templates near `start` (N, 2), by Gauss-Newton on a
+    translation and a brightness offset (inverse-compositional style: the template's
+    own gradients, so the 3x3 normal matrix is fixed per template).
+
+    templates: (N, S+2, S+2) patches with a one-pixel border (`warp_patches(...,
+    border=1)`). Returns (positions (N, 2), ok (N,) bool — converged and moved less
+    than max_shift_px, zmssd (N,) at the final position)."""
+    T = np.asarray(templates, np.float32)
+    n = len(T)
+    start = np.asarray(start, np.float32).reshape(-1, 2)
+    if n == 0:
+        return start.copy(), np.zeros(0, bool), np.zeros(0, np.float32)
+    if T.ndim != 3 or T.shape[1] != T.shape[2] or T.shape[1] < 4:
+        raise DroneholdError(f"templates must be (N, S+2, S+2), got {T.shape}")
+    size = T.shape[1] - 2
+    inner = T[:, 1:-1, 1:-1].reshape(n, -1)
+    gx = (0.5 * (T[:, 1:-1, 2:] - T[:, 1:-1, :-2])).reshape(n, -1)
+    gy = (0.5 * (T[:, 2:, 1:-1] - T[:, :-2, 1:-1])).reshape(n, -1)
+    ones = np.ones_like(gx)
+    J = np.stack([gx, gy, -ones], axis=-1)                      # (N, P, 3): d residual / d (dx, dy, bias)
+    H = np.einsum("npi,npj->nij", J, J) + np.eye(3, dtype=np.float32) * 1e-3
+    Hinv = np.linalg.inv(H)
+    o = patch_offsets(size).reshape(-1, 2)
+    pos = start.copy()
+    bias = np.zeros(n, np.float32)
+    step = np.zeros((n, 3), np.float32)
+    for _ in range(iterations):
+        px = pos[:, None, 0] + o[None, :, 0]
+        py = pos[:, None, 1] + o[None, :, 1]
+        r = sample_bilinear(image, px, py) - inner - bias[:, None]   # residual (N, P)
+        step = -np.einsum("nij,nj->ni", Hinv, np.einsum("npi,np->ni", J, r))
+        pos += step[:, :2]
+        bias += step[:, 2]
+    px = pos[:, None, 0] + o[None, :, 0]
+    py = pos[:, None, 1] + o[None, :, 1]
+    final = zmssd(sample_bilinear(image, px, py), inner)
+    h, w = image.shape
+    inside = (pos[:, 0] >= size / 2) & (pos[:, 1] >= size / 2) & (pos[:, 0] <= w - 1 - size / 2) & (pos[:, 1] <= h - 1 - size / 2)
+    ok = (np.abs(step[:, :2]).max(axis=1) < 0.1) & (np.abs(pos - start).max(axis=1) <= max_shift_px) & inside
+    return pos, ok, final
+
+
+def patch_plane_steps(camera, uv_src: np.ndarray, T_map_from_src: np.ndarray, X_map: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The map-frame displacement of one source-keyframe pixel step in u and in v on
+    each point's patch plane (assumed facing the source camera): (dX_du, dX_dv),
+    each (N, 3). Constant while the source keyframe does not move, so the map
+    replica computes it once per point. T_map_from_src is (4, 4) or (N, 4, 4)."""
+    uv = np.asarray(uv_src, float).reshape(-1, 2)
+    X = np.asarray(X_map, float).reshape(-1, 3)
+    T = np.asarray(T_map_from_src, float)
+    T = np.broadcast_to(T, (len(uv), 4, 4)) if T.ndim == 2 else T
+    R, C = T[:, :3, :3], T[:, :3, 3]
+    normal = X - C
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True) + 1e-12
+    steps = []
+    for du in ((1.0, 0.0), (0.0, 1.0)):
+        ray_src = camera.unproject(uv + np.array(du))                 # (N, 3), z = 1
+        d = np.einsum("nij,nj->ni", R, ray_src)
+        lam = np.einsum("ni,ni->n", normal, X - C) / np.einsum("ni,ni->n", normal, d)
+        steps.append(C + lam[:, None] * d - X)
+    return steps[0], steps[1]
+
+
+def affine_warps(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, dX_du: np.ndarray, dX_dv: np.ndarray) -> np.ndarray:
+    """(N, 2, 2) matrices mapping a source-keyframe level-0 pixel displacement to the
+    current image's level-0 pixel displacement (columns: images of the u and v steps)."""
+    R, t = T_cam_from_map[:3, :3], T_cam_from_map[:3, 3]
+    Xc = X_map @ R.T + t
+    p0 = camera.project(Xc)
+    pu = camera.project(Xc + dX_du @ R.T)
+    pv = camera.project(Xc + dX_dv @ R.T)
+    return np.stack([pu - p0, pv - p0], axis=-1)
