@@ -1,0 +1,1 @@
+"""Flight recording (MCAP), replay into the pipeline, and the `log` tools."""

@@ -1,0 +1,134 @@
+"""`dronehold log info FILE` and `dronehold log export FILE --tum OUT [--truth OUT] [--csv OUT]`.
+
+info: what a recording holds (duration, messages per type and link channel,
+rates, metadata, whether it was closed cleanly).
+export: the estimated trajectory (EKF `State`, body pose in the world frame) in
+TUM format `t tx ty tz qx qy qz qw` for `evo_ape tum gt.txt est.txt -as`; the
+simulator's ground truth (`Truth`) the same way when the recording has it; or a
+CSV of every State field for spreadsheets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import sys
+from collections import Counter
+from pathlib import Path
+
+from dronehold import messages as m
+from dronehold.geometry import R_world_from_body, quat_from_R
+from dronehold.recorder.mcapfile import RecordingError, read_messages, read_metadata
+
+
+def summarise(path: str | Path) -> dict:
+    p = Path(path)
+    types: Counter[str] = Counter()
+    channels: Counter[str] = Counter()
+    first = last = None
+    bad = 0
+
+    def on_bad(_e: Exception) -> None:
+        nonlocal bad
+        bad += 1
+
+    for msg in read_messages(p, on_bad=on_bad):
+        types[msg.TYPE] += 1
+        if isinstance(msg, m.LinkBytes):
+            channels[msg.channel] += 1
+        first = msg.t if first is None else min(first, msg.t)
+        last = msg.t if last is None else max(last, msg.t)
+    meta = read_metadata(p)
+    duration = (last - first) if first is not None else 0.0
+    return {
+        "file": str(p), "size_mb": round(p.stat().st_size / 1e6, 3),
+        "complete": _complete(p),
+        "version": meta.get("dronehold", {}).get("version", "?"),
+        "duration_s": round(duration, 3),
+        "messages": dict(sorted(types.items())),
+        "link_channels": dict(sorted(channels.items())),
+        "rates_hz": {k: round(v / duration, 1) for k, v in sorted(channels.items())} if duration > 0 else {},
+        "undecodable": bad,
+        "has_truth": types.get("truth", 0) > 0,
+    }
+
+
+def _complete(p: Path) -> bool:
+    """A cleanly closed MCAP ends with the magic bytes after its footer."""
+    with open(p, "rb") as f:
+        f.seek(0, 2)
+        if f.tell() < 16:
+            return False
+        f.seek(-8, 2)
+        return f.read(8) == b"\x89MCAP0\r\n"
+
+
+def _tum_line(t: float, pos, roll: float, pitch: float, yaw: float) -> str:
+    q = quat_from_R(R_world_from_body(roll, pitch, yaw))
+    return f"{t:.6f} {pos[0]:.6f} {pos[1]:.6f} {pos[2]:.6f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}"
+
+
+def export(path: str | Path, tum: str | None = None, truth: str | None = None, csv_out: str | None = None) -> dict:
+    states: list[m.State] = []
+    truths: list[m.Truth] = []
+    for msg in read_messages(path, topics=["state", "truth"]):
+        if isinstance(msg, m.Truth):
+            truths.append(msg)
+        elif type(msg) is m.State:
+            states.append(msg)
+    if not states and (tum or csv_out):
+        raise RecordingError(f"{path}: no EKF states recorded (was the ekf stage running?)")
+    written = {}
+    if tum:
+        with open(tum, "w") as f:
+            for s in states:
+                f.write(_tum_line(s.t, (s.x, s.y, s.z), math.radians(s.roll_deg), math.radians(s.pitch_deg),
+                                  math.radians(s.yaw_deg)) + "\n")
+        written["tum"] = (tum, len(states))
+    if truth:
+        if not truths:
+            raise RecordingError(f"{path}: no ground truth in this recording (only simulator runs have it)")
+        with open(truth, "w") as f:
+            for g in truths:
+                f.write(_tum_line(g.t, g.position_m, g.roll, g.pitch, g.yaw) + "\n")
+        written["truth"] = (truth, len(truths))
+    if csv_out:
+        fields = [f.name for f in dataclasses.fields(m.State) if f.name != "covariance"]
+        with open(csv_out, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(fields)
+            for s in states:
+                w.writerow([getattr(s, k) for k in fields])
+        written["csv"] = (csv_out, len(states))
+    return written
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="dronehold log", description="Summarise or export a recording.")
+    sub = ap.add_subparsers(dest="action", required=True)
+    i = sub.add_parser("info", help="what a recording holds")
+    i.add_argument("file")
+    i.add_argument("--json", action="store_true")
+    e = sub.add_parser("export", help="write the trajectory as TUM or CSV")
+    e.add_argument("file")
+    e.add_argument("--tum", help="estimated body trajectory (TUM format)")
+    e.add_argument("--truth", help="simulator ground truth (TUM format)")
+    e.add_argument("--csv", dest="csv_out", help="every State field as CSV")
+    args = ap.parse_args(argv)
+    if args.action == "info":
+        s = summarise(args.file)
+        if args.json:
+            print(json.dumps(s, indent=2))
+        else:
+            for k, v in s.items():
+                print(f"{k:>14}: {v}")
+        return 0
+    if not (args.tum or args.truth or args.csv_out):
+        print("dronehold log export: give --tum, --truth and/or --csv", file=sys.stderr)
+        return 2
+    for kind, (out, n) in export(args.file, args.tum, args.truth, args.csv_out).items():
+        print(f"{kind}: {n} poses -> {out}")
+    return 0

@@ -1,0 +1,276 @@
+"""Replay: a recording fed back into the pipeline in place of the drone.
+
+`ReplaySource` is a lockstep source (the same four methods as the simulated
+drone: advance, receive_at, receive_navdata_init, take_outgoing): it hands the
+recorded navdata datagrams and PaVE records to the link at their recorded
+arrival times, shifted so the recording starts at `t0`, and keeps the AT
+datagrams the pipeline sends now so they can be compared with the recorded ones.
+
+`ReplayLinkIO` has the interface of `dronehold.link.io.LinkIO` (start, stop,
+poll, submit, stats) and paces the same bytes through a LinkCore in real time ×
+slowdown, for the process runtime.
+
+`dronehold replay FILE [--slowdown N | --fast]`: --fast runs the lockstep
+runtime as fast as possible and compares the commands computed now with the
+recorded ones; otherwise the daemon runs with the replay link at real time ×
+`[application] slowdown_times` (or --slowdown).
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import logging
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from dronehold import config
+from dronehold import messages as m
+from dronehold.recorder.mcapfile import RecordingError, read_messages
+
+log = logging.getLogger(__name__)
+
+INBOUND_CHANNELS = ("navdata", "video")
+
+
+@dataclass(frozen=True)
+class ReplayPacket:
+    """One inbound record, shaped like the simulator's Outgoing."""
+    channel: str
+    t_deliver: float
+    data: bytes
+
+
+@dataclass
+class Recording:
+    """The parts of a recording replay needs, loaded once."""
+    inbound: list[ReplayPacket]            # navdata + video, recorded arrival order, original times
+    at_sent: list[m.LinkBytes]             # AT datagrams the original flight sent
+    outputs: dict[str, list[m.Message]]    # recorded pipeline outputs by type (command, state, ...)
+    requests: list[m.OperatorRequest]
+    truth: list[m.Truth]
+    bad: int = 0
+
+    @property
+    def t_first(self) -> float:
+        return self.inbound[0].t_deliver if self.inbound else 0.0
+
+    @property
+    def t_last(self) -> float:
+        return self.inbound[-1].t_deliver if self.inbound else 0.0
+
+
+def load_recording(path: str | Path) -> Recording:
+    rec = Recording([], [], {}, [], [])
+
+    def bad(_exc: Exception) -> None:
+        rec.bad += 1
+
+    for msg in read_messages(path, on_bad=bad):
+        if isinstance(msg, m.LinkBytes):
+            if msg.channel in INBOUND_CHANNELS:
+                rec.inbound.append(ReplayPacket(msg.channel, msg.t, msg.data))
+            elif msg.channel == "at":
+                rec.at_sent.append(msg)
+        elif isinstance(msg, m.OperatorRequest):
+            rec.requests.append(msg)
+        elif isinstance(msg, m.Truth):
+            rec.truth.append(msg)
+        else:
+            rec.outputs.setdefault(msg.TYPE, []).append(msg)
+    rec.inbound.sort(key=lambda p: p.t_deliver)
+    if not rec.inbound:
+        raise RecordingError(f"{path}: no navdata or video records to replay")
+    return rec
+
+
+class ReplaySource:
+    """Lockstep source over a recording; times shifted by `offset` = t0 - first arrival."""
+
+    def __init__(self, recording: Recording, t0: float = 0.0) -> None:
+        self.recording = recording
+        self.offset = t0 - recording.t_first
+        self._times = [p.t_deliver + self.offset for p in recording.inbound]
+        self._next = 0
+        self.time = t0
+        self.at_received: list[tuple[float, bytes]] = []
+
+    @classmethod
+    def from_file(cls, path: str | Path, t0: float = 0.0) -> "ReplaySource":
+        return cls(load_recording(path), t0)
+
+    @property
+    def t_end(self) -> float:
+        return self.recording.t_last + self.offset
+
+    @property
+    def done(self) -> bool:
+        return self._next >= len(self._times)
+
+    @property
+    def progress(self) -> float:
+        return self._next / max(1, len(self._times))
+
+    def advance(self, t: float) -> None:
+        self.time = max(self.time, t)
+
+    def receive_at(self, datagram: bytes, t: float) -> None:
+        self.at_received.append((t, datagram))
+
+    def receive_navdata_init(self, t: float) -> None:
+        """A recording always streams: the init bytes change nothing."""
+
+    def take_outgoing(self, t: float) -> list[ReplayPacket]:
+        end = bisect.bisect_right(self._times, t, lo=self._next)
+        out = [ReplayPacket(p.channel, p.t_deliver + self.offset, p.data)
+               for p in self.recording.inbound[self._next:end]]
+        self._next = end
+        return out
+
+
+class ReplayLinkIO:
+    """The LinkIO interface over a recording, paced at real time × slowdown."""
+
+    def __init__(self, settings: config.Settings, core, path: str | Path, slowdown: float | None = None) -> None:
+        self.settings = settings
+        self.core = core
+        self.recording = load_recording(path)
+        self.slowdown = float(slowdown if slowdown is not None else settings.application.slowdown_times)
+        self._out: list[m.Message] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.sent = 0
+        self.finished = threading.Event()
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="replay-link", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        start_wall = time.monotonic()
+        first = self.recording.t_first
+        next_send = start_wall
+        for p in self.recording.inbound:
+            due = start_wall + (p.t_deliver - first) * self.slowdown
+            while not self._stop.is_set():
+                now = time.monotonic()
+                if now >= next_send:
+                    # the pipeline's commands go nowhere, but the core's send loop runs as live
+                    self.sent += len(self.core.datagrams_due(now))
+                    next_send += self.settings.link.send_period_s
+                wait = min(due, next_send) - now
+                if wait <= 0 and now >= due:
+                    break
+                time.sleep(max(0.0, min(wait, 0.01)))
+            if self._stop.is_set():
+                return
+            now = time.monotonic()
+            msgs = self.core.on_navdata(p.data, now) if p.channel == "navdata" else self.core.on_video(p.data, now)
+            with self._lock:
+                self._out.extend(msgs)
+                self._out.extend(self.core.drain_outputs())
+        self.finished.set()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+
+    def poll(self, timeout_s: float) -> list[m.Message]:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with self._lock:
+                if self._out:
+                    out, self._out = self._out, []
+                    return out
+            if time.monotonic() >= deadline or self.finished.is_set():
+                return []
+            time.sleep(min(0.002, timeout_s))
+
+    def submit(self, msg: m.Message) -> None:
+        self.core.on_message(msg)
+
+    def stats(self) -> dict:
+        s = dict(self.core.stats())
+        s.update(replay=True, slowdown=self.slowdown)
+        return s
+
+
+def _progress(frac: float, width: int = 40) -> str:
+    n = int(frac * width)
+    return "[" + "#" * n + "." * (width - n) + f"] {frac * 100:5.1f}%"
+
+
+def replay_lockstep(path: str | Path, settings: config.Settings, show_progress: bool = True) -> dict:
+    """Replay as fast as possible in lockstep; returns outputs computed now and a comparison."""
+    from dronehold.runtime.lockstep import Lockstep
+
+    source = ReplaySource.from_file(path)
+    rec = source.recording
+    runtime = Lockstep(settings, source)
+    computed: dict[str, list[m.Message]] = {}
+    runtime.subscribe(lambda msg: computed.setdefault(msg.TYPE, []).append(msg)
+                      if msg.TYPE in ("command", "state", "predicted_state", "visual_pose") else None)
+    # operator requests of the original flight are replayed at their times too
+    requests = sorted(rec.requests, key=lambda r: r.t)
+    wall0 = time.perf_counter()
+    step = 0.5
+    t = 0.0
+    ri = 0
+    while t < source.t_end + 0.2:
+        t += step
+        while ri < len(requests) and requests[ri].t + source.offset <= t:
+            r = requests[ri]
+            runtime.run_until(r.t + source.offset)
+            runtime.request(r.action, **r.args)
+            ri += 1
+        runtime.run_until(t)
+        if show_progress:
+            sys.stderr.write("\r" + _progress(source.progress))
+            sys.stderr.flush()
+    if show_progress:
+        sys.stderr.write("\n")
+    wall = time.perf_counter() - wall0
+    duration = source.t_end - 0.0
+    return {
+        "file": str(path),
+        "duration_s": duration,
+        "wall_s": wall,
+        "speed_x_realtime": duration / wall if wall > 0 else float("inf"),
+        "inbound_records": len(rec.inbound),
+        "bad_records": rec.bad,
+        "computed": {k: len(v) for k, v in computed.items()},
+        "recorded": {k: len(v) for k, v in rec.outputs.items()},
+        "at_datagrams_now": len(source.at_received),
+        "at_datagrams_recorded": len(rec.at_sent),
+        "_computed": computed,
+    }
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="dronehold replay", description="Feed a recorded flight back into the pipeline.")
+    ap.add_argument("file", help="an MCAP recording")
+    g = ap.add_mutually_exclusive_group()
+    g.add_argument("--fast", action="store_true", help="lockstep, as fast as possible (deterministic)")
+    g.add_argument("--slowdown", type=float, default=None, help="real time x N (default [application] slowdown_times)")
+    ap.add_argument("--config", default=None)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    settings = config.load(args.config)
+    if args.fast:
+        result = replay_lockstep(args.file, settings, show_progress=not args.json)
+        result.pop("_computed")
+        if args.json:
+            import json
+            print(json.dumps(result, indent=2))
+        else:
+            for k, v in result.items():
+                print(f"{k:>24}: {v}")
+        return 0
+    from dronehold.runtime.daemon import main as daemon_main
+    extra = ["--replay", str(args.file)] + (["--slowdown", str(args.slowdown)] if args.slowdown else [])
+    return daemon_main((["--config", args.config] if args.config else []) + extra)
