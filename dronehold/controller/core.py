@@ -1,0 +1,238 @@
+"""The controller's core: mode machine + failsafes + position PIDs, no I/O.
+
+`dronehold.controller.stage.ControllerStage` feeds it messages and asks it for a
+command every `[control] command_period_s`. It keeps the newest steering state
+(PredictedState by default — the pose when the next command takes effect; the
+latest State with `steer_on = "state"`, the seed's way), the flight status from
+navdata, the teleop input, and the current `modes.Mode`. Each step: the mode says
+what it wants, the failsafes may override it (hover / land), and one `Command`
+comes out with the mode, the failsafe names as `cause` and the target.
+
+Operator requests handled here: takeoff, land, emergency, ftrim, hold, goto,
+teleop, set_gains. Emergency produces its command immediately, never waiting for
+the next period. A malformed request gives an error Event, never an exception.
+"""
+
+from __future__ import annotations
+
+import math
+
+from dronehold.config import Settings
+from dronehold.controller import modes
+from dronehold.controller.failsafe import Failsafes, Verdict
+from dronehold.controller.position import PositionController, Target
+from dronehold.errors import DroneholdError
+from dronehold.messages import Command, Event, Heartbeat, Message, Navdata, OperatorRequest, PredictedState, State, VisualPose
+
+# ctrl_state major values (ardrone2-protocol.md)
+CTRL_LANDED = 2
+CTRL_AIRBORNE = (3, 4, 7, 9)          # flying, hovering, go-to-fix, looping
+CTRL_TAKING_OFF = 6
+CTRL_LANDING = 8
+
+
+def _number(args: dict, key: str, default: float | None = None, lo: float = -math.inf, hi: float = math.inf) -> float:
+    v = args.get(key, default)
+    if v is None:
+        raise DroneholdError(f"missing argument {key!r}")
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise DroneholdError(f"argument {key!r} must be a finite number, got {v!r}")
+    if not lo <= v <= hi:
+        raise DroneholdError(f"argument {key!r} = {v} outside [{lo}, {hi}]")
+    return float(v)
+
+
+class Controller:
+    def __init__(self, settings: Settings, needed_stages: tuple[str, ...] = ("link", "ekf")) -> None:
+        self.settings = settings
+        self.control = settings.control
+        self.position = PositionController(settings.control)
+        self.failsafes = Failsafes(settings.failsafe, needed_stages)
+        self.mode: modes.Mode = modes.Manual()
+        self.mode_entered_t = 0.0
+        self.now = 0.0                      # newest time seen (messages or ticks)
+        self.steer: State | None = None     # what the PIDs act on
+        self.predicted: PredictedState | None = None
+        self.latest: State | None = None
+        self.teleop_input: modes.Teleop | None = None
+        self.ctrl_major: int | None = None  # from navdata; None before the first packet
+        self.frame_t_arrival = 0.0
+        self.last_step_t: float | None = None
+        self.dt_s = 0.0
+        self.override: str | None = None    # failsafe action applied at the last step
+        self.seq = 0
+        self.commands = 0
+
+    # ------------------------------------------------------------- flight status
+    @property
+    def flying(self) -> bool:
+        if self.ctrl_major is not None:
+            return self.ctrl_major in CTRL_AIRBORNE
+        return bool(self.latest and self.latest.flying)
+
+    @property
+    def landed(self) -> bool:
+        if self.ctrl_major is not None:
+            return self.ctrl_major == CTRL_LANDED
+        return bool(self.latest) and not self.latest.flying
+
+    @property
+    def teleop(self) -> modes.Teleop | None:
+        t = self.teleop_input
+        if t is None or self.now - t.t > self.control.teleop_expiry_s:
+            return None
+        return t
+
+    def _advance(self, t: float) -> None:
+        self.now = max(self.now, t)
+
+    # --------------------------------------------------------------------- inputs
+    def on_message(self, msg: Message) -> list[Message]:
+        """Fold one input in; returns anything that must go out at once."""
+        if isinstance(msg, PredictedState):
+            produced_t = msg.t - msg.horizon_s
+            self._advance(produced_t)
+            self.predicted = msg
+            if self.control.steer_on == "predicted":
+                self.steer = msg
+                self.failsafes.on_state(produced_t, msg.vision)
+        elif isinstance(msg, State):
+            self._advance(msg.t)
+            self.latest = msg
+            if self.control.steer_on == "state":
+                self.steer = msg
+                self.failsafes.on_state(msg.t, msg.vision)
+        elif isinstance(msg, Navdata):
+            self._advance(msg.t_arrival)
+            self.ctrl_major = msg.ctrl_state >> 16
+            self.failsafes.on_navdata(msg.t_arrival, msg.battery_pct)
+        elif isinstance(msg, VisualPose):
+            self.frame_t_arrival = max(self.frame_t_arrival, msg.t_arrival)
+        elif isinstance(msg, Heartbeat):
+            self._advance(msg.t)
+            self.failsafes.on_heartbeat(msg.stage, msg.t)
+        elif isinstance(msg, Event):
+            # the supervisor reports a crashed stage as kind "stage", active False
+            if msg.kind == "stage" and not msg.active and msg.name:
+                self.failsafes.on_stage_down(msg.name)
+        elif isinstance(msg, OperatorRequest):
+            self._advance(msg.t)
+            try:
+                return self._request(msg)
+            except DroneholdError as exc:
+                return [self._event("error", msg.action, f"request {msg.request_id or '?'} ({msg.action}) refused: {exc}",
+                                    severity="warning")]
+        return []
+
+    # ------------------------------------------------------------------ requests
+    def _request(self, req: OperatorRequest) -> list[Message]:
+        a, args = req.action, req.args
+        if a == "emergency":
+            out = self._switch(modes.Emergency(), f"request {req.request_id}")
+            return out + [self._command("emergency", cause=f"request {req.request_id}")]
+        if a == "takeoff":
+            if "low_battery" in self.failsafes.active:
+                raise DroneholdError(f"battery {self.failsafes.battery_pct} % is below {self.settings.failsafe.low_battery_pct} %")
+            return self._switch(modes.Takeoff(), f"request {req.request_id}")
+        if a == "land":
+            return self._switch(modes.Land(), f"request {req.request_id}")
+        if a == "ftrim":
+            if self.flying:
+                raise DroneholdError("flat trim only on the ground")
+            return [self._command("ftrim", cause=f"request {req.request_id}")]
+        if a == "hold":
+            on = args.get("on", True)
+            if not isinstance(on, bool):
+                raise DroneholdError(f"argument 'on' must be true or false, got {on!r}")
+            if not on:
+                return self._switch(modes.Manual(), f"request {req.request_id}") if self.mode.name == "HOLD" else []
+            if self.predicted is None and self.steer is None:
+                raise DroneholdError("no state estimate yet to hold")
+            p = self.predicted or self.steer
+            return self._switch(modes.Hold(Target(p.x, p.y, p.z, p.yaw_deg)), f"request {req.request_id}")
+        if a == "goto":
+            cur = self.predicted or self.steer
+            if cur is None:
+                raise DroneholdError("no state estimate yet to fly from")
+            target = Target(_number(args, "x"), _number(args, "y"), _number(args, "z", cur.z, 0.0, 20.0),
+                            _number(args, "yaw_deg", cur.yaw_deg, -360.0, 360.0))
+            return self._switch(modes.Goto(target), f"request {req.request_id}")
+        if a == "teleop":
+            unknown = set(args) - {"roll", "pitch", "gaz", "yaw"}
+            if unknown:
+                raise DroneholdError(f"unknown teleop argument {sorted(unknown)[0]!r}")
+            tele = modes.Teleop(*(_number(args, k, 0.0, -1.0, 1.0) for k in ("roll", "pitch", "gaz", "yaw")), t=self.now)
+            self.teleop_input = tele
+            if tele.tilts and self.mode.name in ("HOLD", "GOTO"):
+                return self._switch(modes.Manual(), f"teleop tilt (request {req.request_id})")
+            return []
+        if a == "set_gains":
+            pid = args.get("pid")
+            if not isinstance(pid, list) or len(pid) != 3:
+                raise DroneholdError(f"argument 'pid' must be [P, I, D], got {pid!r}")
+            try:
+                self.position.set_gains(args.get("axis"), pid)
+            except DroneholdError:
+                raise
+            except Exception as exc:
+                raise DroneholdError(str(exc)) from None
+            return [self._event("gains", str(args.get("axis")), f"gains now {self.position.gains()}")]
+        return []           # keyframe, init_map, status, ping: other stages' business
+
+    # --------------------------------------------------------------------- modes
+    def _event(self, kind: str, name: str, text: str, severity: str = "info", active: bool = True) -> Event:
+        return Event(t=self.now, source="controller", kind=kind, name=name, text=text, severity=severity, active=active)
+
+    def _switch(self, mode: modes.Mode, why: str) -> list[Message]:
+        old = self.mode.name
+        self.mode = mode
+        self.mode_entered_t = self.now
+        mode.enter(self)
+        target = mode.target()
+        text = f"{old} -> {mode.name}: {why}" + (f" target {[round(v, 3) for v in target.as_list()]}" if target else "")
+        return [self._event("mode", mode.name, text)]
+
+    def _command(self, kind: str, roll: float = 0.0, pitch: float = 0.0, gaz: float = 0.0, yaw: float = 0.0,
+                 cause: str = "") -> Command:
+        self.seq += 1
+        self.commands += 1
+        target = self.mode.target()
+        s = self.steer
+        return Command(t=self.now, seq=self.seq, kind=kind, roll=roll, pitch=pitch, gaz=gaz, yaw=yaw,
+                       mode=self.mode.name, cause=cause, state_t=s.t if s else 0.0,
+                       frame_t_arrival=self.frame_t_arrival, target=target.as_list() if target else [])
+
+    # ---------------------------------------------------------------------- step
+    def due(self, now: float) -> bool:
+        return self.last_step_t is None or now - self.last_step_t >= self.control.command_period_s - 1e-9
+
+    def step(self, now: float) -> list[Message]:
+        """One command period: the mode's wish, overridden by the failsafes."""
+        self._advance(now)
+        now = self.now
+        self.dt_s = 0.0 if self.last_step_t is None else min(0.2, now - self.last_step_t)
+        self.last_step_t = now
+        out: list[Message] = []
+        verdict, events = self.failsafes.evaluate(now, self.mode.name, self.mode_entered_t, self.flying)
+        out += events
+        if verdict.action == "land" and self.mode.name not in ("LAND", "EMERGENCY") and (self.flying or self.mode.name == "TAKEOFF"):
+            out += self._switch(modes.Land(), f"failsafe {verdict.cause}")
+        if verdict.action == "hover" and self.mode.name in ("HOLD", "GOTO", "MANUAL"):
+            self.override = "hover"
+            out.append(self._command("hover", cause=verdict.cause))
+            return out
+        if self.override == "hover":
+            self.position.reset()       # integrals from before the override are stale
+        self.override = verdict.action
+        wish = self.mode.step(self, now)
+        out += wish.events
+        if wish.kind is not None:
+            out.append(self._command(wish.kind, wish.roll, wish.pitch, wish.gaz, wish.yaw, cause=verdict.cause))
+        if wish.next is not None:
+            out += self._switch(wish.next, f"{self.mode.name} done")
+        return out
+
+    def info(self) -> dict:
+        target = self.mode.target()
+        return {"mode": self.mode.name, "target": target.as_list() if target else [],
+                "failsafes": list(self.failsafes.active), "gains": self.position.gains(), "commands": self.commands}

@@ -1,0 +1,104 @@
+"""Four PID loops that steer the body toward a target pose: the controller's
+"autopilot" maths, shared by the HOLD and GOTO modes (dronehold.controller.modes).
+
+The world-frame horizontal error (x right, y forward) is rotated into the body
+frame with `geometry.R_world_from_body` at the drone's yaw, because roll and
+pitch act along the body's axes: roll + = right, pitch - = forward. The
+derivative input is the measured body velocity (error rate = -velocity for a
+fixed target). Output: PCMD fractions (roll, pitch, gaz, yaw) clipped to the
+`[control]` limits. Gains come from `[control] pid` (x and y, the seed's key),
+`pid_z` and `pid_yaw` (per degree) and may be changed live with `set_gains`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from dronehold.config import ControlSettings
+from dronehold.controller.pid import Pid, PidTerms
+from dronehold.errors import DroneholdError
+from dronehold.geometry import R_world_from_body, wrap_deg
+from dronehold.messages import State
+
+log = logging.getLogger("dronehold.controller")
+
+AXES = ("xy", "z", "yaw")
+
+
+@dataclass(frozen=True)
+class Target:
+    """A pose to steer to, world frame."""
+    x: float
+    y: float
+    z: float
+    yaw_deg: float
+
+    def as_list(self) -> list[float]:
+        return [self.x, self.y, self.z, self.yaw_deg]
+
+
+@dataclass(frozen=True)
+class Move:
+    """PCMD fractions in [-1, 1] and the terms behind them."""
+    roll: float
+    pitch: float
+    gaz: float
+    yaw: float
+    terms: dict[str, PidTerms]
+
+
+def world_to_body_xy(dx: float, dy: float, yaw_deg: float) -> tuple[float, float]:
+    """A horizontal world vector -> (right, forward) in the body frame at this yaw."""
+    R_body_from_world = R_world_from_body(0.0, 0.0, math.radians(yaw_deg)).T
+    v = R_body_from_world @ np.array([dx, dy, 0.0])
+    return float(v[0]), float(v[1])
+
+
+class PositionController:
+    def __init__(self, control: ControlSettings) -> None:
+        self.control = control
+        tilt, lim = control.max_tilt, control.integral_limit
+        self.pid_x = Pid(control.pid, -tilt, tilt, lim)        # body right -> roll
+        self.pid_y = Pid(control.pid, -tilt, tilt, lim)        # body forward -> -pitch
+        self.pid_z = Pid(control.pid_z, -control.max_gaz_down, control.max_gaz_up, lim)
+        self.pid_yaw = Pid(control.pid_yaw, -control.max_yaw, control.max_yaw, lim)
+
+    def set_gains(self, axis: str, pid: list[float] | tuple[float, ...]) -> None:
+        if axis == "xy":
+            self.pid_x.set_gains(pid)
+            self.pid_y.set_gains(pid)
+        elif axis == "z":
+            self.pid_z.set_gains(pid)
+        elif axis == "yaw":
+            self.pid_yaw.set_gains(pid)
+        else:
+            raise DroneholdError(f"set_gains: axis must be one of {', '.join(AXES)}, got {axis!r}")
+
+    def gains(self) -> dict[str, list[float]]:
+        return {"xy": [self.pid_x.kp, self.pid_x.ki, self.pid_x.kd],
+                "z": [self.pid_z.kp, self.pid_z.ki, self.pid_z.kd],
+                "yaw": [self.pid_yaw.kp, self.pid_yaw.ki, self.pid_yaw.kd]}
+
+    def reset(self) -> None:
+        """Forget integrals (on entering a mode or after a failsafe override)."""
+        for pid in (self.pid_x, self.pid_y, self.pid_z, self.pid_yaw):
+            pid.reset()
+
+    def step(self, target: Target, state: State, dt_s: float) -> Move:
+        err_right, err_fwd = world_to_body_xy(target.x - state.x, target.y - state.y, state.yaw_deg)
+        v_right, v_fwd = world_to_body_xy(state.vx, state.vy, state.yaw_deg)
+        tx = self.pid_x.update(err_right, -v_right, dt_s)
+        ty = self.pid_y.update(err_fwd, -v_fwd, dt_s)
+        tz = self.pid_z.update(target.z - state.z, -state.vz, dt_s)
+        tyaw = self.pid_yaw.update(wrap_deg(target.yaw_deg - state.yaw_deg), -state.yaw_rate_deg_s, dt_s)
+        move = Move(roll=tx.output, pitch=-ty.output, gaz=tz.output, yaw=tyaw.output,
+                    terms={"x": tx, "y": ty, "z": tz, "yaw": tyaw})
+        if self.control.print_control:
+            log.info("control t=%.3f " + " ".join(
+                f"{k}: e={v.error:+.3f} P={v.p:+.3f} I={v.i:+.3f} D={v.d:+.3f} -> {v.output:+.3f}"
+                for k, v in move.terms.items()), state.t)
+        return move

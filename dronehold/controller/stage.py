@@ -1,0 +1,43 @@
+"""ControllerStage: the thin pipeline node around `controller.core.Controller`.
+
+Inputs: PredictedState (steers; triggers a command when one is due), State,
+Navdata (flight status, battery, link watchdog), VisualPose (frame arrival time
+for latency accounting), OperatorRequest, Event (the supervisor's stage-down
+reports), Heartbeat (stage watchdog). Outputs: Command (to the link and the
+EKF's command queue), Event (mode changes, failsafes on/off, refused requests).
+`tick` runs at 50 Hz so the failsafe timers fire even when no state arrives.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+from dronehold.config import Settings
+from dronehold.controller.core import Controller
+from dronehold.messages import Event, Heartbeat, Message, Navdata, OperatorRequest, PredictedState, State, VisualPose
+from dronehold.stage import Stage
+
+
+class ControllerStage(Stage):
+    name: ClassVar[str] = "controller"
+    inputs = (PredictedState, State, Navdata, VisualPose, OperatorRequest, Event, Heartbeat)
+    tick_hz: ClassVar[float] = 50.0
+
+    def __init__(self, settings: Settings) -> None:
+        super().__init__(settings)
+        self.core = Controller(settings)
+
+    def handle(self, msg: Message) -> list[Message]:
+        out = self.core.on_message(msg)
+        steering = PredictedState if self.settings.control.steer_on == "predicted" else State
+        if type(msg) is steering and self.core.due(self.core.now):
+            out += self.core.step(self.core.now)
+        return out
+
+    def tick(self, now: float) -> list[Message]:
+        if self.core.due(now):
+            return self.core.step(now)
+        return []
+
+    def info(self) -> dict:
+        return self.core.info()
