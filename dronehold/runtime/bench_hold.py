@@ -1,0 +1,386 @@
+"""`dronehold bench hold`: the seed's experiment (chapter 7) in lockstep, against
+the simulator's ground truth, with two baselines flown from the same start.
+
+One flight: take off, initialise the map the seed's way (first keyframe, fly
+~10 cm to the right with GOTO, second keyframe; the mapper's auto-init may take
+it first), fly back to add keyframes, hover, press HOLD (X), hold, push the
+drone (`SimDrone.push`, 0.2 m to the right by default), keep holding. Measured
+on the simulator's truth, relative to where the drone was when HOLD was pressed
+(the seed's plumb bob):
+
+  dev_20s_m          horizontal deviation 20 s after the push (the seed's figure)
+  rms_hold_m/max_hold_m   while holding before the push (wind/occlusion included)
+  peak_push_m        largest excursion after the push
+  return_s           push -> back within 5 cm
+  overshoot_m        how far past the hold point it swung back (against the push)
+  occlusion_max_m    largest deviation from 2 s of camera occlusion until 3 s after it
+  vision_lost_s      time the filter had no vision while holding
+  cpu_s_per_sim_s, compute_ms_per_frame (per stage): lockstep latencies are
+                     zero by construction, so the compute time is what is reported
+
+Variants (same scene, seed, start and disturbances):
+  dronehold  the configuration given (PID on the delay-compensated PredictedState)
+  seed       the seed's configuration: pid = [0.5 0 0.5] on x/y, acting on the
+             latest State (no delay compensation)
+  firmware   no HOLD at all: hover commands (PCMD flag 0), the drone's own
+             optical-flow hover, which drifts
+
+Profiles: calm (the scene's own air), wind (steady 0.4 m/s + gusts), occlusion
+(camera covered for 2 s while holding). A scene file's own [[disturbance]]
+timeline is replaced by the benchmark's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dronehold import config
+from dronehold.errors import DroneholdError
+from dronehold.messages import Command, PredictedState, VisualPose
+
+VARIANTS = ("dronehold", "seed", "firmware")
+RETURN_BAND_M = 0.05
+SAMPLE_S = 0.02
+PRE_PUSH_HOLD_S = 10.0          # hold this long before the push
+OCCLUSION_AT_S = 4.0            # occlusion profile: covered from hold + 4 s ...
+OCCLUSION_S = 2.0               # ... for 2 s
+TAKEOFF_TIMEOUT_S = 10.0
+INIT_STEP_M = 0.10              # the seed's initial translation, to the right
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    wind_mean_m_s: tuple[float, float] | None = None
+    gust_sigma_m_s: float = 0.0
+    occlusion: bool = False
+
+
+PROFILES = {
+    "calm": Profile("calm"),
+    "wind": Profile("wind", wind_mean_m_s=(0.4, 0.15), gust_sigma_m_s=0.25),
+    "occlusion": Profile("occlusion", occlusion=True),
+}
+
+
+@dataclass
+class Trace:
+    """What one flight leaves behind for the figures and the plot."""
+    variant: str
+    t: list[float] = field(default_factory=list)
+    xy: list[tuple[float, float]] = field(default_factory=list)
+    vision_lost: list[bool] = field(default_factory=list)
+    t_hold: float = 0.0
+    t_push: float = 0.0
+    ref_xy: tuple[float, float] = (0.0, 0.0)
+    events: list[str] = field(default_factory=list)
+    map_points: int = 0
+    n_found: int = 0
+    cpu_s: float = 0.0
+    sim_s: float = 0.0
+    compute: dict = field(default_factory=dict)
+    init_ok: bool = False
+
+
+def variant_settings(settings: config.Settings, variant: str) -> config.Settings:
+    if variant == "seed":
+        return settings.replace(control={"pid": (0.5, 0.0, 0.5), "steer_on": "state"})
+    if variant in ("dronehold", "firmware"):
+        return settings
+    raise DroneholdError(f"bench hold: unknown variant {variant!r} (one of {', '.join(VARIANTS)})")
+
+
+def build_scene(scene_file: Path, profile: Profile):
+    from dronehold.sim.scene import Disturbance, Scene, Wind
+
+    scene = Scene.load(scene_file)
+    scene.disturbances = []          # the benchmark owns the timeline
+    if profile.wind_mean_m_s is not None:
+        scene.wind = Wind(mean_m_s=profile.wind_mean_m_s, gust_sigma_m_s=profile.gust_sigma_m_s,
+                          gust_tau_s=scene.wind.gust_tau_s)
+    return scene
+
+
+class _Watch:
+    """Subscriber that keeps the newest predicted state, visual pose and events."""
+
+    def __init__(self) -> None:
+        self.predicted: PredictedState | None = None
+        self.pose: VisualPose | None = None
+        self.events: list[str] = []
+        self.commands = 0
+
+    def __call__(self, msg: Any) -> None:
+        if isinstance(msg, PredictedState):
+            self.predicted = msg
+        elif isinstance(msg, VisualPose):
+            self.pose = msg
+        elif isinstance(msg, Command):
+            self.commands += 1
+        elif msg.TYPE == "event" and msg.kind in ("failsafe", "mode", "goto", "map", "error"):
+            self.events.append(f"{msg.t:7.2f} {msg.source}:{msg.kind}:{msg.name}{'' if msg.active else ' off'} {msg.text}")
+
+
+def _run_until(rt, t: float, cond=None, step_s: float = 0.1) -> bool:
+    """Run to time t, or stop early once cond() holds (checked every step_s)."""
+    while rt.now < t - 1e-9:
+        rt.run_until(min(t, rt.now + step_s))
+        if cond is not None and cond():
+            return True
+    return cond() if cond is not None else True
+
+
+def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: str, seed: int,
+        push_m: float, push_dir_deg: float, duration_s: float, stages=None) -> Trace:
+    """One flight of the experiment for one variant."""
+    from dronehold.runtime.lockstep import Lockstep
+    from dronehold.sim.core import SimDrone
+
+    vs = variant_settings(settings, variant)
+    drone = SimDrone(build_scene(scene_file, profile), vs, seed)
+    rt = Lockstep(vs, drone, stages)
+    watch = _Watch()
+    rt.subscribe(watch)
+    ctl = rt.stage("controller").core
+    trace = Trace(variant)
+    cpu0 = time.process_time()
+
+    def vision_ok() -> bool:
+        return watch.predicted is not None and watch.predicted.vision == "good"
+
+    # take off and settle
+    rt.run_until(0.5)
+    rt.request("takeoff")
+    if not _run_until(rt, rt.now + TAKEOFF_TIMEOUT_S, lambda: ctl.flying):
+        raise DroneholdError(f"bench hold ({variant}): the drone did not take off within {TAKEOFF_TIMEOUT_S} s")
+    _run_until(rt, rt.now + 2.0)
+    # the seed's map initialisation: keyframe, ~10 cm to the right, keyframe
+    rt.request("init_map")
+    p = watch.predicted
+    if p is None:
+        raise DroneholdError(f"bench hold ({variant}): no state estimate after take-off")
+    rt.request("goto", x=p.x + INIT_STEP_M, y=p.y, z=p.z, yaw_deg=p.yaw_deg)
+    _run_until(rt, rt.now + 4.0, lambda: ctl.mode.name == "HOLD")
+    if not vision_ok():
+        rt.request("keyframe")
+    trace.init_ok = _run_until(rt, rt.now + 5.0, vision_ok)
+    # fly back over the start to add keyframes, then hover without HOLD
+    p = watch.predicted
+    rt.request("goto", x=p.x - INIT_STEP_M, y=p.y, z=p.z, yaw_deg=p.yaw_deg)
+    _run_until(rt, rt.now + 4.0, lambda: ctl.mode.name == "HOLD")
+    rt.request("hold", on=False)
+    _run_until(rt, rt.now + 2.0)
+
+    # X: hold here (the firmware baseline just keeps hovering)
+    trace.t_hold = rt.now
+    tr = rt.truth()
+    trace.ref_xy = (float(tr.position_m[0]), float(tr.position_m[1]))
+    if variant != "firmware":
+        reply = rt.request("hold", on=True)
+        if not reply.ok:
+            raise DroneholdError(f"bench hold ({variant}): HOLD refused: {reply.error}")
+    if profile.occlusion:
+        drone.occlude(trace.t_hold + OCCLUSION_AT_S, trace.t_hold + OCCLUSION_AT_S + OCCLUSION_S)
+    trace.t_push = trace.t_hold + PRE_PUSH_HOLD_S
+    pushed = False
+    t_end = trace.t_push + duration_s
+    while rt.now < t_end - 1e-9:
+        if not pushed and rt.now >= trace.t_push - 1e-9:
+            drone.push(push_m, push_dir_deg, rt.now)
+            pushed = True
+        rt.run_until(min(t_end, rt.now + SAMPLE_S))
+        tr = rt.truth()
+        trace.t.append(rt.now)
+        trace.xy.append((float(tr.position_m[0]), float(tr.position_m[1])))
+        trace.vision_lost.append(watch.predicted is None or watch.predicted.vision == "lost")
+    trace.cpu_s = time.process_time() - cpu0
+    trace.sim_s = rt.now
+    trace.compute = rt.compute_stats()
+    trace.events = watch.events
+    if watch.pose is not None:
+        trace.map_points, trace.n_found = watch.pose.map_points, watch.pose.n_found
+    rt.close()
+    return trace
+
+
+def figures(trace: Trace, push_dir_deg: float) -> dict[str, Any]:
+    """The experiment's figures from one trace (metres, seconds)."""
+    rx, ry = trace.ref_xy
+    dev = [math.hypot(x - rx, y - ry) for x, y in trace.xy]
+    t = trace.t
+    pre = [d for ti, d in zip(t, dev) if trace.t_hold + 1.0 <= ti < trace.t_push]
+    occ = [d for ti, d in zip(t, dev) if trace.t_hold + OCCLUSION_AT_S <= ti < trace.t_hold + OCCLUSION_AT_S + OCCLUSION_S + 3.0]
+    post = [(ti, d, xy) for ti, d, xy in zip(t, dev, trace.xy) if ti >= trace.t_push]
+    out: dict[str, Any] = {}
+    at20 = [d for ti, d, _ in post if ti >= trace.t_push + 20.0 - 1e-9]
+    out["dev_20s_m"] = at20[0] if at20 else None
+    out["rms_hold_m"] = math.sqrt(sum(d * d for d in pre) / len(pre)) if pre else None
+    out["max_hold_m"] = max(pre) if pre else None
+    out["peak_push_m"] = max(d for _, d, _ in post) if post else None
+    # return: the first time after the peak that the drone is back within the band
+    ret = None
+    if post:
+        i_peak = max(range(len(post)), key=lambda i: post[i][1])
+        for ti, d, _ in post[i_peak:]:
+            if d <= RETURN_BAND_M:
+                ret = ti - trace.t_push
+                break
+    out["return_s"] = ret
+    # overshoot: displacement past the hold point against the push direction
+    ux, uy = math.sin(math.radians(push_dir_deg)), math.cos(math.radians(push_dir_deg))
+    along = [(x - rx) * ux + (y - ry) * uy for _, _, (x, y) in post]
+    out["overshoot_m"] = max(0.0, -min(along)) if along else None
+    out["occlusion_max_m"] = max(occ) if occ else None
+    hold_mask = [ti >= trace.t_hold for ti in t]
+    out["vision_lost_s"] = SAMPLE_S * sum(1 for m, lost in zip(hold_mask, trace.vision_lost) if m and lost)
+    out["cpu_s_per_sim_s"] = trace.cpu_s / trace.sim_s if trace.sim_s else None
+    out["compute_ms_per_frame"] = {k: round(v["ms_per_frame"], 3) for k, v in trace.compute.items()}
+    out["map_points"] = trace.map_points
+    out["n_found"] = trace.n_found
+    out["init_ok"] = trace.init_ok
+    return out
+
+
+def run_experiment(settings: config.Settings, scene_file: Path, profile: str = "calm", *, push_m: float = 0.2,
+                   push_dir_deg: float = 90.0, duration_s: float = 25.0, seed: int = 1,
+                   variants: tuple[str, ...] = VARIANTS, stages=None) -> tuple[dict, list[Trace]]:
+    if profile not in PROFILES:
+        raise DroneholdError(f"bench hold: unknown profile {profile!r} (one of {', '.join(PROFILES)})")
+    if not scene_file.is_file():
+        raise DroneholdError(f"bench hold: no scene file {scene_file}")
+    if not 0.0 < push_m <= 2.0:
+        raise DroneholdError(f"bench hold: --push must be in (0, 2] m, got {push_m}")
+    if duration_s < 20.5:
+        raise DroneholdError(f"bench hold: --duration must be at least 20.5 s (the figure is taken 20 s after the push), got {duration_s}")
+    traces = [fly(settings, scene_file, PROFILES[profile], v, seed, push_m, push_dir_deg, duration_s, stages)
+              for v in variants]
+    result = {"scene": scene_file.stem, "scene_file": str(scene_file), "profile": profile, "seed": seed,
+              "push_m": push_m, "push_direction_deg": push_dir_deg, "duration_s": duration_s,
+              "variants": {tr.variant: figures(tr, push_dir_deg) for tr in traces},
+              "events": {tr.variant: tr.events[-40:] for tr in traces}}
+    return result, traces
+
+
+# ------------------------------------------------------------------------ output
+
+ROWS = (("dev_20s_m", "deviation 20 s after push", "m"), ("rms_hold_m", "RMS while holding", "m"),
+        ("max_hold_m", "max while holding", "m"), ("peak_push_m", "peak after push", "m"),
+        ("return_s", "back within 5 cm after", "s"), ("overshoot_m", "overshoot", "m"),
+        ("occlusion_max_m", "max around 2 s occlusion", "m"), ("vision_lost_s", "vision lost while holding", "s"),
+        ("cpu_s_per_sim_s", "CPU s per simulated s", ""), ("map_points", "map points", ""))
+
+
+def _cell(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, int):
+        return str(v)
+    return f"{v:.3f}"
+
+
+def format_table(result: dict) -> str:
+    vs = list(result["variants"])
+    lines = [f"scene {result['scene']}, profile {result['profile']}, seed {result['seed']}, "
+             f"push {result['push_m']:.2f} m toward {result['push_direction_deg']:.0f} deg",
+             f"{'figure':<30}" + "".join(f"{v:>12}" for v in vs)]
+    for key, label, unit in ROWS:
+        if key == "occlusion_max_m" and result["profile"] != "occlusion":
+            continue
+        lines.append(f"{(label + (' (' + unit + ')' if unit else '')):<30}" +
+                     "".join(f"{_cell(result['variants'][v][key]):>12}" for v in vs))
+    comp = result["variants"][vs[0]]["compute_ms_per_frame"]
+    lines.append(f"compute ms per frame ({vs[0]}): " + ", ".join(f"{k} {v:.2f}" for k, v in comp.items()))
+    return "\n".join(lines)
+
+
+def plot(traces: list[Trace], path: Path, push_dir_deg: float) -> None:
+    """Top-down path (left) and deviation over time (right), one colour per variant."""
+    import cv2
+    import numpy as np
+
+    colours = {"dronehold": (40, 160, 40), "seed": (200, 120, 0), "firmware": (40, 40, 220)}
+    W, H = 1200, 560
+    img = np.full((H, W, 3), 255, np.uint8)
+    # left: top-down, metres around the hold point, +-0.5 m
+    cx, cy, scale = 280, 290, 450.0 / 1.0
+    for r in (0.05, 0.1, 0.2, 0.4):
+        cv2.circle(img, (cx, cy), int(r * scale), (220, 220, 220), 1)
+    cv2.putText(img, "top-down (0.05/0.1/0.2/0.4 m rings), x right, y up", (20, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    for tr in traces:
+        rx, ry = tr.ref_xy
+        pts = np.array([[cx + (x - rx) * scale, cy - (y - ry) * scale] for x, y in tr.xy], np.int32)
+        if len(pts) > 1:
+            cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, colours.get(tr.variant, (0, 0, 0)), 1, cv2.LINE_AA)
+    cv2.rectangle(img, (cx - 4, cy - 4), (cx + 4, cy + 4), (0, 150, 0), 2)
+    # right: deviation over time
+    x0, y0, w, h = 600, 60, 560, 440
+    cv2.rectangle(img, (x0, y0), (x0 + w, y0 + h), (0, 0, 0), 1)
+    dmax = max([0.1] + [max(math.hypot(x - tr.ref_xy[0], y - tr.ref_xy[1]) for x, y in tr.xy) for tr in traces if tr.xy])
+    t_min = min(tr.t[0] for tr in traces if tr.t)
+    t_max = max(tr.t[-1] for tr in traces if tr.t)
+    cv2.putText(img, f"deviation from hold point (m, top = {dmax:.2f}) vs time; push at the red line", (x0, 40),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    for tr in traces:
+        pts = np.array([[x0 + (ti - t_min) / max(1e-6, t_max - t_min) * w,
+                         y0 + h - math.hypot(x - tr.ref_xy[0], y - tr.ref_xy[1]) / dmax * h]
+                        for ti, (x, y) in zip(tr.t, tr.xy)], np.int32)
+        if len(pts) > 1:
+            cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, colours.get(tr.variant, (0, 0, 0)), 1, cv2.LINE_AA)
+        xp = int(x0 + (tr.t_push - t_min) / max(1e-6, t_max - t_min) * w)
+        cv2.line(img, (xp, y0), (xp, y0 + h), (0, 0, 255), 1)
+    y_band = int(y0 + h - RETURN_BAND_M / dmax * h)
+    cv2.line(img, (x0, y_band), (x0 + w, y_band), (180, 180, 180), 1)
+    for i, tr in enumerate(traces):
+        cv2.putText(img, tr.variant, (x0 + 10 + 130 * i, y0 + h + 30), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
+                    colours.get(tr.variant, (0, 0, 0)), 2)
+    if not cv2.imwrite(str(path), img):
+        raise DroneholdError(f"bench hold: cannot write {path}")
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="dronehold bench hold", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scene", default=str(config.SCENES_DIR / "room.toml"), help="scene file (default etc/scenes/room.toml)")
+    ap.add_argument("--profile", default="calm", choices=tuple(PROFILES), help="disturbance profile")
+    ap.add_argument("--push", type=float, default=0.2, metavar="M", help="push distance, m (default 0.2)")
+    ap.add_argument("--push-direction", type=float, default=90.0, metavar="DEG", help="world heading of the push (90 = +x, right)")
+    ap.add_argument("--duration", type=float, default=25.0, metavar="S", help="seconds of holding after the push (>= 20.5)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--config", default=None, help="settings file (default etc/dronehold.toml)")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset of " + ",".join(VARIANTS))
+    ap.add_argument("--all", action="store_true", help="every shipped scene x every profile")
+    ap.add_argument("--json", action="store_true", help="print JSON instead of tables")
+    ap.add_argument("--plot", default=None, metavar="PNG", help="top-down path + deviation over time")
+    args = ap.parse_args(argv)
+    settings = config.load(args.config) if args.config else config.load(config.DEFAULT_CONFIG)
+    variants = tuple(v for v in args.variants.split(",") if v)
+    for v in variants:
+        variant_settings(settings, v)
+    if args.all:
+        runs = [(p, prof) for p in sorted(config.SCENES_DIR.glob("*.toml")) for prof in PROFILES]
+    else:
+        runs = [(Path(args.scene), args.profile)]
+    results = []
+    for scene_file, prof in runs:
+        wall0 = time.perf_counter()
+        result, traces = run_experiment(settings, scene_file, prof, push_m=args.push, push_dir_deg=args.push_direction,
+                                        duration_s=args.duration, seed=args.seed, variants=variants)
+        result["wall_s"] = time.perf_counter() - wall0
+        results.append(result)
+        if args.plot and not args.all:
+            plot(traces, Path(args.plot), args.push_direction)
+        if not args.json:
+            print(format_table(result))
+            print(f"(wall {result['wall_s']:.1f} s)\n")
+            sys.stdout.flush()
+    if args.json:
+        print(json.dumps(results if args.all else results[0], indent=2))
+    return 0
