@@ -67,6 +67,8 @@ class LinkSettings:
     navdata_timeout_s: float = setting(0.5, min=0.05, max=10.0, doc="navdata silence after which the link restarts navdata")
     reconnect_s: float = setting(1.0, min=0.1, max=30.0, doc="pause before reconnecting a dropped video socket")
     video_threads: int = setting(1, min=1, max=4, doc="H.264 slice threads")
+    command_stale_s: float = setting(0.25, min=0.05, max=2.0, doc="no Command for this long -> the link sends hover (PCMD flag 0)")
+    emergency_max_sends: int = setting(10, min=1, max=100, doc="REF emergency bit held until navdata shows emergency, at most this many sends")
 
 
 @dataclass(frozen=True)
@@ -120,7 +122,22 @@ class EkfSettings:
     vision_gate_sigma: float = setting(6.0, min=1.0, doc="Mahalanobis gate for visual poses")
     history_s: float = setting(1.0, min=0.2, max=5.0, doc="how far back a late measurement may be applied")
     scale_window_s: float = setting(2.0, min=0.5, max=10.0, doc="length of a visual/metric displacement pair")
-    publish_hz: float = setting(100.0, min=10.0, max=400.0)
+    publish_hz: float = setting(400.0, min=10.0, max=400.0, doc="most State messages per second (navdata above this rate is fused, not all published)")
+    model_c: tuple[float, ...] = setting((0.58, 17.5, 7.0, 24.0, 25.0, 90.0, 0.8, 0.6), length=8, doc="flight model c1..c8 (tum_ardrone, values used at run time)")
+    nav_velocity_gate_m_s: float = setting(1.0, min=0.05, doc="navdata velocity this far from the prediction is a glitch, not fused")
+    vision_yaw_sigma_deg: float = setting(3.0, min=0.01, doc="visual yaw noise at good tracking")
+    vision_bad_factor: float = setting(3.0, min=1.0, doc="visual sigma multiplier while tracking is bad")
+    vision_ref_points: int = setting(100, min=1, doc="points found at which the visual sigma is nominal (fewer: sigma * sqrt(ref / n))")
+    vision_reanchor_after: int = setting(15, min=2, doc="consecutive consistent gated poses after which the filter re-anchors to vision")
+    vision_reanchor_spread_m: float = setting(0.3, min=0.01, doc="those poses' residuals must agree within this spread")
+    vision_timeout_s: float = setting(0.5, min=0.05, doc="no fused visual pose for this long: vision lost")
+    command_timeout_s: float = setting(0.2, min=0.01, max=2.0, doc="a command older than this has no effect in the model")
+    predict_ahead_dt_s: float = setting(0.025, min=0.001, max=0.1, doc="step of the prediction to now + control delay")
+    scale_sigma_visual: float = setting(0.05, min=0.001, doc="noise of a visual displacement pair (map units)")
+    scale_sigma_metric_m: float = setting(0.1, min=0.001, doc="noise of a navdata displacement pair (m)")
+    scale_z_weight: float = setting(3.0, min=0.1, max=100.0, doc="weight of vertical motion in the scale estimate")
+    scale_min_motion_m: float = setting(0.1, min=0.0, doc="pairs with less motion are ignored")
+    scale_rate: float = setting(0.5, min=0.01, max=10.0, doc="largest relative scale change per second applied to vision")
 
 
 @dataclass(frozen=True)
@@ -203,6 +220,8 @@ class RuntimeSettings:
     restart_backoff_max_s: float = setting(10.0, min=0.0, max=600.0)
     telemetry_hz: float = setting(10.0, min=0.5, max=60.0)
     remote_stages: tuple[str, ...] = setting((), doc="stages the daemon does not start because they run on another host")
+    stage_hung_s: float = setting(5.0, min=0.1, max=600.0, doc="a running stage silent this long is killed and restarted")
+    land_timeout_s: float = setting(8.0, min=0.0, max=120.0, doc="on SIGTERM/SIGINT while flying: wait this long for the landing before stopping")
 
 
 @dataclass(frozen=True)

@@ -192,7 +192,7 @@ class ApiStage(Stage):
             self.rejected += 1
             return [OperatorReply(t=req.t, seq=self._next(), request_id=req.request_id, ok=False, error=str(exc))]
         if req.action == "status":
-            return [OperatorReply(t=req.t, seq=self._next(), request_id=req.request_id, result=self.status(self._last_now))]
+            return [OperatorReply(t=req.t, seq=self._next(), request_id=req.request_id, result=self.status(max(self._last_now, req.t)))]
         if req.action == "ping":
             return [OperatorReply(t=req.t, seq=self._next(), request_id=req.request_id, result={"pong": True, "t": req.t})]
         forwarded = req.replace(args=args)

@@ -56,16 +56,16 @@ class BusSockets:
     receive; those in `latest_only` get their own CONFLATE SUB."""
 
     def __init__(self, ctx: zmq.Context, bus_sub: str, bus_pub: str,
-                 inputs: tuple[type[Message], ...], latest_only: tuple[type[Message], ...] = ()) -> None:
-        self.pub = ctx.socket(zmq.PUB)
-        self.pub.setsockopt(zmq.LINGER, 0)
+                 inputs: tuple[type[Message], ...], latest_only: tuple[type[Message], ...] = (),
+                 curve_dir: str = "") -> None:
+        self._curve_dir = curve_dir if bus_pub.startswith("tcp://") else ""
+        self.pub = self._socket(ctx, zmq.PUB)
         self.pub.setsockopt(zmq.SNDHWM, BUS_HWM)
         self.pub.connect(bus_sub)
         self.subs: list[zmq.Socket] = []
         every = [c for c in inputs if c not in latest_only]
         if every:
-            sub = ctx.socket(zmq.SUB)
-            sub.setsockopt(zmq.LINGER, 0)
+            sub = self._socket(ctx, zmq.SUB)
             sub.setsockopt(zmq.RCVHWM, BUS_HWM)
             for c in every:
                 sub.setsockopt(zmq.SUBSCRIBE, topic(c))
@@ -73,12 +73,19 @@ class BusSockets:
             self.subs.append(sub)
         for c in inputs:
             if c in latest_only:
-                sub = ctx.socket(zmq.SUB)
-                sub.setsockopt(zmq.LINGER, 0)
+                sub = self._socket(ctx, zmq.SUB)
                 sub.setsockopt(zmq.CONFLATE, 1)   # before connect: only the newest stays queued
                 sub.setsockopt(zmq.SUBSCRIBE, topic(c))
                 sub.connect(bus_pub)
                 self.subs.append(sub)
+
+    def _socket(self, ctx: zmq.Context, kind: int) -> zmq.Socket:
+        sock = ctx.socket(kind)
+        sock.setsockopt(zmq.LINGER, 0)
+        if self._curve_dir:
+            from dronehold.api.keys import apply_client   # only tcp buses need keys
+            apply_client(sock, self._curve_dir)
+        return sock
 
     def publish(self, msg: Message) -> bool:
         """Send one message; False when it could not be queued (counts as a drop)."""

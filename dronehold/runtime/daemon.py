@@ -1,0 +1,101 @@
+"""`dronehold daemon`: the controller daemon (supervisor + one process per stage).
+
+    dronehold daemon [--config FILE] [--set section.key=VALUE ...] [--stages a,b,...]
+    dronehold daemon --join STAGE      # run one stage here, on a remote daemon's tcp bus
+
+It never starts the simulator: point `[drone] host/ports` at a drone or at
+`dronehold sim`. Stages: link, tracker, mapper, ekf, controller, api,
+recorder; those in `[runtime] remote_stages` are left to another host (which
+runs `--join`); the recorder is skipped when disabled or not installed.
+Bad configuration, endpoints, keys or an address in use stop it at start-up
+with one clear line (DroneholdError, printed by the CLI).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import logging
+import tomllib
+
+from dronehold import config
+from dronehold.errors import ConfigError
+from dronehold.runtime import paths
+from dronehold.runtime.process import STAGE_CLASSES, StageSpec, run_stage
+
+log = logging.getLogger(__name__)
+
+ORDER = ("link", "ekf", "controller", "tracker", "mapper", "api", "recorder")
+
+
+def apply_overrides(settings: config.Settings, items: list[str]) -> config.Settings:
+    """`section.key=VALUE` (VALUE in TOML syntax; bare words are strings)."""
+    changes: dict[str, dict] = {}
+    for item in items:
+        name, sep, raw = item.partition("=")
+        section, dot, key = name.strip().partition(".")
+        if not sep or not dot or not key:
+            raise ConfigError(f"--set {item!r}: expected section.key=VALUE")
+        try:
+            value = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw
+        changes.setdefault(section, {})[key] = value
+    for section in changes:
+        if section not in config.SECTIONS:
+            raise ConfigError(f"--set: unknown section [{section}]")
+    raw_all = settings.to_dict()
+    for section, body in changes.items():
+        raw_all[section].update(body)
+    return config.from_dict(raw_all, settings.source + " + --set")
+
+
+def stage_specs(settings: config.Settings, only: list[str] | None = None) -> list[StageSpec]:
+    names = list(only) if only else list(ORDER)
+    unknown = [n for n in names if n not in STAGE_CLASSES]
+    if unknown:
+        raise ConfigError(f"unknown stage {unknown[0]!r} (stages: {', '.join(ORDER)})")
+    bad_remote = [n for n in settings.runtime.remote_stages if n not in STAGE_CLASSES]
+    if bad_remote:
+        raise ConfigError(f"runtime.remote_stages: unknown stage {bad_remote[0]!r}")
+    specs = []
+    for name in names:
+        if name in settings.runtime.remote_stages:
+            log.info("%s runs on another host (runtime.remote_stages): not started here", name)
+            continue
+        module = STAGE_CLASSES[name].partition(":")[0]
+        if name == "recorder" and not settings.recorder.enabled:
+            log.info("recorder disabled ([recorder] enabled = false)")
+            continue
+        if importlib.util.find_spec(module) is None:
+            if name == "recorder" and not only:
+                log.info("recorder not installed (%s missing): flying without a recording", module)
+                continue
+            raise ConfigError(f"stage {name}: module {module} is not installed")
+        specs.append(StageSpec.for_name(name))
+    return specs
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="dronehold daemon", description="Run the controller daemon: one supervised process per stage over ZeroMQ.")
+    ap.add_argument("--config", default=None, help="configuration file (default etc/dronehold.toml or $DRONEHOLD_CONFIG)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override one setting (repeatable)")
+    ap.add_argument("--stages", default="", help="comma-separated subset of stages to run (default all)")
+    ap.add_argument("--join", default="", metavar="STAGE", help="run only STAGE in the foreground, connected to the configured (tcp) bus")
+    ap.add_argument("--seconds", type=float, default=0.0, help="stop (landing first) after this many seconds")
+    args = ap.parse_args(argv)
+    settings = apply_overrides(config.load(args.config), args.set)
+    if args.join:
+        if args.join not in STAGE_CLASSES:
+            raise ConfigError(f"--join: unknown stage {args.join!r}")
+        run_stage(StageSpec.for_name(args.join), settings, paths.endpoints(settings))
+        return 0
+    from dronehold.runtime.supervisor import Supervisor
+    only = [s.strip() for s in args.stages.split(",") if s.strip()] or None
+    sup = Supervisor(settings, stage_specs(settings, only))
+    sup.install_signals()
+    sup.start()
+    eps = sup.endpoints
+    log.info("daemon up: api %s, telemetry %s, bus %s / %s", eps["api"], eps["telemetry"], eps["bus_sub"], eps["bus_pub"])
+    sup.run(args.seconds or None)
+    return 0

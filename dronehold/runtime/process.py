@@ -1,0 +1,386 @@
+"""The process runtime: runs one stage in its own OS process on the ZeroMQ bus.
+
+The supervisor (`dronehold.runtime.supervisor`) starts `run_stage(spec,
+settings, endpoints)` in a child made by multiprocessing's "spawn" context
+(a zmq context must never cross a fork). A remote host runs the same function
+in the foreground (`dronehold daemon --join mapper`).
+
+`StageRunner` is the loop around a `dronehold.stage.Stage`: it subscribes to
+exactly the stage's `inputs` (a CONFLATE SUB per `latest_only` type), feeds
+each decoded message to `handle`, publishes what comes back, calls `tick(now)`
+at `tick_hz` on the host monotonic clock and sends a `Heartbeat` every
+`runtime.heartbeat_s` (CPU time, messages in/out, dropped = malformed input +
+`DroneholdError`s from `handle` + sequence gaps on inputs where every message
+counts). An exception other than DroneholdError is a bug: the process exits
+and the supervisor restarts it.
+
+The runner is the publisher, so it stamps `seq` per message type; a jump in
+the seq of a single-publisher input (navdata, commands, states, ...) means the
+bus dropped messages on the way (high-water mark), and counts as dropped.
+
+`LinkRunner` wraps `LinkIO` instead of a Stage: `poll()` output is published;
+bus Commands / OperatorRequests and the dedicated emergency socket (a PULL the
+api process PUSHes to, so emergency never waits behind the bus) go to
+`submit()`. It measures the latency from frame / navdata arrival to the
+moment the command that used it is handed to the link (see `LatencyMeter`).
+
+Children ignore SIGINT (Ctrl-C reaches the whole process group, and the
+supervisor must be able to land the drone first), stop on SIGTERM and exit
+when their parent is gone.
+"""
+
+from __future__ import annotations
+
+import bisect
+import importlib
+import logging
+import os
+import resource
+import signal
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import zmq
+
+from dronehold.config import Settings
+from dronehold.errors import DroneholdError, MessageError
+from dronehold.messages import (Command, Frame, Heartbeat, Keyframe, LinkBytes, MapUpdate, Message, Navdata,
+                                OperatorRequest, PredictedState, State, VisualPose)
+from dronehold.runtime import bus as busmod
+
+log = logging.getLogger(__name__)
+
+# stage name -> "module:Class". The link is LinkCore + LinkIO (LinkRunner).
+STAGE_CLASSES: dict[str, str] = {
+    "link": "dronehold.link.core:LinkCore",
+    "tracker": "dronehold.tracker.stage:TrackerStage",
+    "mapper": "dronehold.mapper.stage:MapperStage",
+    "ekf": "dronehold.ekf.stage:EkfStage",
+    "controller": "dronehold.controller.stage:ControllerStage",
+    "api": "dronehold.api.stage:ApiStage",
+    "recorder": "dronehold.recorder.stage:RecorderStage",
+}
+
+# types only one stage publishes: a seq gap on them is a loss on the bus
+SINGLE_PUBLISHER = (Navdata, Command, State, PredictedState, VisualPose, Keyframe, MapUpdate, LinkBytes)
+MAX_BATCH = 500          # messages drained from one socket before ticks/heartbeats get a turn
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    name: str
+    target: str                  # "module:Class"
+    runner: str = "stage"        # "stage" | "link" | "api"
+
+    @classmethod
+    def for_name(cls, name: str, target: str | None = None) -> "StageSpec":
+        runner = "link" if name == "link" else "api" if name == "api" else "stage"
+        return cls(name, target or STAGE_CLASSES[name], runner)
+
+
+def load_class(target: str) -> type:
+    module, _, attr = target.partition(":")
+    try:
+        return getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as exc:
+        raise DroneholdError(f"cannot load stage class {target}: {exc}") from None
+
+
+class _Stop:
+    """SIGTERM -> a flag the loop checks; SIGINT ignored (the supervisor decides)."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def install(self) -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, lambda *_: setattr(self, "requested", True))
+
+
+class StageRunner:
+    def __init__(self, name: str, stage: Any, settings: Settings, endpoints: dict[str, str],
+                 ctx: zmq.Context | None = None, inputs: tuple | None = None, latest_only: tuple | None = None) -> None:
+        self.name = name
+        self.stage = stage
+        self.settings = settings
+        self.endpoints = endpoints
+        self.ctx = ctx or zmq.Context()
+        self.stop = _Stop()
+        self.parent_pid = os.getppid()
+        self.inputs = tuple(inputs if inputs is not None else getattr(stage, "inputs", ()))
+        latest = tuple(latest_only if latest_only is not None else getattr(stage, "latest_only", ()))
+        self.bus = busmod.BusSockets(self.ctx, endpoints["bus_sub"], endpoints["bus_pub"], self.inputs, latest,
+                                     curve_dir=settings.runtime.curve_keys_dir)
+        self.poller = zmq.Poller()
+        for s in self.bus.subs:
+            self.poller.register(s, zmq.POLLIN)
+        self._gap_types = {c.TYPE for c in self.inputs if c in SINGLE_PUBLISHER and c not in latest}
+        self._last_seq: dict[str, int] = {}
+        self._out_seq: dict[str, int] = {}
+        self.msgs_in = self.msgs_out = 0
+        self.malformed = self.handle_errors = self.gaps = self.send_drops = 0
+        self._last_error_log = -1e9
+        self._hb_seq = 0
+        tick_hz = float(getattr(stage, "tick_hz", 0.0) or 0.0)
+        self.tick_period_s = 1.0 / tick_hz if tick_hz > 0 else 0.0
+        now = time.monotonic()
+        self.next_tick = now + self.tick_period_s if self.tick_period_s else float("inf")
+        self.next_heartbeat = now      # first heartbeat at once: the supervisor waits for it
+
+    # ---------------------------------------------------------------- output
+    def publish(self, msgs: list[Message]) -> None:
+        for msg in msgs:
+            self.route(msg)
+
+    def route(self, msg: Message) -> None:
+        """Where an output goes; the api/link runners add their own sockets."""
+        self.send_bus(msg)
+
+    def send_bus(self, msg: Message) -> None:
+        n = self._out_seq.get(msg.TYPE, 0) + 1
+        self._out_seq[msg.TYPE] = n
+        try:
+            ok = self.bus.publish(msg.replace(seq=n))
+        except MessageError as exc:      # a stage produced an unencodable message: a bug, but keep flying
+            self._error(f"output {msg.TYPE} not sent: {exc}")
+            return
+        if ok:
+            self.msgs_out += 1
+        else:
+            self.send_drops += 1
+
+    # ----------------------------------------------------------------- input
+    def _error(self, text: str) -> None:
+        now = time.monotonic()
+        if now - self._last_error_log > 1.0:       # one log line a second at most
+            self._last_error_log = now
+            log.warning("%s: %s", self.name, text)
+
+    def receive(self, frame: bytes) -> Message | None:
+        try:
+            msg = busmod.unpack(frame)
+        except MessageError as exc:
+            self.malformed += 1
+            self._error(f"malformed bus message dropped: {exc}")
+            return None
+        self.msgs_in += 1
+        if msg.TYPE in self._gap_types:
+            last = self._last_seq.get(msg.TYPE)
+            if last is not None and msg.seq > last + 1:
+                self.gaps += msg.seq - last - 1
+            self._last_seq[msg.TYPE] = msg.seq
+        return msg
+
+    def deliver(self, msg: Message) -> None:
+        try:
+            out = self.stage.handle(msg)
+        except DroneholdError as exc:
+            self.handle_errors += 1
+            self._error(f"handle({msg.TYPE}) refused: {exc}")
+            return
+        self.publish(out or [])
+
+    def drain(self, sock: zmq.Socket) -> None:
+        for _ in range(MAX_BATCH):
+            try:
+                frame = sock.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            msg = self.receive(frame)
+            if msg is not None:
+                self.deliver(msg)
+
+    # --------------------------------------------------------------- periodic
+    @property
+    def dropped(self) -> int:
+        return self.malformed + self.handle_errors + self.gaps + self.send_drops
+
+    def heartbeat_info(self) -> dict:
+        info = {}
+        try:
+            info = dict(self.stage.info() or {})
+        except DroneholdError as exc:
+            info = {"info_error": str(exc)}
+        info.update({"malformed": self.malformed, "handle_errors": self.handle_errors, "bus_gaps": self.gaps,
+                     "send_drops": self.send_drops,
+                     "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0})
+        return info
+
+    def heartbeat(self, now: float) -> None:
+        self._hb_seq += 1
+        hb = Heartbeat(t=now, stage=self.name, pid=os.getpid(), cpu_s=time.process_time(),
+                       msgs_in=self.msgs_in, msgs_out=self.msgs_out, dropped=self.dropped,
+                       info=self.heartbeat_info())
+        self.send_bus(hb)
+
+    def periodic(self) -> float:
+        """Run due ticks and heartbeats; return seconds until the next one."""
+        now = time.monotonic()
+        if now >= self.next_tick:
+            self.next_tick = max(self.next_tick + self.tick_period_s, now)   # no burst after a stall
+            self.publish(self.stage.tick(now) or [])
+        if now >= self.next_heartbeat:
+            self.next_heartbeat = now + self.settings.runtime.heartbeat_s
+            self.heartbeat(now)
+            if os.getppid() != self.parent_pid:
+                log.warning("%s: parent process gone, stopping", self.name)
+                self.stop.requested = True
+        return max(0.0, min(self.next_tick, self.next_heartbeat) - time.monotonic())
+
+    def step(self, timeout_s: float) -> None:
+        for sock, _ in self.poller.poll(int(timeout_s * 1000) + 1 if timeout_s > 0 else 0):
+            self.drain(sock)
+
+    def run(self) -> None:
+        self.stop.install()
+        try:
+            while not self.stop.requested:
+                self.step(self.periodic())
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        try:
+            self.stage.close()
+        finally:
+            self.bus.close()
+            self.ctx.destroy(linger=0)
+
+
+class LatencyMeter:
+    """Frame arrival -> command handed to the link, and navdata arrival ->
+    command, from Command.frame_t_arrival and Command.state_t. The navdata
+    behind a command is the newest one captured at or before its state_t (for
+    a predicted state, the newest before the command was made). The AT packet
+    leaves at the next send tick, up to link.send_period_s later."""
+
+    SAMPLES = 600
+
+    def __init__(self) -> None:
+        self.frame_ms: deque[float] = deque(maxlen=self.SAMPLES)
+        self.navdata_ms: deque[float] = deque(maxlen=self.SAMPLES)
+        self._nav_t: deque[float] = deque(maxlen=400)        # capture times, ascending
+        self._nav_arrival: deque[float] = deque(maxlen=400)
+
+    def navdata(self, msg: Navdata) -> None:
+        if self._nav_t and msg.t < self._nav_t[-1]:
+            return
+        self._nav_t.append(msg.t)
+        self._nav_arrival.append(msg.t_arrival or msg.t)
+
+    def command(self, cmd: Command, t_sent: float) -> None:
+        if cmd.frame_t_arrival > 0 and t_sent >= cmd.frame_t_arrival:
+            self.frame_ms.append(1000.0 * (t_sent - cmd.frame_t_arrival))
+        if cmd.state_t > 0 and self._nav_t:
+            i = bisect.bisect_right(self._nav_t, min(cmd.state_t, cmd.t or cmd.state_t)) - 1
+            if i >= 0:
+                self.navdata_ms.append(1000.0 * (t_sent - self._nav_arrival[i]))
+
+    def summary(self) -> dict[str, float]:
+        import numpy as np
+        out: dict[str, float] = {}
+        for key, values in (("frame_to_command", self.frame_ms), ("navdata_to_command", self.navdata_ms)):
+            if values:
+                a = np.asarray(values, dtype=float)
+                out[f"{key}_p50"] = float(np.percentile(a, 50))
+                out[f"{key}_p99"] = float(np.percentile(a, 99))
+        return out
+
+
+class LinkRunner(StageRunner):
+    """The link process: LinkIO's sockets to the drone, the bus and the emergency PULL."""
+
+    LINK_INPUTS = (Command, OperatorRequest)
+    POLL_S = 0.004     # LinkIO.poll slice: bounds how long a bus command waits
+
+    def __init__(self, name: str, io: Any, core: Any, settings: Settings, endpoints: dict[str, str],
+                 ctx: zmq.Context | None = None) -> None:
+        self.io = io
+        self.core = core
+        inputs = tuple(getattr(core, "inputs", ()) or self.LINK_INPUTS)
+        super().__init__(name, core, settings, endpoints, ctx, inputs=inputs, latest_only=())
+        self.emergency = self.ctx.socket(zmq.PULL)
+        self.emergency.setsockopt(zmq.LINGER, 0)
+        self.emergency.bind(endpoints["emergency"])
+        self.poller.register(self.emergency, zmq.POLLIN)
+        self.latency = LatencyMeter()
+        self._emergency_ids: deque[str] = deque(maxlen=32)
+        self.next_tick = float("inf")     # LinkIO keeps its own send cadence
+
+    def deliver(self, msg: Message) -> None:
+        if isinstance(msg, OperatorRequest) and msg.action == "emergency":
+            if msg.request_id and msg.request_id in self._emergency_ids:
+                return          # the same request came by the direct socket and the bus
+            self._emergency_ids.append(msg.request_id)
+        if isinstance(msg, Command):
+            self.latency.command(msg, time.monotonic())
+        try:
+            self.io.submit(msg)
+        except DroneholdError as exc:
+            self.handle_errors += 1
+            self._error(f"submit({msg.TYPE}) refused: {exc}")
+
+    def route(self, msg: Message) -> None:
+        if isinstance(msg, Navdata):
+            self.latency.navdata(msg)
+        self.send_bus(msg)
+
+    def heartbeat_info(self) -> dict:
+        info = super().heartbeat_info()
+        try:
+            stats = self.io.stats() or {}
+        except DroneholdError as exc:
+            stats = {"stats_error": str(exc)}
+        info.update({k: v for k, v in stats.items() if isinstance(v, (int, float, str, bool))})
+        info["latency_ms"] = self.latency.summary()
+        return info
+
+    def step(self, timeout_s: float) -> None:
+        self.publish(self.io.poll(min(timeout_s, self.POLL_S)) or [])
+        for sock, _ in self.poller.poll(0):
+            self.drain(sock)
+
+    def close(self) -> None:
+        try:
+            self.io.stop()
+        finally:
+            self.emergency.close(0)
+            super().close()
+
+
+def _setup_logging(name: str) -> None:
+    root = logging.getLogger()
+    if not root.handlers:
+        logging.basicConfig(level=logging.INFO, format=f"%(asctime)s %(levelname)s [{name}] %(name)s: %(message)s")
+
+
+def build_runner(spec: StageSpec, settings: Settings, endpoints: dict[str, str]) -> StageRunner:
+    if spec.runner == "link":
+        from dronehold.link.io import LinkIO
+        core = load_class(spec.target)(settings)
+        io = LinkIO(settings, core)
+        io.start()
+        return LinkRunner(spec.name, io, core, settings, endpoints)
+    stage = load_class(spec.target)(settings)
+    if spec.runner == "api":
+        from dronehold.api.server import ApiRunner
+        return ApiRunner(spec.name, stage, settings, endpoints)
+    return StageRunner(spec.name, stage, settings, endpoints)
+
+
+def run_stage(spec: StageSpec, settings: Settings, endpoints: dict[str, str]) -> None:
+    """Entry point of a stage process (multiprocessing target, or `--join`)."""
+    _setup_logging(spec.name)
+    try:
+        runner = build_runner(spec, settings, endpoints)
+    except DroneholdError as exc:
+        log.error("%s: cannot start: %s", spec.name, exc)
+        raise SystemExit(3) from None
+    except zmq.ZMQError as exc:
+        log.error("%s: cannot open its sockets: %s", spec.name, exc)
+        raise SystemExit(3) from None
+    log.info("%s: running (pid %d)", spec.name, os.getpid())
+    runner.run()
+    log.info("%s: stopped", spec.name)
