@@ -1,0 +1,159 @@
+"""Robust camera pose from 2-D/3-D matches: iteratively re-weighted Gauss-Newton on SE(3).
+
+Residuals are reprojection errors in level-0 pixels of the distorted image (where
+the matches were measured, so the noise is isotropic there; undistorted
+coordinates would inflate the noise of the strongly distorted edges), divided by
+the match's pyramid scale 2^level (a match at level 3 is 8x less precise). The
+chain rule goes through the plumb-bob distortion (`projection_jacobian`).
+The pose is T_cam_from_map, updated on the left:
+
+    T <- se3_exp(delta) @ T,   delta = (v, w),  dX_cam/dv = I,  dX_cam/dw = -[X_cam]x
+
+Each iteration re-estimates the Tukey sigma on the current residual norms
+(`mestimator`) and solves the weighted, slightly damped normal equations. The
+covariance is the inverse Gauss-Newton information times the weighted residual
+variance, returned for T_map_from_cam in the map frame (tx ty tz rx ry rz) —
+the order `VisualPose.covariance` documents. Called by the tracker twice per
+frame (coarse and fine stages).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dronehold.geometry import se3_exp
+from dronehold.tracker.mestimator import tukey_sigma, tukey_weights
+
+MIN_POINTS = 6
+
+
+@dataclass
+class PoseResult:
+    T_cam_from_map: np.ndarray     # refined pose (4x4)
+    covariance_map: np.ndarray     # 6x6, of T_map_from_cam: camera centre (map units) and rotation (rad), map frame
+    weights: np.ndarray            # final Tukey weight per match (0 = rejected as outlier)
+    sigma_px: float                # final robust residual scale, level-0 pixels
+    iterations: int
+
+
+def orthonormalised(T: np.ndarray) -> np.ndarray:
+    """T with its rotation snapped back onto SO(3) (SVD). Chained products of poses
+    (the motion model) otherwise amplify rounding errors frame after frame."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    out = np.array(T, float, copy=True)
+    out[:3, :3] = R
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
+def projection_jacobian(camera, X_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (N, 2) of camera-frame points and d(pixel)/d(X_cam) (N, 2, 3), distortion included."""
+    Xc = np.asarray(X_cam, float)
+    z = np.where(Xc[:, 2] > 1e-6, Xc[:, 2], 1e-6)
+    x, y = Xc[:, 0] / z, Xc[:, 1] / z
+    k1, k2, k3, p1, p2 = camera.k1, camera.k2, camera.k3, camera.p1, camera.p2
+    r2 = x * x + y * y
+    rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    drad = k1 + r2 * (2.0 * k2 + 3.0 * r2 * k3)          # d rad / d r2
+    xd = x * rad + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * rad + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    D = np.empty((len(Xc), 2, 2))
+    D[:, 0, 0] = rad + 2.0 * x * x * drad + 2.0 * p1 * y + 6.0 * p2 * x
+    D[:, 0, 1] = 2.0 * x * y * drad + 2.0 * p1 * x + 2.0 * p2 * y
+    D[:, 1, 0] = D[:, 0, 1]
+    D[:, 1, 1] = rad + 2.0 * y * y * drad + 6.0 * p1 * y + 2.0 * p2 * x
+    D[:, 0, :] *= camera.fx
+    D[:, 1, :] *= camera.fy
+    iz = 1.0 / z
+    Jn = np.zeros((len(Xc), 2, 3))                         # d(x, y)/d(X_cam)
+    Jn[:, 0, 0] = iz
+    Jn[:, 1, 1] = iz
+    Jn[:, 0, 2] = -x * iz
+    Jn[:, 1, 2] = -y * iz
+    uv = np.stack([camera.fx * xd + camera.cx, camera.fy * yd + camera.cy], axis=-1)
+    return uv, np.einsum("nij,njk->nik", D, Jn)
+
+
+def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs: np.ndarray,
+                  levels: np.ndarray | None = None, iterations: int = 10, sigma_min_px: float = 0.4,
+                  damping: float = 0.0) -> PoseResult:
+    """Refine T_cam_from_map so the points X_map (N, 3) project onto uv_obs (N, 2, level-0
+    pixels). levels (N,) are the pyramid levels the matches were found at. Needs
+    >= MIN_POINTS matches."""
+    X = np.asarray(X_map, float).reshape(-1, 3)
+    n = len(X)
+    if n < MIN_POINTS:
+        raise ValueError(f"pose optimisation needs at least {MIN_POINTS} matches, got {n}")
+    uv_obs = np.asarray(uv_obs, float).reshape(-1, 2)
+    lv = np.zeros(n) if levels is None else np.asarray(levels, float)
+    inv_scale = np.power(0.5, lv)                      # 1 / 2^level
+    T = orthonormalised(np.asarray(T_cam_from_map, float))
+    w = np.ones(n)
+    sigma = sigma_min_px
+    H = np.eye(6)
+    it = 0
+    for it in range(1, iterations + 1):
+        Xc = X @ T[:3, :3].T + T[:3, 3]
+        front = Xc[:, 2] > 1e-6
+        pred, Jp = projection_jacobian(camera, Xc)
+        r = (pred - uv_obs) * inv_scale[:, None]         # (N, 2) in level pixels
+        rn = np.linalg.norm(r, axis=1)
+        sigma = tukey_sigma(rn[front], sigma_min_px)
+        w = tukey_weights(rn, sigma) * front
+        if w.sum() < MIN_POINTS * 0.5:
+            break
+        # chain with dXc/d(delta) = [I, -[Xc]x]
+        Jx = np.zeros((n, 3, 6))
+        Jx[:, :, :3] = np.eye(3)
+        x_, y_, z_ = Xc[:, 0], Xc[:, 1], Xc[:, 2]
+        Jx[:, 0, 4], Jx[:, 0, 5] = z_, -y_
+        Jx[:, 1, 3], Jx[:, 1, 5] = -z_, x_
+        Jx[:, 2, 3], Jx[:, 2, 4] = y_, -x_
+        J = np.einsum("nij,njk->nik", Jp, Jx) * inv_scale[:, None, None]   # (N, 2, 6)
+        Jw = J * w[:, None, None]
+        H = np.einsum("nij,nik->jk", Jw, J)
+        g = np.einsum("nij,ni->j", Jw, r)
+        # Gauss-Newton step; Levenberg-Marquardt damping only when the step does not
+        # lower the weighted cost (damping always would crawl along the weak
+        # translation/rotation direction of a far, nearly planar scene)
+        cost0 = float((w * (r * r).sum(axis=1)).sum())
+        lam = damping
+        accepted = False
+        for _ in range(4):
+            Hd = H + lam * np.diag(np.diag(H)) + 1e-9 * np.trace(H) * np.eye(6)
+            try:
+                delta = -np.linalg.solve(Hd, g)
+            except np.linalg.LinAlgError:
+                break
+            T_new = se3_exp(delta) @ T
+            rn_ = (camera.project(X @ T_new[:3, :3].T + T_new[:3, 3]) - uv_obs) * inv_scale[:, None]
+            rn_ = np.nan_to_num(rn_, nan=1e6)
+            if float((w * (rn_ * rn_).sum(axis=1)).sum()) <= cost0 * (1.0 + 1e-9):
+                T = T_new
+                accepted = True
+                break
+            lam = max(lam * 10.0, 1e-3)
+        if not accepted or np.abs(delta).max() < 1e-8:
+            break
+    # covariance: inverse information, scaled by the weighted residual variance (>= 0.5 px)
+    r = np.nan_to_num((camera.project(X @ T[:3, :3].T + T[:3, 3]) - uv_obs) * inv_scale[:, None], nan=0.0)
+    dof = max(2.0 * w.sum() - 6.0, 1.0)
+    var = max(float((w * (r * r).sum(axis=1)).sum()) / dof, 0.25)
+    try:
+        cov_cam = np.linalg.inv(H + 1e-9 * np.eye(6)) * var
+    except np.linalg.LinAlgError:
+        cov_cam = np.eye(6) * 1e3
+    # left perturbation of T_cam_from_map by delta == T_map_from_cam moved by -R_map_from_cam (v, w)
+    R_mc = T[:3, :3].T
+    G = np.zeros((6, 6))
+    G[:3, :3] = R_mc
+    G[3:, 3:] = R_mc
+    cov_map = G @ cov_cam @ G.T
+    T = orthonormalised(T)
+    return PoseResult(T, 0.5 * (cov_map + cov_map.T), w, float(sigma), it)
