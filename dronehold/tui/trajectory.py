@@ -166,7 +166,7 @@ def render_trajectory(width: int, height: int, tel: Telemetry | None, status: st
     if len(tel.hold_point) >= 2:
         grid.plot(tel.hold_point[0], tel.hold_point[1], "H", STYLE_HOLD_NOW)
     grid.plot(x, y, heading_arrow(yaw), STYLE_DRONE)
-    grid.text_at(0, 0, "↑+y", Style(dim=True))
+    grid.text_at(0, 0, "+y", Style(dim=True))   # which way is up (world +y)
 
     text = grid.to_text()
     bar, length_m = scale_bar(m_per_col, max(width // 3, 4))
