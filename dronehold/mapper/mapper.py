@@ -1,0 +1,320 @@
+"""MapMaker: the mapping logic — initialise a map, add keyframes, keep it consistent.
+
+PTAM's MapMaker, without threads or messages: `MapperStage` (stage.py) feeds it
+keyframes and turns what changed into `MapUpdate` deltas; `dronehold vo` and the
+tests drive it through that stage. It owns the `Map`, uses `twoview` to
+initialise, `associate` to re-find existing points in a new keyframe,
+`epipolar` to add new points, and `ba` for local bundle adjustment after each
+keyframe and sliced global bundle adjustment when idle. Everything it changes is
+recorded in `self.delta` until the stage takes it (`take_delta`).
+
+Keyframe rules (`[mapper]`): "user" keyframes are always accepted while the map
+holds fewer than `max_keyframes`; "auto" ones also need `keyframe_min_interval_s`
+since the last keyframe and a distance to the nearest keyframe of at least
+`keyframe_distance_ratio` x that keyframe's median scene depth
+(`keyframe_wanted`, which the tracker may call too).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dronehold.camera import Camera
+from dronehold.config import Settings
+from dronehold.errors import DroneholdError
+from dronehold.geometry import invert
+from dronehold.mapper.associate import AssociationParams, find_points
+from dronehold.mapper.ba import BAProblem, BAResult, BundleAdjuster
+from dronehold.mapper.epipolar import EpipolarParams, depth_range, search_new_points
+from dronehold.mapper.map import Map, MapKeyframe
+from dronehold.mapper.twoview import TwoViewParams, initialise_two_view
+
+# a point needs this many observations to stay in the map
+MIN_OBSERVATIONS = 2
+# a point missed this often (and found less than half as often) is dropped
+MAX_MISSES = 3
+
+
+@dataclass
+class Delta:
+    """What changed in the map since the last `take_delta`."""
+    reset: bool = False
+    new_keyframes: list[int] = field(default_factory=list)
+    moved_keyframes: set[int] = field(default_factory=set)
+    changed_points: set[int] = field(default_factory=set)
+    removed_points: set[int] = field(default_factory=set)
+
+    def empty(self) -> bool:
+        return not (self.reset or self.new_keyframes or self.moved_keyframes or self.changed_points or self.removed_points)
+
+
+@dataclass
+class InitReport:
+    n_points: int
+    n_klt_points: int
+    n_epipolar_points: int
+    n_matches: int
+    n_inliers: int
+    median_parallax_deg: float
+    ba: BAResult
+
+
+@dataclass
+class KeyframeReport:
+    kf_id: int
+    n_found: int            # existing points re-found in it
+    n_new: int              # new points by epipolar search
+    n_culled: int
+    ba: BAResult | None
+
+
+class MapMaker:
+    def __init__(self, camera: Camera, settings: Settings) -> None:
+        self.camera = camera
+        self.settings = settings
+        self.ms = settings.mapper
+        self.map: Map | None = None
+        self.map_id = 0
+        self.delta = Delta()
+        self.twoview_params = TwoViewParams()
+        self.epipolar_params = EpipolarParams(max_ssd_per_pixel=settings.tracker.max_ssd_per_pixel)
+        self.assoc_params = AssociationParams(max_ssd_per_pixel=settings.tracker.max_ssd_per_pixel)
+        self._global: tuple[BundleAdjuster, list[int], list[int]] | None = None
+        self.global_dirty = False   # keyframes were added since the last completed global BA
+
+    # ------------------------------------------------------------------ helpers
+    def _new_map(self) -> Map:
+        self.map_id += 1
+        ts = self.settings.tracker
+        return Map(self.camera, self.map_id, ts.levels, tuple(ts.fast_thresholds))
+
+    @property
+    def initialised(self) -> bool:
+        return self.map is not None
+
+    def reset(self) -> None:
+        self.map = None
+        self._global = None
+        self.delta = Delta()
+
+    def take_delta(self) -> Delta:
+        d, self.delta = self.delta, Delta()
+        return d
+
+    # ------------------------------------------------------------------ initialisation
+    def initialise(self, img1: np.ndarray, img2: np.ndarray, t1: float = 0.0, t2: float = 0.0,
+                   frame1: int = 0, frame2: int = 0) -> InitReport:
+        """A new map from two views (raises twoview.InitError with the reason)."""
+        res = initialise_two_view(self.camera, img1, img2, self.ms.init_baseline_m, self.twoview_params)
+        m = self._new_map()
+        kf1 = m.add_keyframe(img1, np.eye(4), t1, frame1)
+        kf2 = m.add_keyframe(img2, invert(res.T_cam2_from_cam1), t2, frame2)
+        xy1 = self.camera.unproject(res.uv1)[:, :2]
+        xy2 = self.camera.unproject(res.uv2)[:, :2]
+        for k in range(len(res.points_xyz)):
+            pt = m.add_point(res.points_xyz[k], kf1.id, 0, res.uv1[k])
+            m.add_observation(pt.id, kf1.id, res.uv1[k], 0, xy1[k])
+            m.add_observation(pt.id, kf2.id, res.uv2[k], 0, xy2[k])
+        # points on every pyramid level (the tracker's coarse stage needs them)
+        d_med, spread = m.scene_depth(kf2.id)
+        existing = np.array([m.points[i].obs[kf2.id].uv for i in kf2.points])
+        new = search_new_points(self.camera, kf2, kf1, *depth_range(d_med, spread), existing, self.epipolar_params,
+                                np.zeros(len(existing), np.int64))
+        self._add_new_points(m, kf2, kf1, new)
+        self.map = m
+        ba = self._run_ba(free_kfs=[kf2.id], fixed_extra=[kf1.id])
+        # the assumed baseline fixes the scale: BA may have let it drift
+        c2 = m.keyframes[kf2.id].centre
+        s = self.ms.init_baseline_m / max(float(np.linalg.norm(c2)), 1e-12)
+        m.keyframes[kf2.id].T_map_from_cam[:3, 3] *= s
+        for pt in m.points.values():
+            pt.xyz *= s
+        self._cull(list(m.points))
+        self._global = None
+        self.global_dirty = True
+        self.delta = Delta(reset=True)
+        return InitReport(len(m.points), len(res.points_xyz), len(new), res.n_matches, res.n_inliers,
+                          res.median_parallax_deg, ba)
+
+    # ------------------------------------------------------------------ keyframes
+    def keyframe_wanted(self, T_map_from_cam: np.ndarray, t: float, reason: str = "auto") -> tuple[bool, str]:
+        """Whether a keyframe at this pose and time should be added, and why not."""
+        m = self.map
+        if m is None:
+            return False, "no map yet"
+        if len(m.keyframes) >= self.ms.max_keyframes:
+            return False, f"the map already has max_keyframes = {self.ms.max_keyframes} keyframes"
+        if reason != "auto":
+            return True, ""
+        last_t = max(kf.t for kf in m.keyframes.values())
+        if t - last_t < self.ms.keyframe_min_interval_s:
+            return False, "too soon after the last keyframe"
+        nearest = m.nearest_keyframes(T_map_from_cam, 1)
+        kf = m.keyframes[nearest[0]]
+        depth, _ = m.scene_depth(kf.id)
+        dist = float(np.linalg.norm(kf.centre - np.asarray(T_map_from_cam)[:3, 3]))
+        if dist < self.ms.keyframe_distance_ratio * depth:
+            return False, "too close to an existing keyframe"
+        return True, ""
+
+    def add_keyframe(self, image: np.ndarray, T_map_from_cam: np.ndarray, t: float = 0.0,
+                     frame_number: int = 0, run_local_ba: bool = True) -> KeyframeReport:
+        m = self.map
+        if m is None:
+            raise DroneholdError("cannot add a keyframe before the map is initialised")
+        T = np.asarray(T_map_from_cam, float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise DroneholdError("a keyframe pose must be a finite 4x4 matrix")
+        self.abort_global_ba()
+        neighbours = m.nearest_keyframes(T, max(self.ms.local_ba_keyframes, 5))
+        kf = m.add_keyframe(image, T, t, frame_number)
+        # re-find the points the neighbouring keyframes see
+        candidates = sorted(set().union(*(m.keyframes[i].points for i in neighbours)))
+        found = find_points(self.camera, m, kf, candidates, self.assoc_params)
+        for pid, uv, lv in zip(found.point_ids, found.uv, found.level):
+            m.add_observation(int(pid), kf.id, uv, int(lv))
+            m.points[int(pid)].n_found += 1
+        for pid in found.missed_ids:
+            m.points[int(pid)].n_missed += 1
+        # new points along epipolar segments in the nearest keyframe
+        n_new = 0
+        if neighbours:
+            ref = m.keyframes[neighbours[0]]
+            d_med, spread = m.scene_depth(kf.id) if kf.points else m.scene_depth(ref.id)
+            seen = sorted(kf.points)
+            existing = np.array([m.points[i].obs[kf.id].uv for i in seen]).reshape(-1, 2)
+            levels = np.array([m.points[i].level for i in seen], np.int64)
+            new = search_new_points(self.camera, kf, ref, *depth_range(d_med, spread), existing, self.epipolar_params, levels)
+            n_new = self._add_new_points(m, kf, ref, new)
+        self.delta.new_keyframes.append(kf.id)
+        ba = None
+        n_before = len(m.points)
+        if run_local_ba:
+            free = [kf.id] + neighbours[: self.ms.local_ba_keyframes - 1]
+            ba = self._run_ba(free_kfs=free)
+        touched = set(kf.points).union(*(m.keyframes[i].points for i in neighbours))
+        self._cull(sorted(touched))
+        self.global_dirty = True
+        return KeyframeReport(kf.id, len(found.point_ids), n_new, n_before - len(m.points), ba)
+
+    def _add_new_points(self, m: Map, kf_src: MapKeyframe, kf_other: MapKeyframe, new) -> int:
+        if len(new) == 0:
+            return 0
+        xy_src = self.camera.unproject(new.uv_new)[:, :2]
+        xy_other = self.camera.unproject(new.uv_ref)[:, :2]
+        for k in range(len(new)):
+            pt = m.add_point(new.xyz[k], kf_src.id, int(new.level[k]), new.uv_new[k])
+            m.add_observation(pt.id, kf_src.id, new.uv_new[k], int(new.level[k]), xy_src[k])
+            m.add_observation(pt.id, kf_other.id, new.uv_ref[k], int(new.level[k]), xy_other[k])
+            self.delta.changed_points.add(pt.id)
+        return len(new)
+
+    # ------------------------------------------------------------------ bundle adjustment
+    def _problem(self, free_kfs: list[int], point_ids: list[int] | None = None,
+                 fixed_extra: list[int] = ()) -> tuple[BAProblem, list[int], list[int]]:
+        m = self.map
+        assert m is not None
+        free = set(free_kfs)
+        if point_ids is None:
+            point_ids = sorted(set().union(*(m.keyframes[i].points for i in free)))
+        kf_ids = sorted(free.union(*(m.points[p].obs.keys() for p in point_ids)).union(fixed_extra))
+        kf_index = {k: i for i, k in enumerate(kf_ids)}
+        fixed = np.array([k not in free or k in fixed_extra for k in kf_ids], bool)
+        if not fixed.any():
+            fixed[0] = True     # gauge: hold the oldest keyframe
+        cams, pts, xy, scale = [], [], [], []
+        for j, pid in enumerate(point_ids):
+            for kid, ob in m.points[pid].obs.items():
+                cams.append(kf_index[kid])
+                pts.append(j)
+                xy.append(ob.xy)
+                scale.append(2.0 ** ob.level)
+        prob = BAProblem(np.array([m.keyframes[k].T_cam_from_map for k in kf_ids]),
+                         np.array([m.points[p].xyz for p in point_ids]).reshape(-1, 3),
+                         np.array(cams, np.int64), np.array(pts, np.int64), np.array(xy).reshape(-1, 2), fixed,
+                         focal_px=self.camera.fx, obs_scale=np.array(scale))
+        return prob, kf_ids, list(point_ids)
+
+    def _apply(self, ba: BundleAdjuster, kf_ids: list[int], point_ids: list[int]) -> None:
+        m = self.map
+        assert m is not None
+        for i, k in enumerate(kf_ids):
+            if not ba.fixed[i] and k in m.keyframes:
+                m.keyframes[k].T_map_from_cam = invert(ba.T[i])
+                self.delta.moved_keyframes.add(k)
+        for j, pid in enumerate(point_ids):
+            if pid in m.points:
+                m.points[pid].xyz = ba.X[j].copy()
+                self.delta.changed_points.add(pid)
+        # drop the observations the robust cost rejected
+        for k in np.flatnonzero(ba.result.outliers):
+            pid, kid = point_ids[ba.pt[k]], kf_ids[ba.cam[k]]
+            if pid in m.points:
+                if m.points[pid].source_kf == kid:
+                    self._remove_point(pid)
+                else:
+                    m.remove_observation(pid, kid)
+
+    def _run_ba(self, free_kfs: list[int], fixed_extra: list[int] = ()) -> BAResult:
+        prob, kf_ids, point_ids = self._problem(free_kfs, fixed_extra=list(fixed_extra))
+        ba = BundleAdjuster(prob, self.ms.ba_iterations)
+        res = ba.run()
+        self._apply(ba, kf_ids, point_ids)
+        return res
+
+    def start_global_ba(self) -> None:
+        m = self.map
+        if m is None or len(m.keyframes) < 3:
+            return
+        ids = sorted(m.keyframes)
+        prob, kf_ids, point_ids = self._problem(ids[1:], point_ids=sorted(m.points), fixed_extra=[ids[0]])
+        self._global = (BundleAdjuster(prob, self.ms.ba_iterations), kf_ids, point_ids)
+
+    def global_ba_step(self) -> bool:
+        """One iteration of the running global BA; applies it when finished.
+        Returns True while it is still running."""
+        if self._global is None:
+            return False
+        ba, kf_ids, point_ids = self._global
+        if ba.step():
+            return True
+        self._apply(ba, kf_ids, point_ids)
+        self._cull(point_ids)
+        self._global = None
+        self.global_dirty = False
+        return False
+
+    @property
+    def global_ba_running(self) -> bool:
+        return self._global is not None
+
+    def abort_global_ba(self) -> None:
+        """A new keyframe changes the problem: drop the running global BA unapplied."""
+        self._global = None
+
+    # ------------------------------------------------------------------ culling
+    def _remove_point(self, pid: int) -> None:
+        assert self.map is not None
+        self.map.remove_point(pid)
+        self.delta.changed_points.discard(pid)
+        self.delta.removed_points.add(pid)
+
+    def _cull(self, point_ids: list[int]) -> None:
+        m = self.map
+        assert m is not None
+        for pid in point_ids:
+            pt = m.points.get(pid)
+            if pt is None:
+                continue
+            bad = len(pt.obs) < MIN_OBSERVATIONS or pt.source_kf not in pt.obs
+            bad |= pt.n_missed >= MAX_MISSES and pt.n_found < 0.5 * pt.n_missed
+            if not bad:
+                for kid in pt.obs:
+                    T = m.keyframes[kid].T_cam_from_map
+                    if T[2, :3] @ pt.xyz + T[2, 3] <= 0:
+                        bad = True
+                        break
+            if bad:
+                self._remove_point(pid)

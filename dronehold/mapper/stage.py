@@ -1,0 +1,232 @@
+"""MapperStage: the mapper process — keyframes in, map deltas and events out.
+
+Inputs: `Keyframe` (from the tracker), `State` (from the EKF, kept for a few
+seconds to anchor a new map to the world), `OperatorRequest` ("init_map" drops
+the current map). Outputs: `MapUpdate` (to the tracker's map replica) and
+`Event`s. All mapping logic is in `MapMaker`; this class only translates
+messages, keeps the initialisation handshake and slices global bundle
+adjustment over `tick()` calls (one Levenberg-Marquardt iteration per tick,
+abandoned when a keyframe arrives).
+
+Initialisation: the first "init" keyframe is held; the second one runs the
+two-view initialisation. Success: `MapUpdate(reset=True)` with the whole map and
+an info Event "map initialised with N points"; failure: an error Event with the
+reason (too little parallax, ...) and both init keyframes are dropped, so the
+tracker starts over. An "init_map" request drops an existing map (unless that map
+is younger than `INIT_REQUEST_GRACE_S`: the request that made the second init
+keyframe may arrive after it).
+
+World anchor: map frame = keyframe 1's camera frame; `world_from_map` is the EKF's
+camera pose at keyframe 1's capture time (`geometry.T_world_from_cam` of the
+nearest State), identity when no State is known (offline `dronehold vo`).
+
+Map file: with `[mapper] map_file` set, an existing file is loaded at start (sent
+as a reset on the first tick) and the map is saved on `close()`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+from dronehold.camera import Camera, camera_from_settings_or_file
+from dronehold.config import Settings, resolve_path
+from dronehold.errors import DroneholdError
+from dronehold.frames import WorldFromMap
+from dronehold.geometry import T_world_from_cam
+from dronehold.mapper.mapfile import load_map, save_map
+from dronehold.mapper.mapper import Delta, MapMaker
+from dronehold.mapper.twoview import InitError
+from dronehold.messages import Event, Keyframe, MapUpdate, Message, OperatorRequest, State
+from dronehold.stage import Stage
+from dronehold.vision.pyramid import as_gray_image
+
+STATE_HISTORY_S = 5.0           # how much EKF history to keep for anchoring
+STATE_MATCH_S = 0.5             # a State further than this from keyframe 1 is not used
+INIT_REQUEST_GRACE_S = 1.0
+
+
+def pose16(T: np.ndarray) -> list[float]:
+    return [float(v) for v in np.asarray(T, float).reshape(16)]
+
+
+def pose_from16(v: list[float]) -> np.ndarray:
+    if len(v) != 16:
+        raise DroneholdError(f"a pose needs 16 numbers, got {len(v)}")
+    T = np.asarray(v, float).reshape(4, 4)
+    if not np.all(np.isfinite(T)):
+        raise DroneholdError("pose contains non-finite numbers")
+    return T
+
+
+class MapperStage(Stage):
+    name = "mapper"
+    inputs = (Keyframe, State, OperatorRequest)
+    tick_hz = 20.0
+
+    def __init__(self, settings: Settings, camera: Camera | None = None) -> None:
+        super().__init__(settings)
+        self.camera = camera or camera_from_settings_or_file(settings)
+        self.maker = MapMaker(self.camera, settings)
+        self.states: deque[State] = deque()
+        self.pending_init: Keyframe | None = None
+        self.world_from_map = WorldFromMap()
+        self.map_created_t = -math.inf
+        self.version = 0
+        self.seq = 0
+        self.counts = {"keyframes_in": 0, "init_failures": 0, "keyframes_rejected": 0, "global_ba_runs": 0}
+        self.last_ba_rms_px = 0.0
+        self._send_reset = False
+        self.map_path: Path | None = None
+        if settings.mapper.map_file:
+            self.map_path = resolve_path(settings, settings.mapper.map_file)
+            if self.map_path.exists():
+                m, anchor = load_map(self.map_path, self.camera, settings.tracker.levels, tuple(settings.tracker.fast_thresholds))
+                self.maker.map, self.maker.map_id = m, m.map_id
+                self.world_from_map = anchor
+                self._send_reset = True
+
+    # ------------------------------------------------------------------ messages
+    def _next_seq(self) -> int:
+        self.seq += 1
+        return self.seq
+
+    def _event(self, t: float, kind: str, name: str, text: str, severity: str = "info") -> Event:
+        return Event(t=t, seq=self._next_seq(), source=self.name, kind=kind, name=name, text=text, severity=severity)
+
+    def _update(self, t: float, d: Delta) -> MapUpdate:
+        m = self.maker.map
+        assert m is not None
+        self.version += 1
+        if d.reset:
+            kf_ids = sorted(m.keyframes)
+            point_ids = sorted(m.points)
+            poses: list[dict] = []
+            removed: list[int] = []
+        else:
+            kf_ids = [k for k in d.new_keyframes if k in m.keyframes]
+            point_ids = sorted(p for p in d.changed_points if p in m.points)
+            poses = [{"id": k, "T_map_from_cam": pose16(m.keyframes[k].T_map_from_cam)}
+                     for k in sorted(d.moved_keyframes) if k in m.keyframes and k not in kf_ids]
+            removed = sorted(p for p in d.removed_points if p not in m.points)
+        records = []
+        for k in kf_ids:
+            kf = m.keyframes[k]
+            records.append({"id": k, "T_map_from_cam": pose16(kf.T_map_from_cam), "width": int(kf.image.shape[1]),
+                            "height": int(kf.image.shape[0]), "image": kf.image.tobytes()})
+        ids, xyz, src, lv, uv = m.point_arrays(point_ids)
+        return MapUpdate(t=t, seq=self._next_seq(), map_id=m.map_id, version=self.version, reset=d.reset,
+                         keyframes=records, keyframe_poses=poses, point_ids=ids.tolist(), point_xyz=xyz.reshape(-1).tolist(),
+                         point_keyframe=src.tolist(), point_level=lv.tolist(), point_uv=uv.reshape(-1).tolist(),
+                         removed_point_ids=removed, world_from_map=self.world_from_map.to_list())
+
+    # ------------------------------------------------------------------ handle
+    def handle(self, msg: Message) -> list[Message]:
+        if isinstance(msg, State):
+            self.states.append(msg)
+            while self.states and self.states[0].t < msg.t - STATE_HISTORY_S:
+                self.states.popleft()
+            return []
+        if isinstance(msg, OperatorRequest):
+            if msg.action == "init_map" and self.maker.initialised and msg.t - self.map_created_t > INIT_REQUEST_GRACE_S:
+                self.maker.reset()
+                self.pending_init = None
+                return [self._event(msg.t, "info", "map_reset", "map dropped for re-initialisation")]
+            return []
+        if isinstance(msg, Keyframe):
+            return self._keyframe(msg)
+        return []
+
+    def _image(self, kf: Keyframe) -> np.ndarray:
+        img = as_gray_image(kf.image, kf.width, kf.height)
+        if (kf.width, kf.height) != (self.camera.width, self.camera.height):
+            raise DroneholdError(f"keyframe is {kf.width}x{kf.height}, the camera calibration is "
+                                 f"{self.camera.width}x{self.camera.height}")
+        return img
+
+    def _keyframe(self, kf: Keyframe) -> list[Message]:
+        self.counts["keyframes_in"] += 1
+        img = self._image(kf)
+        if kf.reason == "init":
+            if self.pending_init is None or self.maker.initialised:
+                if self.maker.initialised:
+                    self.maker.reset()
+                self.pending_init = kf
+                return [self._event(kf.t, "info", "init_keyframe", "first init keyframe taken: move the camera "
+                                    f"~{self.settings.mapper.init_baseline_m * 100:.0f} cm sideways and take the second")]
+            first, self.pending_init = self.pending_init, None
+            try:
+                rep = self.maker.initialise(self._image(first), img, first.t, kf.t, first.frame_number, kf.frame_number)
+            except InitError as exc:
+                self.counts["init_failures"] += 1
+                return [self._event(kf.t, "error", "init_failed", f"map initialisation failed: {exc}", "warning")]
+            self.world_from_map = self._anchor(first.t)
+            self.map_created_t = kf.t
+            self.last_ba_rms_px = rep.ba.final_rms_px
+            out: list[Message] = [self._update(kf.t, self.maker.take_delta())]
+            out.append(self._event(kf.t, "info", "map_initialised",
+                                   f"map initialised with {rep.n_points} points (median parallax {rep.median_parallax_deg:.1f} deg, "
+                                   f"{rep.n_inliers}/{rep.n_matches} matches fit)"))
+            return out
+        if not self.maker.initialised:
+            self.counts["keyframes_rejected"] += 1
+            return [self._event(kf.t, "info", "keyframe_ignored", "keyframe ignored: no map yet (initialise first)", "warning")]
+        T = pose_from16(kf.T_map_from_cam)
+        wanted, why = self.maker.keyframe_wanted(T, kf.t, kf.reason)
+        if not wanted:
+            self.counts["keyframes_rejected"] += 1
+            if kf.reason == "auto":
+                return []
+            return [self._event(kf.t, "info", "keyframe_rejected", f"keyframe not added: {why}", "warning")]
+        rep = self.maker.add_keyframe(img, T, kf.t, kf.frame_number)
+        if rep.ba is not None:
+            self.last_ba_rms_px = rep.ba.final_rms_px
+        m = self.maker.map
+        assert m is not None
+        return [self._update(kf.t, self.maker.take_delta()),
+                self._event(kf.t, "keyframe", "keyframe_added",
+                            f"keyframe {rep.kf_id} added ({kf.reason}): {rep.n_found} points re-found, {rep.n_new} new; "
+                            f"map {len(m.keyframes)} keyframes, {len(m.points)} points")]
+
+    def _anchor(self, t: float) -> WorldFromMap:
+        """The EKF's camera pose at time t as the map's world anchor (identity without States)."""
+        if not self.states:
+            return WorldFromMap()
+        best = min(self.states, key=lambda s: abs(s.t - t))
+        if abs(best.t - t) > STATE_MATCH_S:
+            return WorldFromMap()
+        T = T_world_from_cam(np.array([best.x, best.y, best.z]), math.radians(best.roll_deg), math.radians(best.pitch_deg),
+                             math.radians(best.yaw_deg), self.settings.camera.offset_m)
+        return WorldFromMap(1.0, T[:3, :3], T[:3, 3])
+
+    # ------------------------------------------------------------------ tick
+    def tick(self, now: float) -> list[Message]:
+        if self._send_reset and self.maker.initialised:
+            self._send_reset = False
+            self.maker.take_delta()
+            return [self._update(now, Delta(reset=True))]
+        if not self.maker.initialised:
+            return []
+        if not self.maker.global_ba_running:
+            if self.maker.global_dirty:
+                self.maker.start_global_ba()
+                self.maker.global_dirty = self.maker.global_ba_running
+            return []
+        if self.maker.global_ba_step():
+            return []
+        self.counts["global_ba_runs"] += 1
+        d = self.maker.take_delta()
+        return [] if d.empty() else [self._update(now, d)]
+
+    def info(self) -> dict:
+        m = self.maker.map
+        return {"map_id": self.maker.map_id, "keyframes": len(m.keyframes) if m else 0, "points": len(m.points) if m else 0,
+                "waiting_for_init": self.pending_init is not None, "global_ba": self.maker.global_ba_running,
+                "ba_rms_px": round(self.last_ba_rms_px, 3), **self.counts}
+
+    def close(self) -> None:
+        if self.map_path is not None and self.maker.map is not None:
+            save_map(self.map_path, self.maker.map, self.world_from_map)
