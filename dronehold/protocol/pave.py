@@ -139,8 +139,14 @@ class PaveFramer:
         self.discarded_bytes += n
 
     def feed(self, data: bytes) -> list[tuple[PaveHeader, bytes]]:
+        """Append TCP bytes; return every record completed by them."""
+        return [(h, p) for h, p, _ in self.feed_raw(data)]
+
+    def feed_raw(self, data: bytes) -> list[tuple[PaveHeader, bytes, bytes]]:
+        """As `feed`, with each record's raw header bytes as a third item
+        (the recorder stores records exactly as received)."""
         self._buf += data
-        out: list[tuple[PaveHeader, bytes]] = []
+        out: list[tuple[PaveHeader, bytes, bytes]] = []
         while True:
             start = self._buf.find(SIGNATURE)
             if start < 0:
@@ -162,8 +168,9 @@ class PaveFramer:
             total = header.header_size + header.payload_size
             if len(self._buf) < total:
                 return out
+            raw_header = bytes(self._buf[:header.header_size])
             payload = bytes(self._buf[header.header_size:total])
             del self._buf[:total]
             self.records += 1
             self._searching = False
-            out.append((header, payload))
+            out.append((header, payload, raw_header))

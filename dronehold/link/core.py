@@ -1,0 +1,539 @@
+"""The link's logic: the client side of the AR.Drone 2 protocol, without sockets
+or a wall clock.
+
+`LinkCore` turns drone bytes into typed messages and commands into AT
+datagrams. Both runtimes drive it: the process runtime through
+`dronehold.link.io.LinkIO` (real sockets, `time.monotonic()`), the lockstep
+runtime directly with the simulator's clock. Every time it sees comes in as
+an argument (`t_arrival`, `now`).
+
+Inbound:
+- `on_navdata(datagram, t_arrival)` -> `LinkBytes("navdata")` for the
+  recorder, then a `Navdata` (SI units, degrees; t = t_arrival -
+  delays.navdata_s) unless the packet is malformed, fails its checksum, is
+  older than or equal to the last one (a jump back by more than
+  `SEQUENCE_RESET_GAP` is a drone restart and is accepted), or is a bootstrap
+  packet (state only: it feeds the config handshake and the watchdog).
+- `on_video(tcp_bytes, t_arrival)` -> a `LinkBytes("video")` per PaVE record
+  and a `Frame` per decoded image.
+
+Problems are counted (`stats()`) and reported as `Event`s, at most one per
+problem kind per second; never as exceptions.
+
+Capture time of a frame (de-jittering). The PaVE header carries the drone's
+capture timestamp in ms. For frame i, `d_i = t_arrival_i - ts_i` is the fixed
+clock offset plus that frame's transport delay; the delay varies frame to
+frame (encoder, Wi-Fi, TCP), the offset only drifts slowly. The link keeps
+`d` over the last `DEJITTER_WINDOW_S` of drone time and estimates
+`t_capture_i = ts_i + median(d) - delays.video_s`: the drone's own frame
+spacing is kept exactly, the per-frame jitter is removed, and on average the
+estimate equals `t_arrival - delays.video_s`. It is clamped so it is never
+after the arrival. A timestamp that goes backwards or jumps more than the
+window (drone restart, u32 wrap, reconnect) restarts the window.
+
+Outbound, `datagrams_due(now)` (call it every `link.send_period_s`) returns
+the AT datagrams to send now, each also queued as `LinkBytes("at")` for
+`drain_outputs()`:
+- an emergency REF first, when one is pending (held until navdata shows the
+  emergency bit, at most `link.emergency_max_sends` times; see
+  `on_message`);
+- `AT*COMWDG` while the drone reports the com-watchdog bit;
+- the startup configuration, one `AT*CONFIG` at a time with the handshake:
+  send it, wait (<= `link.ack_timeout_s`, then resend) for the command-ACK
+  bit in a navdata packet that arrived after the send, send `AT*CTRL=5`
+  until the bit clears, then the next key; `ready` once all are done. It
+  starts when the first navdata arrives and restarts when the drone falls
+  back to bootstrap;
+- one-shot FTRIM / CALIB;
+- REF with the flying level, and the current PCMD every time, so the drone's
+  watchdog never fires. The PCMD is hover (flag 0) until a "move" Command
+  arrives and whenever the newest Command is older than
+  `link.command_stale_s`.
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+import math
+from collections import deque
+
+from dronehold.config import Settings
+from dronehold.errors import ProtocolError
+from dronehold.link.video import H264Decoder
+from dronehold.messages import COMMAND_KINDS, Command, Event, Frame, LinkBytes, Message, Navdata, OperatorRequest
+from dronehold.protocol import at, navdata as nd, pave
+
+log = logging.getLogger(__name__)
+
+NAVDATA_INIT_BYTES = b"\x01\x00\x00\x00"   # the SDK's int32 1
+SEQUENCE_RESET_GAP = 1000                  # a navdata sequence this far back is a drone restart, not a late packet
+DEJITTER_WINDOW_S = 2.0                    # drone-time span of the capture-time offset window
+EVENT_INTERVAL_S = 1.0                     # one Event per problem kind per second at most
+CONFIG_MAX_TRIES = 5                       # CONFIG resends before giving up on a key
+
+
+def _wrap_deg(a: float) -> float:
+    return (a + 180.0) % 360.0 - 180.0
+
+
+def _fmt(value: object) -> str:
+    if isinstance(value, bool):
+        return "TRUE" if value else "FALSE"
+    if isinstance(value, float):
+        return format(value, "g")
+    return str(value)
+
+
+class LinkCore:
+    inputs = (Command, OperatorRequest)     # what the runtimes route to on_message
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.encoder = at.AtEncoder()
+        self.framer = pave.PaveFramer()
+        self.decoder = H264Decoder(settings.link.video_threads)
+        self._outputs: list[Message] = []
+        self._out_seq = 0
+        self._counts: dict[str, int] = {}
+        self._event_last_t: dict[str, float] = {}
+        self._now = 0.0                        # newest time seen (for Events outside a call that carries one)
+        # navdata
+        self._last_drone_seq: int | None = None
+        self._state = 0                        # newest drone_state
+        self._state_t = -math.inf              # arrival of the newest navdata
+        self._seen_navdata = False
+        # video
+        self._offsets: deque[tuple[float, float]] = deque()   # (drone_ts_s, t_arrival - drone_ts_s)
+        self._sorted_offsets: list[float] = []
+        self._last_ts_ms: int | None = None
+        self._ts_unwrapped_ms = 0
+        self._last_frame_number: int | None = None
+        self._last_resyncs = 0
+        # command
+        self._flying = False                   # REF level
+        self._pcmd: tuple[int, float, float, float, float] = (0, 0.0, 0.0, 0.0, 0.0)
+        self._command_t: float | None = None   # when the newest Command arrived (None: not yet stamped)
+        self._have_command = False
+        self._stale = False
+        self._emergency_sends_left = 0
+        self._one_shots: list[str] = []        # "ftrim", "calib"
+        self.urgent = False                    # something must go out now (emergency): the IO sends at once
+        # config handshake
+        self._config_queue: list[tuple[str, str]] = []
+        self._config_phase = "wait_navdata"    # wait_navdata | clear | send | wait_ack | ack | done
+        self._config_sent_t = -math.inf
+        self._config_tries = 0
+        self._config_done: list[str] = []
+        self._config_failed: list[str] = []
+        self._restart_config()
+
+    # ------------------------------------------------------------------ helpers
+
+    def _count(self, name: str, n: int = 1) -> None:
+        self._counts[name] = self._counts.get(name, 0) + n
+
+    def _next_seq(self) -> int:
+        self._out_seq += 1
+        return self._out_seq
+
+    def _event(self, t: float, name: str, text: str, severity: str = "warning", kind: str = "error",
+               active: bool = True, rate_limited: bool = True) -> list[Message]:
+        """An Event for a problem, at most one per name per EVENT_INTERVAL_S."""
+        last = self._event_last_t.get(name)
+        if rate_limited and last is not None and t - last < EVENT_INTERVAL_S:
+            return []
+        self._event_last_t[name] = t
+        total = self._counts.get(name, 0)
+        if total > 1:
+            text = f"{text} ({total} so far)"
+        (log.warning if severity in ("warning", "error", "critical") else log.info)("link %s: %s", name, text)
+        return [Event(t=t, seq=self._next_seq(), source="link", kind=kind, name=name, active=active,
+                      text=text, severity=severity)]
+
+    def _problem(self, t: float, name: str, text: str, severity: str = "warning") -> list[Message]:
+        self._count(name)
+        return self._event(t, name, text, severity)
+
+    # ------------------------------------------------------------------ navdata
+
+    def navdata_init_bytes(self) -> bytes:
+        """What to send to the drone's navdata port to (re)start the stream."""
+        return NAVDATA_INIT_BYTES
+
+    def on_navdata(self, data: bytes, t_arrival: float) -> list[Message]:
+        self._now = max(self._now, t_arrival)
+        out: list[Message] = [LinkBytes(t=t_arrival, seq=self._next_seq(), channel="navdata", data=bytes(data))]
+        self._count("navdata_packets")
+        try:
+            pkt = nd.parse(data)
+        except ProtocolError as exc:
+            return out + self._problem(t_arrival, "navdata_malformed", f"malformed navdata packet dropped: {exc}")
+        if not pkt.checksum_ok:
+            return out + self._problem(t_arrival, "navdata_checksum",
+                                       f"navdata checksum mismatch (seq {pkt.sequence}), packet dropped")
+        last = self._last_drone_seq
+        if last is not None and pkt.sequence <= last:
+            if last - pkt.sequence < SEQUENCE_RESET_GAP:
+                name = "navdata_duplicate" if pkt.sequence == last else "navdata_old"
+                self._count(name)
+                return out
+            out += self._problem(t_arrival, "navdata_seq_reset",
+                                 f"navdata sequence went back from {last} to {pkt.sequence}: drone restarted", "info")
+        elif last is not None and pkt.sequence > last + 1:
+            self._count("navdata_lost", pkt.sequence - last - 1)
+        self._last_drone_seq = pkt.sequence
+        self._state = pkt.state
+        self._state_t = t_arrival
+        if not self._seen_navdata:
+            self._seen_navdata = True
+            out += self._event(t_arrival, "navdata_started", f"navdata arriving (state 0x{pkt.state:08x})",
+                               "info", kind="info", rate_limited=False)
+        if pkt.state & nd.StateBits.EMERGENCY and self._emergency_sends_left:
+            self._emergency_sends_left = 0       # the drone took it: stop toggling
+        if pkt.bootstrap:
+            self._count("navdata_bootstrap")
+            if self._config_phase == "done":
+                out += self._problem(t_arrival, "navdata_bootstrap_again",
+                                     "drone fell back to bootstrap navdata: configuring it again", "warning")
+                self._restart_config()
+            return out
+        if pkt.demo is None:
+            self._count("navdata_no_demo")
+            return out
+        msg = self._navdata_message(pkt, t_arrival)
+        if msg is None:
+            return out + self._problem(t_arrival, "navdata_malformed",
+                                       f"navdata seq {pkt.sequence} has non-finite values, dropped")
+        self._count("navdata_messages")
+        return out + [msg]
+
+    def _navdata_message(self, pkt: nd.NavdataPacket, t_arrival: float) -> Navdata | None:
+        d = pkt.demo
+        floats = (d.theta_mdeg, d.phi_mdeg, d.psi_mdeg, d.vx_mm_s, d.vy_mm_s, d.vz_mm_s)
+        if not all(math.isfinite(v) for v in floats):
+            return None
+        heading = 0.0
+        if pkt.magneto is not None and math.isfinite(pkt.magneto.heading_fusion_unwrapped_deg):
+            heading = _wrap_deg(pkt.magneto.heading_fusion_unwrapped_deg)
+        wind = 0.0
+        if pkt.wind is not None and math.isfinite(pkt.wind.speed_m_s):
+            wind = pkt.wind.speed_m_s
+        demo_mode = bool(pkt.state & nd.StateBits.NAVDATA_DEMO) or pkt.tags == [nd.Tag.DEMO]
+        return Navdata(t=t_arrival - self.settings.delays.navdata_s, seq=self._next_seq(), t_arrival=t_arrival,
+                       drone_seq=pkt.sequence, state=pkt.state, ctrl_state=d.ctrl_state,
+                       battery_pct=max(0, min(100, d.battery_pct)),
+                       roll_deg=d.phi_mdeg / 1000.0, pitch_deg=d.theta_mdeg / 1000.0,
+                       yaw_deg=_wrap_deg(d.psi_mdeg / 1000.0), altitude_m=d.altitude_mm / 1000.0,
+                       vx_m_s=d.vx_mm_s / 1000.0, vy_m_s=d.vy_mm_s / 1000.0, vz_m_s=d.vz_mm_s / 1000.0,
+                       drone_time_s=pkt.drone_time_s or 0.0, demo=demo_mode, options=pkt.tags,
+                       magneto_heading_deg=heading, wind_speed_m_s=wind)
+
+    # -------------------------------------------------------------------- video
+
+    def video_reconnected(self) -> None:
+        """A new TCP connection: drop the partial record, wait for an IDR,
+        restart the timestamp window."""
+        self.framer.reset()
+        self.decoder.reset()
+        self._offsets.clear()
+        self._sorted_offsets.clear()
+        self._last_ts_ms = None
+        self._last_frame_number = None
+        self._count("video_connections")
+
+    def _capture_time(self, ts_ms: int, t_arrival: float) -> float:
+        if self._last_ts_ms is None:
+            restart = True
+        else:
+            step = (ts_ms - self._last_ts_ms) & 0xFFFFFFFF
+            restart = step > DEJITTER_WINDOW_S * 1000.0     # also catches going backwards (huge step mod 2^32)
+            if not restart:
+                self._ts_unwrapped_ms += step
+        if restart:
+            self._offsets.clear()
+            self._sorted_offsets.clear()
+            self._ts_unwrapped_ms = ts_ms
+        self._last_ts_ms = ts_ms
+        ts_s = self._ts_unwrapped_ms / 1000.0
+        offset = t_arrival - ts_s
+        self._offsets.append((ts_s, offset))
+        bisect.insort(self._sorted_offsets, offset)
+        while self._offsets and self._offsets[0][0] < ts_s - DEJITTER_WINDOW_S:
+            _, old = self._offsets.popleft()
+            del self._sorted_offsets[bisect.bisect_left(self._sorted_offsets, old)]
+        s = self._sorted_offsets
+        n = len(s)
+        median = s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
+        return min(t_arrival, ts_s + median - self.settings.delays.video_s)
+
+    def on_video(self, data: bytes, t_arrival: float) -> list[Message]:
+        self._now = max(self._now, t_arrival)
+        out: list[Message] = []
+        self._count("video_bytes", len(data))
+        records = self.framer.feed_raw(data)
+        if self.framer.resyncs != self._last_resyncs:
+            self._count("video_resyncs", self.framer.resyncs - self._last_resyncs)
+            self._last_resyncs = self.framer.resyncs
+            out += self._event(t_arrival, "video_resyncs",
+                               f"video stream out of step: skipped to the next PaVE header "
+                               f"({self.framer.discarded_bytes} bytes discarded so far)")
+        for header, payload, raw_header in records:
+            self._count("video_records")
+            out.append(LinkBytes(t=t_arrival, seq=self._next_seq(), channel="video", data=raw_header + payload))
+            if self._last_frame_number is not None and header.frame_number > self._last_frame_number + 1:
+                self._count("video_frames_lost", header.frame_number - self._last_frame_number - 1)
+            self._last_frame_number = header.frame_number
+            errors_before = self.decoder.decode_errors
+            image = self.decoder.decode(header, payload)
+            t_capture = self._capture_time(header.timestamp_ms, t_arrival)
+            if image is None:
+                if self.decoder.decode_errors != errors_before:
+                    self._count("video_decode_errors")
+                    out += self._event(t_arrival, "video_decode_errors",
+                                       f"H.264 frame {header.frame_number} undecodable, skipped")
+                continue
+            h, w = image.shape
+            self._count("video_frames")
+            out.append(Frame(t=t_capture, seq=self._next_seq(), t_arrival=t_arrival,
+                             frame_number=header.frame_number, drone_timestamp_ms=header.timestamp_ms,
+                             width=w, height=h, image=image.tobytes()))
+        return out
+
+    # ------------------------------------------------------------------ commands
+
+    def on_message(self, msg: Message, now: float | None = None) -> list[Message]:
+        """Take a Command or an emergency OperatorRequest; returns the Events
+        it causes (a bad command, an emergency). `now` is when it reached the
+        link (default: stamped at the next `datagrams_due`). Other messages
+        are ignored. After an emergency `urgent` is set: send at once."""
+        before = len(self._outputs)
+        self._handle_message(msg, now)
+        out = self._outputs[before:]
+        del self._outputs[before:]
+        return out
+
+    def _handle_message(self, msg: Message, now: float | None) -> None:
+        if now is not None:
+            self._now = max(self._now, now)
+        t = self._now if now is None else now
+        if isinstance(msg, OperatorRequest):
+            if msg.action == "emergency":
+                self._emergency(t, f"operator request {msg.request_id or '?'} from {msg.client or '?'}")
+            return
+        if not isinstance(msg, Command):
+            return
+        if msg.kind not in COMMAND_KINDS:
+            self._outputs += self._problem(t, "command_invalid", f"unknown command kind {msg.kind!r} ignored")
+            return
+        values = (msg.roll, msg.pitch, msg.gaz, msg.yaw)
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
+            self._outputs += self._problem(t, "command_invalid", f"non-finite {msg.kind} command values "
+                                           f"{values!r}: hovering instead")
+            self._pcmd = (0, 0.0, 0.0, 0.0, 0.0)
+            return
+        self._count("commands")
+        self._have_command = True
+        self._command_t = now
+        if msg.kind == "move":
+            self._pcmd = (at.PCMD_PROGRESSIVE, *(float(v) for v in values))
+        elif msg.kind == "hover":
+            self._pcmd = (0, 0.0, 0.0, 0.0, 0.0)
+        elif msg.kind == "takeoff":
+            self._flying = True
+            self._pcmd = (0, 0.0, 0.0, 0.0, 0.0)
+        elif msg.kind == "land":
+            self._flying = False
+            self._pcmd = (0, 0.0, 0.0, 0.0, 0.0)
+        elif msg.kind == "emergency":
+            self._emergency(t, msg.cause or f"command from {msg.mode}")
+        elif msg.kind in ("ftrim", "calib"):
+            self._one_shots.append(msg.kind)
+
+    def _emergency(self, t: float, why: str) -> None:
+        self._flying = False
+        self._pcmd = (0, 0.0, 0.0, 0.0, 0.0)
+        self._count("emergencies")
+        if self._state & nd.StateBits.EMERGENCY:
+            # already cut: toggling bit 8 now would clear the emergency instead
+            self._outputs += self._event(t, "emergency", f"emergency requested ({why}); the drone is already "
+                                         "in emergency", "critical", kind="failsafe", rate_limited=False)
+            return
+        self._emergency_sends_left = self.settings.link.emergency_max_sends
+        self.urgent = True
+        self._outputs += self._event(t, "emergency", f"EMERGENCY: motors cut ({why})", "critical",
+                                     kind="failsafe", rate_limited=False)
+
+    # --------------------------------------------------------------- config
+
+    def _config_items(self) -> list[tuple[str, str]]:
+        s = self.settings.drone
+        items = [("general:navdata_demo", _fmt(s.navdata_demo))]
+        if not s.navdata_demo:
+            items.append(("general:navdata_options", _fmt(nd.FULL_MODE_OPTIONS_MASK)))
+        items += [
+            ("control:euler_angle_max", _fmt(s.euler_angle_max_rad)),
+            ("control:control_vz_max", _fmt(s.control_vz_max_mm_s)),
+            ("control:control_yaw", _fmt(s.control_yaw_rad_s)),
+            ("control:outdoor", _fmt(s.outdoor)),
+            ("video:video_channel", "0"),                       # front camera
+            ("video:video_codec", _fmt(0x81)),                  # H.264 640x360
+            ("video:codec_fps", _fmt(s.video_fps)),
+            ("general:video_enable", "TRUE"),
+        ]
+        return items
+
+    def _restart_config(self) -> None:
+        self._config_queue = self._config_items()
+        self._config_phase = "wait_navdata" if not self._seen_navdata else "clear"
+        self._config_tries = 0
+        self._config_done = []
+        self._config_failed = []
+
+    @property
+    def ready(self) -> bool:
+        """The startup configuration handshake has finished."""
+        return self._config_phase == "done"
+
+    def _config_step(self, now: float) -> list[str]:
+        """AT commands of the config handshake for this send slot."""
+        ack = bool(self._state & nd.StateBits.COMMAND_ACK)
+        fresh = self._state_t > self._config_sent_t      # navdata that arrived after our last CONFIG
+        timeout = self.settings.link.ack_timeout_s
+        phase = self._config_phase
+        if phase == "wait_navdata":
+            if not self._seen_navdata:
+                return []
+            phase = "clear"
+        if phase == "clear":
+            # an ACK bit left over from before (another client, our previous run) must clear first
+            if self._config_phase != "clear":
+                self._config_phase = "clear"
+                self._config_sent_t = now
+            if ack and now - self._config_sent_t < timeout:
+                return [self.encoder.ctrl(at.CTRL_ACK)]
+            phase = "send"
+        if phase == "wait_ack":
+            if ack and fresh:
+                phase = "ack"
+                self._config_sent_t = now
+            elif now - self._config_sent_t >= timeout:
+                key = self._config_queue[0][0]
+                if self._config_tries >= CONFIG_MAX_TRIES:
+                    self._config_failed.append(key)
+                    self._config_queue.pop(0)
+                    self._outputs += self._problem(now, "config_failed", f"drone never acknowledged {key}: "
+                                                   f"gave up after {self._config_tries} tries", "error")
+                    self._config_tries = 0
+                else:
+                    self._count("config_resends")
+                phase = "send"
+            else:
+                self._config_phase = "wait_ack"
+                return []
+        if phase == "ack":
+            if ack and now - self._config_sent_t < timeout:
+                self._config_phase = "ack"
+                return [self.encoder.ctrl(at.CTRL_ACK)]
+            if ack:
+                self._count("config_ack_stuck")
+            self._config_done.append(self._config_queue.pop(0)[0])
+            self._config_tries = 0
+            phase = "send"
+        if phase == "send":
+            if not self._config_queue:
+                if self._config_phase != "done":
+                    self._config_phase = "done"
+                    self._outputs += self._event(now, "config_done", f"drone configured ({len(self._config_done)} "
+                                                 f"keys, {len(self._config_failed)} failed)", "info", kind="info",
+                                                 rate_limited=False)
+                return []
+            key, value = self._config_queue[0]
+            self._config_tries += 1
+            self._config_sent_t = now
+            self._config_phase = "wait_ack"
+            return [self.encoder.config(key, value)]
+        return []
+
+    # ----------------------------------------------------------------- sending
+
+    def datagrams_due(self, now: float) -> list[bytes]:
+        """The AT datagrams to send at `now`; call every link.send_period_s."""
+        self._now = max(self._now, now)
+        self.urgent = False
+        commands: list[str] = []
+        emergency = self._emergency_sends_left > 0
+        if emergency:
+            self._emergency_sends_left -= 1
+            commands.append(self.encoder.ref(takeoff=False, emergency=True))
+        if self._state & nd.StateBits.COM_WATCHDOG:
+            self._count("comwdg_sent")
+            commands.append(self.encoder.comwdg())
+        if self._config_phase != "done":
+            commands += self._config_step(now)
+        for shot in self._one_shots:
+            commands.append(self.encoder.ftrim() if shot == "ftrim" else self.encoder.calib(0))
+        self._one_shots.clear()
+        if not emergency:
+            commands.append(self.encoder.ref(takeoff=self._flying))
+        if self._have_command and self._command_t is None:
+            self._command_t = now
+        stale = self._have_command and now - self._command_t > self.settings.link.command_stale_s
+        if stale != self._stale:
+            self._stale = stale
+            if stale:
+                self._count("command_stale")
+            self._outputs += self._event(now, "command_stale",
+                                         f"no command for {self.settings.link.command_stale_s:g} s: hovering"
+                                         if stale else "commands resumed", "warning" if stale else "info",
+                                         kind="failsafe", active=stale, rate_limited=False)
+        flag, roll, pitch, gaz, yaw = (0, 0.0, 0.0, 0.0, 0.0) if stale else self._pcmd
+        commands.append(self.encoder.pcmd(flag, roll, pitch, gaz, yaw))
+        datagrams = at.pack_datagrams(commands)
+        for d in datagrams:
+            self._outputs.append(LinkBytes(t=now, seq=self._next_seq(), channel="at", data=d))
+        self._count("at_datagrams", len(datagrams))
+        return datagrams
+
+    # ------------------------------------------------------------------ outputs
+
+    def drain_outputs(self) -> list[Message]:
+        """LinkBytes of the AT datagrams sent and Events since the last call."""
+        out, self._outputs = self._outputs, []
+        return out
+
+    def stats(self) -> dict:
+        c = self._counts
+        return {
+            "navdata_packets": c.get("navdata_packets", 0),
+            "navdata_messages": c.get("navdata_messages", 0),
+            "navdata_malformed": c.get("navdata_malformed", 0),
+            "navdata_checksum_errors": c.get("navdata_checksum", 0),
+            "navdata_dropped_old": c.get("navdata_old", 0) + c.get("navdata_duplicate", 0),
+            "navdata_lost": c.get("navdata_lost", 0),
+            "navdata_bootstrap": c.get("navdata_bootstrap", 0),
+            "navdata_seq_resets": c.get("navdata_seq_reset", 0),
+            "drone_state": self._state,
+            "video_bytes": c.get("video_bytes", 0),
+            "video_records": c.get("video_records", 0),
+            "video_resyncs": c.get("video_resyncs", 0),
+            "video_frames": c.get("video_frames", 0),
+            "video_decode_errors": c.get("video_decode_errors", 0),
+            "video_skipped_before_idr": self.decoder.skipped_before_idr,
+            "video_frames_lost": c.get("video_frames_lost", 0),
+            "video_connections": c.get("video_connections", 0),
+            "at_datagrams": c.get("at_datagrams", 0),
+            "at_seq": self.encoder.next_seq - 1,
+            "commands": c.get("commands", 0),
+            "commands_invalid": c.get("command_invalid", 0),
+            "command_stale": self._stale,
+            "comwdg_sent": c.get("comwdg_sent", 0),
+            "emergencies": c.get("emergencies", 0),
+            "flying_level": self._flying,
+            "config_phase": self._config_phase,
+            "config_done": list(self._config_done),
+            "config_failed": list(self._config_failed),
+            "config_pending": [k for k, _ in self._config_queue],
+            "config_resends": c.get("config_resends", 0),
+            "ready": self.ready,
+        }
