@@ -211,7 +211,8 @@ def run(session: TeleopSession, fd_in: int, out: Any, period_s: float = 0.05) ->
     try:
         width = os.get_terminal_size(out.fileno()).columns
     except (OSError, ValueError, AttributeError):
-        width = 80
+        width = 0
+    width = width if width >= 20 else 80       # a pty nobody sized reports 0 columns
     out.write("dronehold teleop — keys as the TUI; ? help, Esc quit, SPACE/Shift-E EMERGENCY\r\n")
     with raw_terminal(fd_in):
         last_line = ""

@@ -1,0 +1,56 @@
+"""Snapshot of the whole TUI screen as text at 80x24 (an SSH terminal) and
+160x48, under fixed telemetry (`fake.sample_telemetry`, 10 Hz on a fake clock)
+and one daemon event. The expected screens are committed in tests/snapshots/;
+after an intended change, regenerate them with
+
+    DRONEHOLD_UPDATE_SNAPSHOTS=1 python3 -m pytest -q tests/test_tui_snapshot.py
+
+and review the diff. (pytest-textual-snapshot is not used: it caps pytest < 9.)"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from dronehold import config
+from dronehold.messages import Event
+from dronehold.tui.app import OperatorApp, screen_text
+from dronehold.tui.fake import FakeClient, sample_telemetry
+
+SNAPSHOTS = Path(__file__).parent / "snapshots"
+UPDATE = os.environ.get("DRONEHOLD_UPDATE_SNAPSHOTS") == "1"
+
+
+async def _screen(size: tuple[int, int], disconnected: bool = False) -> str:
+    clock = [500.0]
+    client = FakeClient()
+    app = OperatorApp(config.Settings(), client=client, clock=lambda: clock[0], tick_s=None)
+    async with app.run_test(size=size) as pilot:
+        for step in range(50, 61):
+            clock[0] += 0.1
+            app.handle_message(sample_telemetry(step))
+        app.handle_message(Event(t=5.5, source="controller", kind="failsafe", name="vision_lost",
+                                 text="coasting on the filter", severity="warning"))
+        if disconnected:
+            clock[0] += 2.5
+            app.tick()
+        await pilot.pause()
+        await pilot.pause()
+        return screen_text(app)
+
+
+@pytest.mark.parametrize("size,name", [((80, 24), "tui_80x24"), ((160, 48), "tui_160x48"),
+                                       ((80, 24), "tui_80x24_disconnected")])
+async def test_screen_matches_snapshot(size, name):
+    text = await _screen(size, disconnected=name.endswith("disconnected"))
+    lines = text.rstrip("\n").split("\n")
+    assert len(lines) == size[1] and max(len(line) for line in lines) <= size[0]
+    path = SNAPSHOTS / f"{name}.txt"
+    if UPDATE or not path.exists():
+        path.write_text(text, encoding="utf-8")
+        if not UPDATE:
+            pytest.fail(f"{path} did not exist: written now, review and commit it")
+    assert text == path.read_text(encoding="utf-8"), (
+        f"screen differs from {path}; if intended, regenerate with DRONEHOLD_UPDATE_SNAPSHOTS=1")
