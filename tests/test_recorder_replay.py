@@ -1,0 +1,62 @@
+"""Replay: recordings fed back through the link replacement."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from dronehold import config, messages as m
+from dronehold.link.core import LinkCore
+from dronehold.recorder.replay import ReplaySource, load_recording
+from dronehold.runtime.lockstep import Lockstep
+
+TOOL = Path(__file__).resolve().parent.parent / "tools" / "captures_to_recording.py"
+
+
+def _real_recording(ardrone_data, tmp_path) -> Path:
+    out = tmp_path / "real.mcap"
+    subprocess.run([sys.executable, str(TOOL), str(ardrone_data / "navdata-full.bin"),
+                    str(ardrone_data / "video-pave64.bin"), str(out)], check=True, capture_output=True)
+    return out
+
+
+def test_real_captures_replay_through_the_link(ardrone_data, tmp_path):
+    path = _real_recording(ardrone_data, tmp_path)
+    rec = load_recording(path)
+    assert sum(p.channel == "video" for p in rec.inbound) == 20
+    source = ReplaySource(rec, t0=0.0)
+    runtime = Lockstep(config.Settings(), source, stages=[])
+    seen: list[m.Message] = []
+    runtime.subscribe(seen.append)
+    runtime.run_until(source.t_end + 0.1)
+    assert source.done
+    frames = [x for x in seen if isinstance(x, m.Frame)]
+    navdata = [x for x in seen if isinstance(x, m.Navdata)]
+    # 3 P frames before the IDR are skipped; 17 decode to 640x360
+    assert len(frames) == 17 and {(f.width, f.height) for f in frames} == {(640, 360)}
+    assert np.frombuffer(frames[0].image, np.uint8).std() > 5
+    # one real packet, repeated byte for byte: decoded once, the repeats dropped as duplicates
+    assert len(navdata) == 1 and navdata[0].battery_pct == 50 and navdata[0].drone_seq == 300711
+    # the pipeline's AT datagrams went to the source, not to a drone
+    assert len(source.at_received) > 10
+
+
+def test_replay_source_shifts_time_and_hands_out_in_order(ardrone_data, tmp_path):
+    rec = load_recording(_real_recording(ardrone_data, tmp_path))
+    src = ReplaySource(rec, t0=10.0)
+    first = src.take_outgoing(10.0)
+    assert first and first[0].t_deliver == 10.0
+    rest = src.take_outgoing(1e9)
+    times = [p.t_deliver for p in first + rest]
+    assert times == sorted(times) and src.done and len(times) == len(rec.inbound)
+
+
+def test_link_core_alone_decodes_every_record(ardrone_data, tmp_path):
+    rec = load_recording(_real_recording(ardrone_data, tmp_path))
+    core = LinkCore(config.Settings())
+    frames = 0
+    for p in rec.inbound:
+        out = core.on_video(p.data, p.t_deliver) if p.channel == "video" else core.on_navdata(p.data, p.t_deliver)
+        frames += sum(isinstance(x, m.Frame) for x in out)
+    assert frames == 17
