@@ -227,8 +227,9 @@ def test_link_io_unreachable_drone_is_reported_not_fatal():
     msgs = []
     io.start()
     try:
-        wait_for(lambda: msgs.extend(io.poll(0.05)) or {"video_connect_failed", "navdata_unreachable"}
-                 <= {m.name for m in msgs if isinstance(m, Event)}, 5.0)
+        wait_for(lambda: msgs.extend(io.poll(0.05)) or ({"video_connect_failed", "navdata_unreachable"}
+                 <= {m.name for m in msgs if isinstance(m, Event)} and io.stats().get("io_video_connect_failed", 0) >= 2),
+                 5.0)
         io.submit(Command(kind="hover"))
         time.sleep(0.2)
         msgs += io.poll(0)
