@@ -87,6 +87,8 @@ class Body:
             v_air = self.velocity_m_s[:2] - wind_m_s[:2]
             a_xy = -(DRAG_LINEAR_1_S * v_air + DRAG_QUADRATIC_1_M * float(np.linalg.norm(v_air)) * v_air)
             a_z = -G_M_S2 - DRAG_VERTICAL_1_S * self.velocity_m_s[2]
+            if self.on_ground:
+                a_xy[:] = 0.0   # resting on the ground: the wind does not slide it
         if extra_accel_m_s2 is not None:
             a_xy = a_xy + extra_accel_m_s2[:2]
         self.velocity_m_s[:2] += a_xy * dt

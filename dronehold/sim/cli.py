@@ -1,0 +1,75 @@
+"""`dronehold sim`: a simulated AR.Drone 2 on 127.0.0.1 (see `sim.server`, `sim.core`)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+
+from dronehold import config
+from dronehold.errors import DroneholdError
+from dronehold.sim.core import SimDrone
+from dronehold.sim.scene import Scene
+from dronehold.sim.server import SimServer
+
+log = logging.getLogger("dronehold.sim")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="dronehold sim", description=(
+        "Run a simulated Parrot AR.Drone 2 on real sockets: AT commands, navdata, H.264 video and "
+        "config like the real drone. Point `dronehold run` (or any AR.Drone client) at its address."))
+    ap.add_argument("--config", default=None, help="dronehold configuration file (ports, camera, video fps)")
+    ap.add_argument("--scene", default=str(config.SCENES_DIR / "room.toml"),
+                    help="scene file (default etc/scenes/room.toml; also facade.toml, corridor.toml)")
+    ap.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    ap.add_argument("--at-port", type=int, default=None, help="UDP port for AT commands (default [drone] at_port, 5556)")
+    ap.add_argument("--navdata-port", type=int, default=None, help="UDP navdata port (default 5554)")
+    ap.add_argument("--video-port", type=int, default=None, help="TCP video port (default 5555)")
+    ap.add_argument("--control-port", type=int, default=None, help="TCP config port (default 5559)")
+    ap.add_argument("--seed", type=int, default=0, help="random seed (noise, latencies, gusts)")
+    ap.add_argument("--truth-endpoint", default="", help="publish ground truth on this ZeroMQ PUB endpoint (msgpack dicts), "
+                    "e.g. tcp://127.0.0.1:5600 — for benchmarks only")
+    ap.add_argument("--truth-file", default="", help="write ground truth to this JSONL file — for benchmarks only")
+    ap.add_argument("--fps", type=int, choices=(15, 30), default=None, help="video frame rate (default [drone] video_fps)")
+    ap.add_argument("--seconds", type=float, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
+    ap.add_argument("--battery", type=float, default=90.0, help="battery percentage at start")
+    return ap
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    settings = config.load(args.config)
+    d = settings.drone
+    if args.host not in ("127.0.0.1", "localhost", "::1") and not args.host.startswith("127."):
+        raise DroneholdError(f"--host {args.host}: the simulator only listens on loopback addresses")
+    for name in ("at_port", "navdata_port", "video_port", "control_port"):
+        v = getattr(args, name)
+        if v is not None and not 0 <= v <= 65535:
+            raise DroneholdError(f"--{name.replace('_', '-')} {v} is not a port number")
+    if not 0.0 < args.battery <= 100.0:
+        raise DroneholdError(f"--battery {args.battery} must be within (0, 100]")
+    scene = Scene.load(args.scene)
+    drone = SimDrone(scene, settings, seed=args.seed, video_fps=args.fps, battery_pct=args.battery)
+    server = SimServer(drone, args.host,
+                       at_port=d.at_port if args.at_port is None else args.at_port,
+                       navdata_port=d.navdata_port if args.navdata_port is None else args.navdata_port,
+                       video_port=d.video_port if args.video_port is None else args.video_port,
+                       control_port=d.control_port if args.control_port is None else args.control_port,
+                       truth_endpoint=args.truth_endpoint, truth_file=args.truth_file)
+    signal.signal(signal.SIGTERM, lambda *_: server.stop())
+    p = server.ports
+    print(f"dronehold sim: scene {scene.name!r} ({args.scene}), seed {args.seed}; listening on {args.host}: "
+          f"AT udp/{p['at']}, navdata udp/{p['navdata']}, video tcp/{p['video']}, config tcp/{p['control']}",
+          flush=True)
+    try:
+        server.serve(args.seconds)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        c, dc = server.counters, drone.counters
+        server.close()
+        log.info("stopped at t=%.1f s: %d AT datagrams (%d bad, %d bad commands), %d navdata sent, "
+                 "%d video records sent, %d dropped for slow clients", drone.time, c.at_datagrams,
+                 dc.bad_datagrams, dc.bad_commands, c.navdata_sent, c.video_records_sent, c.video_records_dropped)
+    return 0

@@ -1,0 +1,312 @@
+"""`dronehold sim` on real sockets: runs a `SimDrone` in real time on 127.0.0.1.
+
+    UDP at_port (5556)       AT datagrams in           -> SimDrone.receive_at
+    UDP navdata_port (5554)  init bytes in, navdata out (to the source address/port of the
+                             latest init datagram, sent from this port like the real drone)
+    TCP video_port (5555)    PaVE records to every connected client
+    TCP control_port (5559)  config text after AT*CTRL=4 to every connected client
+
+One thread, one `selectors` loop, non-blocking sockets; simulated time is
+`time.monotonic()` since start. A video client that does not read is never
+waited for: records it cannot take are dropped for it alone (never half a
+record), and a client whose buffer stays full is disconnected. Garbage on any
+socket is logged and counted (`SimServer.counters`, `SimDrone.counters`),
+never raised. Ground truth (for benchmarks/tests only, never for the pipeline)
+goes to a ZeroMQ PUB endpoint as msgpack dicts and/or a JSONL file at
+`truth_hz`. Port 0 binds an ephemeral port (tests); `SimServer.ports` tells which.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import logging
+import selectors
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+
+import msgpack
+
+from dronehold.errors import DroneholdError
+from dronehold.sim.core import SimDrone
+
+log = logging.getLogger(__name__)
+
+MAX_UDP_BYTES = 65535
+VIDEO_CLIENT_BUFFER_BYTES = 512 * 1024   # more queued than this: drop records for that client
+VIDEO_CLIENT_STALL_S = 5.0               # buffer full this long: disconnect the client
+MAX_VIDEO_CLIENTS = 8
+MAX_CONTROL_CLIENTS = 8
+LOOP_PERIOD_S = 0.002
+
+
+@dataclass
+class ServerCounters:
+    at_datagrams: int = 0
+    navdata_inits: int = 0
+    navdata_sent: int = 0
+    navdata_send_errors: int = 0
+    video_clients: int = 0
+    video_records_sent: int = 0
+    video_records_dropped: int = 0      # dropped for a slow client
+    video_clients_dropped: int = 0
+    control_clients: int = 0
+    control_bytes_in: int = 0
+    socket_errors: int = 0
+    truth_published: int = 0
+
+
+@dataclass
+class _TcpClient:
+    sock: socket.socket
+    addr: tuple
+    buffer: bytearray = field(default_factory=bytearray)
+    full_since: float | None = None
+
+
+class SimServer:
+    def __init__(self, drone: SimDrone, host: str = "127.0.0.1", *, at_port: int = 5556, navdata_port: int = 5554,
+                 video_port: int = 5555, control_port: int = 5559, truth_endpoint: str = "",
+                 truth_file: str = "", truth_hz: float = 50.0) -> None:
+        self.drone = drone
+        self.host = host
+        self.counters = ServerCounters()
+        self._sel = selectors.DefaultSelector()
+        self._socks: list[socket.socket] = []
+        self._video_clients: dict[int, _TcpClient] = {}
+        self._control_clients: dict[int, _TcpClient] = {}
+        self._navdata_addr: tuple | None = None
+        self._t0 = time.monotonic()
+        self._stop = threading.Event()
+        self.truth_period_s = 1.0 / truth_hz
+        self._next_truth_t = 0.0
+        self._zmq_ctx = self._zmq_pub = None
+        self._truth_fh = None
+        try:
+            self._at = self._bind(socket.SOCK_DGRAM, at_port, "AT commands (UDP)")
+            self._nav = self._bind(socket.SOCK_DGRAM, navdata_port, "navdata (UDP)")
+            self._video = self._bind(socket.SOCK_STREAM, video_port, "video (TCP)")
+            self._control = self._bind(socket.SOCK_STREAM, control_port, "control/config (TCP)")
+            if truth_endpoint:
+                import zmq
+                self._zmq_ctx = zmq.Context()
+                self._zmq_pub = self._zmq_ctx.socket(zmq.PUB)
+                self._zmq_pub.setsockopt(zmq.LINGER, 0)
+                try:
+                    self._zmq_pub.bind(truth_endpoint)
+                except zmq.ZMQError as exc:
+                    raise DroneholdError(f"cannot bind the truth endpoint {truth_endpoint}: {exc}") from None
+            if truth_file:
+                try:
+                    self._truth_fh = open(truth_file, "w", encoding="utf-8")
+                except OSError as exc:
+                    raise DroneholdError(f"cannot write the truth file {truth_file}: {exc.strerror}") from None
+        except BaseException:
+            self.close()
+            raise
+        self.ports = {"at": self._at.getsockname()[1], "navdata": self._nav.getsockname()[1],
+                      "video": self._video.getsockname()[1], "control": self._control.getsockname()[1]}
+        self._sel.register(self._at, selectors.EVENT_READ, "at")
+        self._sel.register(self._nav, selectors.EVENT_READ, "nav")
+        self._sel.register(self._video, selectors.EVENT_READ, "video-listen")
+        self._sel.register(self._control, selectors.EVENT_READ, "control-listen")
+
+    def _bind(self, kind: int, port: int, what: str) -> socket.socket:
+        s = socket.socket(socket.AF_INET, kind)
+        self._socks.append(s)
+        if kind == socket.SOCK_STREAM:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((self.host, port))
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                raise DroneholdError(f"port {port} for {what} on {self.host} is in use "
+                                     f"(another `dronehold sim` or a drone client?); choose another with the port options") from None
+            raise DroneholdError(f"cannot bind {what} to {self.host}:{port}: {exc.strerror}") from None
+        if kind == socket.SOCK_STREAM:
+            s.listen(8)
+        s.setblocking(False)
+        return s
+
+    # ------------------------------------------------------------------ loop
+
+    def now(self) -> float:
+        return time.monotonic() - self._t0
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def serve(self, seconds: float | None = None) -> None:
+        """Run until `stop()` or for `seconds` of real time."""
+        end = None if seconds is None else self.now() + seconds
+        while not self._stop.is_set() and (end is None or self.now() < end):
+            due = self.drone.next_event_time()
+            timeout = LOOP_PERIOD_S if due is None else max(0.0, min(LOOP_PERIOD_S, due - self.now()))
+            for key, _ in self._sel.select(timeout):
+                try:
+                    self._on_readable(key)
+                except OSError as exc:
+                    self.counters.socket_errors += 1
+                    log.warning("socket error on %s: %s", key.data, exc)
+            now = self.now()
+            for out in self.drone.take_outgoing(now):
+                self._deliver(out.channel, out.data)
+            self._flush_clients(now)
+            if now >= self._next_truth_t:
+                self._publish_truth()
+                self._next_truth_t = now + self.truth_period_s
+
+    def _on_readable(self, key) -> None:
+        what = key.data
+        if what == "at":
+            for _ in range(64):
+                try:
+                    data, _addr = self._at.recvfrom(MAX_UDP_BYTES)
+                except BlockingIOError:
+                    return
+                self.counters.at_datagrams += 1
+                self.drone.receive_at(data, self.now())
+        elif what == "nav":
+            for _ in range(64):
+                try:
+                    data, addr = self._nav.recvfrom(MAX_UDP_BYTES)
+                except BlockingIOError:
+                    return
+                self.counters.navdata_inits += 1
+                if addr != self._navdata_addr:
+                    log.info("navdata client %s:%d", *addr)
+                self._navdata_addr = addr
+                self.drone.receive_navdata_init(self.now())
+        elif what in ("video-listen", "control-listen"):
+            listener = self._video if what == "video-listen" else self._control
+            clients = self._video_clients if what == "video-listen" else self._control_clients
+            try:
+                sock, addr = listener.accept()
+            except BlockingIOError:
+                return
+            if len(clients) >= (MAX_VIDEO_CLIENTS if what == "video-listen" else MAX_CONTROL_CLIENTS):
+                log.warning("refusing %s client %s: too many clients", what.split("-")[0], addr)
+                sock.close()
+                return
+            sock.setblocking(False)
+            clients[sock.fileno()] = _TcpClient(sock, addr)
+            self._sel.register(sock, selectors.EVENT_READ, ("client", what.split("-")[0], sock.fileno()))
+            if what == "video-listen":
+                self.counters.video_clients += 1
+            else:
+                self.counters.control_clients += 1
+            log.info("%s client %s:%d connected", what.split("-")[0], *addr)
+        elif isinstance(what, tuple) and what[0] == "client":
+            _, kind, fd = what
+            clients = self._video_clients if kind == "video" else self._control_clients
+            client = clients.get(fd)
+            if client is None:
+                return
+            try:
+                data = client.sock.recv(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                data = b""
+            if not data:
+                self._drop_client(clients, fd, "closed")
+            else:
+                self.counters.control_bytes_in += len(data)   # clients have nothing to say: ignore
+
+    def _drop_client(self, clients: dict, fd: int, why: str) -> None:
+        client = clients.pop(fd, None)
+        if client is None:
+            return
+        try:
+            self._sel.unregister(client.sock)
+        except (KeyError, ValueError):
+            pass
+        client.sock.close()
+        log.info("client %s:%d %s", client.addr[0], client.addr[1], why)
+
+    def _deliver(self, channel: str, data: bytes) -> None:
+        if channel == "navdata":
+            if self._navdata_addr is None:
+                return
+            try:
+                self._nav.sendto(data, self._navdata_addr)
+                self.counters.navdata_sent += 1
+            except OSError as exc:
+                # e.g. the client's port closed (ICMP unreachable): keep going
+                self.counters.navdata_send_errors += 1
+                log.debug("navdata send failed: %s", exc)
+        elif channel == "video":
+            for client in self._video_clients.values():
+                if len(client.buffer) + len(data) > VIDEO_CLIENT_BUFFER_BYTES:
+                    self.counters.video_records_dropped += 1
+                    continue
+                client.buffer += data
+                self.counters.video_records_sent += 1
+        elif channel == "control":
+            for client in self._control_clients.values():
+                if len(client.buffer) < VIDEO_CLIENT_BUFFER_BYTES:
+                    client.buffer += data
+
+    def _flush_clients(self, now: float) -> None:
+        for clients in (self._video_clients, self._control_clients):
+            for fd, client in list(clients.items()):
+                if not client.buffer:
+                    client.full_since = None
+                    continue
+                try:
+                    n = client.sock.send(client.buffer)
+                    del client.buffer[:n]
+                except (BlockingIOError, InterruptedError):
+                    n = 0
+                except OSError as exc:
+                    self._drop_client(clients, fd, f"dropped ({exc.strerror})")
+                    continue
+                if n == 0 and len(client.buffer) > VIDEO_CLIENT_BUFFER_BYTES // 2:
+                    client.full_since = client.full_since or now
+                    if now - client.full_since > VIDEO_CLIENT_STALL_S:
+                        self.counters.video_clients_dropped += 1
+                        self._drop_client(clients, fd, "disconnected: not reading")
+                elif n:
+                    client.full_since = None
+
+    def _publish_truth(self) -> None:
+        if self._zmq_pub is None and self._truth_fh is None:
+            return
+        d = self.drone.truth().to_dict()
+        if self._zmq_pub is not None:
+            import zmq
+            try:
+                self._zmq_pub.send(msgpack.packb(d), zmq.NOBLOCK)
+            except zmq.ZMQError:
+                pass
+        if self._truth_fh is not None:
+            self._truth_fh.write(json.dumps(d) + "\n")
+        self.counters.truth_published += 1
+
+    def close(self) -> None:
+        for clients in (self._video_clients, self._control_clients):
+            for fd in list(clients):
+                self._drop_client(clients, fd, "closed by the simulator")
+        for s in self._socks:
+            try:
+                self._sel.unregister(s)
+            except (KeyError, ValueError):
+                pass
+            s.close()
+        self._socks.clear()
+        self._sel.close()
+        if self._zmq_pub is not None:
+            self._zmq_pub.close()
+            self._zmq_ctx.term()
+            self._zmq_pub = self._zmq_ctx = None
+        if self._truth_fh is not None:
+            self._truth_fh.close()
+            self._truth_fh = None
+
+    def __enter__(self) -> "SimServer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
