@@ -126,6 +126,7 @@ class CameraView(Widget):
         self.show_points = show_points
         self.telemetry: Telemetry | None = None
         self.status = "NO VIDEO"
+        self.renders = 0
 
     def show(self, tel: Telemetry | None, status: str = "") -> None:
         self.telemetry, self.status = tel, status
@@ -137,5 +138,6 @@ class CameraView(Widget):
         return self.show_points
 
     def render(self) -> CellLines:
+        self.renders += 1
         return render_camera(self.size.width, self.size.height, self.telemetry, self.show_points,
                              self.camera_size, self.status)

@@ -1,0 +1,20 @@
+"""The TUI frame-rate benchmark runs and prints its figures (no timing
+assertion): a short 10 Hz feed must be processed completely."""
+
+from __future__ import annotations
+
+import asyncio
+
+from dronehold.tui import bench
+
+
+def test_bench_prints_frame_rate(capsys):
+    assert bench.main(["--seconds", "1", "--rates", "10", "--size", "80x24"]) == 0
+    out = capsys.readouterr().out
+    print(out)
+    assert "feed  10.0 Hz: trajectory" in out and "fps" in out and "per frame" in out
+
+
+def test_ten_hz_feed_is_fully_processed():
+    r = asyncio.run(bench.measure(10.0, 1.0, (80, 24)))
+    assert r["taken"] == r["fed"] == 10 and r["backlog"] == 0 and r["view_updates"] == r["fed"]

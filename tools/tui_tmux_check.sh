@@ -1,0 +1,99 @@
+#!/usr/bin/env bash
+# Real-terminal check of the operator's TUI: runs `dronehold demo --headless`
+# (simulated drone + daemon, no TUI of its own), then `dronehold tui` inside a
+# detached tmux session (a real terminal of 100x30), types keys with
+# `tmux send-keys` — Shift-Q take off, X hold, Shift-Y land — and reads the
+# screen with `tmux capture-pane` after each step: telemetry must arrive, the
+# flight state must change, HOLD must show, and the top-down trajectory must
+# be drawn (start square and the drone's heading arrow).
+#
+# usage: tools/tui_tmux_check.sh [WAIT_SECONDS]   (exit 0 = pass; prints the captured screens)
+# Everything runs in a private runtime directory, so it does not touch a daemon
+# you may have running. Needs tmux. tests/test_tui_tmux.py runs it when tmux and
+# the demo exist.
+set -u
+WAIT=${1:-40}
+PY=${PYTHON:-python3}
+REPO=$(cd "$(dirname "$0")/.." && pwd)
+WORK=$(mktemp -d /tmp/dronehold-tui-check.XXXXXX)
+SESSION="dronehold-tui-check-$$"
+export RUNTIME_DIRECTORY="$WORK/run"
+mkdir -p "$RUNTIME_DIRECTORY"
+chmod 700 "$RUNTIME_DIRECTORY"
+cd "$REPO" || exit 2
+
+DEMO_PID=""
+cleanup() {
+    tmux kill-session -t "$SESSION" 2>/dev/null
+    if [ -n "$DEMO_PID" ] && kill -0 "$DEMO_PID" 2>/dev/null; then
+        kill -TERM "$DEMO_PID" 2>/dev/null
+        for _ in $(seq 50); do kill -0 "$DEMO_PID" 2>/dev/null || break; sleep 0.1; done
+        kill -KILL "$DEMO_PID" 2>/dev/null
+    fi
+    rm -rf "$WORK"
+}
+trap cleanup EXIT
+
+fail() {
+    echo "FAIL: $*"
+    echo "---- last screen ----"; tmux capture-pane -p -t "$SESSION" 2>/dev/null
+    echo "---- demo log (tail) ----"; tail -n 30 "$WORK/demo.log" 2>/dev/null
+    exit 1
+}
+
+# wait_screen PATTERN SECONDS: until the TUI's screen matches the extended regex
+wait_screen() {
+    local deadline=$((SECONDS + $2))
+    while [ $SECONDS -lt $deadline ]; do
+        if tmux capture-pane -p -t "$SESSION" 2>/dev/null | grep -Eq "$1"; then return 0; fi
+        sleep 0.25
+    done
+    return 1
+}
+
+command -v tmux >/dev/null || { echo "SKIP: tmux not installed"; exit 77; }
+
+echo "starting: dronehold demo --headless (runtime dir $RUNTIME_DIRECTORY)"
+"$PY" -m dronehold demo --headless >"$WORK/demo.log" 2>&1 &
+DEMO_PID=$!
+
+deadline=$((SECONDS + WAIT))
+until "$PY" -m dronehold status --timeout 0.5 >/dev/null 2>&1; do
+    kill -0 "$DEMO_PID" 2>/dev/null || fail "the demo exited early"
+    [ $SECONDS -lt $deadline ] || fail "the daemon did not answer 'status' within ${WAIT} s"
+    sleep 0.5
+done
+echo "daemon answers"
+
+tmux new-session -d -s "$SESSION" -x 100 -y 30 \
+    "RUNTIME_DIRECTORY='$RUNTIME_DIRECTORY' '$PY' -m dronehold tui --no-interactive 2>'$WORK/tui.err'; sleep 30" \
+    || fail "cannot start tmux"
+
+wait_screen "drone ok|DRONE LINK LOST" 20 || fail "no telemetry reached the TUI"
+echo "telemetry on screen"
+
+tmux send-keys -t "$SESSION" -l "Q"                       # Shift-Q: take off
+wait_screen "takeoff: ok" 10 || fail "takeoff request not acknowledged"
+wait_screen " (flying|hovering|takingoff|taking_off|taking off) " "$WAIT" || fail "the drone did not take off"
+echo "==== after Shift-Q (take off) ===="; tmux capture-pane -p -t "$SESSION"
+
+sleep 3                                                    # let it climb
+tmux send-keys -t "$SESSION" -l "x"                       # X: HOLD
+wait_screen "hold on=True: ok|hold refused" 10 || fail "hold request not answered"
+wait_screen " HOLD " 10 || fail "HOLD mode not shown"
+sleep 3
+SCREEN=$(tmux capture-pane -p -t "$SESSION")
+echo "==== after X (HOLD) ===="; echo "$SCREEN"
+echo "$SCREEN" | grep -q "□" || fail "no start square in the trajectory"
+echo "$SCREEN" | grep -Eq "[↑↗→↘↓↙←↖]" || fail "no drone heading arrow in the trajectory"
+
+tmux send-keys -t "$SESSION" -l "Y"                       # Shift-Y: land
+wait_screen "land: ok" 10 || fail "land request not acknowledged"
+wait_screen " landed " "$WAIT" || fail "the drone did not land"
+echo "==== after Shift-Y (land) ===="; tmux capture-pane -p -t "$SESSION"
+
+tmux send-keys -t "$SESSION" Escape                        # Esc: quit the TUI
+sleep 1
+if [ -s "$WORK/tui.err" ]; then echo "---- tui stderr ----"; cat "$WORK/tui.err"; fi
+echo "PASS: took off, held and landed the simulated drone from the TUI in a real terminal"
+exit 0
