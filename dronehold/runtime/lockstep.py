@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import heapq
 import importlib
+import inspect
 import logging
 import time
 from collections import deque
@@ -120,6 +121,7 @@ class Lockstep:
             stage = spec(settings) if isinstance(spec, type) else spec
             self.slots.append(_StageSlot(stage, getattr(stage, "name", "") or type(stage).__name__))
         self.link_slot = _StageSlot(self.link, "link")
+        self._link_takes_now = "now" in inspect.signature(self.link.on_message).parameters
         self._routes: dict[type, list[_StageSlot]] = {}
         self._subscribers: list[Callable[[Message], None]] = []
         self._queue: deque[Message] = deque()
@@ -128,6 +130,7 @@ class Lockstep:
         self.request_seq = 0
         self.frames = 0
         self.messages = 0
+        self.control_bytes = 0
         self._last_navdata_t = self.now
         self._truth_period_s = 1.0 / truth_hz if truth_hz > 0 else 0.0
         self._t0 = self.now
@@ -234,6 +237,10 @@ class Lockstep:
             msgs = slot.timed(self.link.on_navdata, out.data, out.t_deliver)
         elif out.channel == "video":
             msgs = slot.timed(self.link.on_video, out.data, out.t_deliver)
+        elif out.channel == "control":
+            # TCP 5559 config read-back: LinkCore's handshake uses navdata ACK bits, not this text
+            self.control_bytes += len(out.data)
+            msgs = []
         else:
             raise DroneholdError(f"lockstep: unknown source channel {out.channel!r}")
         for msg in msgs:
@@ -242,13 +249,16 @@ class Lockstep:
             self._emit(msg)
         self._drain()
 
+    def _send(self, now: float) -> None:
+        for datagram in self.link_slot.timed(self.link.datagrams_due, now):
+            self.source.receive_at(datagram, now)
+        for msg in self.link_slot.timed(self.link.drain_outputs):
+            self._emit(msg)
+
     def _fire(self, kind: str, slot: Any) -> None:
         now = self.now
         if kind == "send":
-            for datagram in self.link_slot.timed(self.link.datagrams_due, now):
-                self.source.receive_at(datagram, now)
-            for msg in self.link_slot.timed(self.link.drain_outputs):
-                self._emit(msg)
+            self._send(now)
             # a silent navdata stream is restarted the way LinkIO does: resend the init bytes
             if now - self._last_navdata_t > self.settings.link.navdata_timeout_s:
                 self.source.receive_navdata_init(now)
@@ -278,6 +288,16 @@ class Lockstep:
             self._routes[tp] = targets
         return self._routes[tp]
 
+    def _link_message(self, msg: Message) -> list[Message]:
+        if self._link_takes_now:
+            out = list(self.link.on_message(msg, now=self.now) or [])
+        else:
+            out = list(self.link.on_message(msg) or [])
+        if getattr(self.link, "urgent", False):
+            # an emergency goes out now, not at the next send period
+            self._send(self.now)
+        return out + list(self.link.drain_outputs() or [])
+
     def _drain(self) -> None:
         while self._queue:
             msg = self._queue.popleft()
@@ -289,8 +309,7 @@ class Lockstep:
             for slot in self._route(type(msg)):
                 slot.msgs_in += 1
                 if slot is self.link_slot:
-                    out = slot.timed(self.link.on_message, msg)
-                    out += slot.timed(self.link.drain_outputs)
+                    out = slot.timed(self._link_message, msg)
                 else:
                     out = slot.timed(slot.stage.handle, msg)
                 self._queue.extend(out)
