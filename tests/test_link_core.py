@@ -342,3 +342,19 @@ def test_video_garbage_and_reconnect(ardrone_data):
     out = core.on_video(stream, 2.0)
     assert len([m for m in out if isinstance(m, Frame)]) == 17
     assert core.stats()["video_resyncs"] >= 1 and core.stats()["video_connections"] == 1
+
+
+def test_takeoff_in_emergency_resets_it_first():
+    core = LinkCore(Settings())
+    core.on_navdata(demo_packet(1, state=S.EMERGENCY), 0.0)
+    events = core.on_message(Command(kind="takeoff"), now=0.01)
+    assert events[0].name == "emergency_reset"
+    refs = lambda t: [c.int_arg(0) for c in commands_of(core.datagrams_due(t)) if c.name == "REF"]
+    assert refs(0.02) == [at.REF_EMERGENCY] and refs(0.05) == [at.REF_EMERGENCY]
+    core.on_navdata(demo_packet(2), 0.06)                          # the drone left emergency
+    assert refs(0.08) == [at.REF_TAKEOFF]
+    # not in emergency: take-off goes straight out
+    core2 = LinkCore(Settings())
+    core2.on_navdata(demo_packet(1), 0.0)
+    assert core2.on_message(Command(kind="takeoff"), now=0.01) == []
+    assert [c.int_arg(0) for c in commands_of(core2.datagrams_due(0.02)) if c.name == "REF"] == [at.REF_TAKEOFF]

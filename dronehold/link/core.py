@@ -34,9 +34,9 @@ window (drone restart, u32 wrap, reconnect) restarts the window.
 Outbound, `datagrams_due(now)` (call it every `link.send_period_s`) returns
 the AT datagrams to send now, each also queued as `LinkBytes("at")` for
 `drain_outputs()`:
-- an emergency REF first, when one is pending (held until navdata shows the
-  emergency bit, at most `link.emergency_max_sends` times; see
-  `on_message`);
+- an emergency REF first, when one is pending (bit 8 held until navdata
+  shows the emergency bit, at most `link.emergency_max_sends` times: the
+  firmware toggles emergency on the rising edge of bit 8);
 - `AT*COMWDG` while the drone reports the com-watchdog bit;
 - the startup configuration, one `AT*CONFIG` at a time with the handshake:
   send it, wait (<= `link.ack_timeout_s`, then resend) for the command-ACK
@@ -46,7 +46,9 @@ the AT datagrams to send now, each also queued as `LinkBytes("at")` for
   back to bootstrap;
 - one-shot FTRIM / CALIB;
 - REF with the flying level, and the current PCMD every time, so the drone's
-  watchdog never fires. The PCMD is hover (flag 0) until a "move" Command
+  watchdog never fires. A take-off while the drone is in emergency first
+  sends REF with bit 8 (take-off bit low) until the emergency clears, so the
+  take-off level that follows is a rising edge. The PCMD is hover (flag 0) until a "move" Command
   arrives and whenever the newest Command is older than
   `link.command_stale_s`.
 """
@@ -117,6 +119,7 @@ class LinkCore:
         self._have_command = False
         self._stale = False
         self._emergency_sends_left = 0
+        self._reset_sends_left = 0             # REF bit 8 sends to leave emergency before a take-off
         self._one_shots: list[str] = []        # "ftrim", "calib"
         self.urgent = False                    # something must go out now (emergency): the IO sends at once
         # config handshake
@@ -191,6 +194,8 @@ class LinkCore:
                                "info", kind="info", rate_limited=False)
         if pkt.state & nd.StateBits.EMERGENCY and self._emergency_sends_left:
             self._emergency_sends_left = 0       # the drone took it: stop toggling
+        if not pkt.state & nd.StateBits.EMERGENCY and self._reset_sends_left:
+            self._reset_sends_left = 0           # emergency cleared: the take-off level goes out next
         if pkt.bootstrap:
             self._count("navdata_bootstrap")
             if self._config_phase == "done":
@@ -342,6 +347,12 @@ class LinkCore:
         elif msg.kind == "takeoff":
             self._flying = True
             self._pcmd = (0, 0.0, 0.0, 0.0, 0.0)
+            if self._state & nd.StateBits.EMERGENCY and not self._emergency_sends_left:
+                # the firmware ignores take-off while in emergency: toggle it off first
+                self._reset_sends_left = self.settings.link.emergency_max_sends
+                self._outputs += self._event(t, "emergency_reset", "take-off requested while in emergency: "
+                                             "resetting the emergency first", "info", kind="info",
+                                             rate_limited=False)
         elif msg.kind == "land":
             self._flying = False
             self._pcmd = (0, 0.0, 0.0, 0.0, 0.0)
@@ -353,6 +364,7 @@ class LinkCore:
     def _emergency(self, t: float, why: str) -> None:
         self._flying = False
         self._pcmd = (0, 0.0, 0.0, 0.0, 0.0)
+        self._reset_sends_left = 0
         self._count("emergencies")
         if self._state & nd.StateBits.EMERGENCY:
             # already cut: toggling bit 8 now would clear the emergency instead
@@ -463,6 +475,7 @@ class LinkCore:
         self.urgent = False
         commands: list[str] = []
         emergency = self._emergency_sends_left > 0
+        resetting = not emergency and self._reset_sends_left > 0
         if emergency:
             self._emergency_sends_left -= 1
             commands.append(self.encoder.ref(takeoff=False, emergency=True))
@@ -474,7 +487,11 @@ class LinkCore:
         for shot in self._one_shots:
             commands.append(self.encoder.ftrim() if shot == "ftrim" else self.encoder.calib(0))
         self._one_shots.clear()
-        if not emergency:
+        if resetting:
+            # bit 8 with the take-off bit low, so the take-off after it is a rising edge
+            self._reset_sends_left -= 1
+            commands.append(self.encoder.ref(takeoff=False, emergency=True))
+        elif not emergency:
             commands.append(self.encoder.ref(takeoff=self._flying))
         if self._have_command and self._command_t is None:
             self._command_t = now
@@ -529,6 +546,7 @@ class LinkCore:
             "command_stale": self._stale,
             "comwdg_sent": c.get("comwdg_sent", 0),
             "emergencies": c.get("emergencies", 0),
+            "emergency_resetting": self._reset_sends_left > 0,
             "flying_level": self._flying,
             "config_phase": self._config_phase,
             "config_done": list(self._config_done),

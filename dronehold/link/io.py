@@ -51,6 +51,7 @@ class LinkIO:
         self._threads: list[threading.Thread] = []
         self._at_sock: socket.socket | None = None
         self._counts: dict[str, int] = {}
+        self._stats_lock = threading.Lock()          # guards _counts, _send_intervals, _event_last
         self._send_intervals: deque[float] = deque(maxlen=SEND_PERIOD_HISTORY)
         self._event_last: dict[str, float] = {}
         self.navdata_local_port = 0                  # ephemeral port navdata arrives on (for tests, diagnostics)
@@ -114,8 +115,9 @@ class LinkIO:
     def stats(self) -> dict:
         with self._lock:
             s = dict(self.core.stats())
-        s.update({f"io_{k}": v for k, v in self._counts.items()})
-        iv = sorted(self._send_intervals)
+        with self._stats_lock:
+            s.update({f"io_{k}": v for k, v in self._counts.items()})
+            iv = sorted(self._send_intervals)
         if iv:
             s["send_period_ms_median"] = 1000.0 * statistics.median(iv)
             s["send_period_ms_p95"] = 1000.0 * iv[min(len(iv) - 1, int(0.95 * len(iv)))]
@@ -133,15 +135,20 @@ class LinkIO:
             self._queue.extend(msgs)
             self._cond.notify_all()
 
+    def _inc(self, name: str) -> int:
+        with self._stats_lock:
+            self._counts[name] = n = self._counts.get(name, 0) + 1
+        return n
+
     def _trouble(self, name: str, text: str, severity: str = "warning", active: bool = True) -> None:
         """Log, count and report a socket problem (one Event/log line per name per second)."""
-        self._counts[name] = self._counts.get(name, 0) + 1
+        n = self._inc(name)
         now = time.monotonic()
-        last = self._event_last.get(name)
-        if last is not None and now - last < 1.0:
-            return
-        self._event_last[name] = now
-        n = self._counts[name]
+        with self._stats_lock:
+            last = self._event_last.get(name)
+            if last is not None and now - last < 1.0:
+                return
+            self._event_last[name] = now
         full = text if n == 1 else f"{text} ({n} so far)"
         (log.info if severity == "info" else log.warning)("link %s: %s", name, full)
         self._emit([Event(t=now, source="link", kind="error" if severity != "info" else "info", name=name,
@@ -172,14 +179,15 @@ class LinkIO:
                                   f"{exc.strerror or exc}", "error")
             self._emit(outputs)
             if last_sent is not None:
-                self._send_intervals.append(now - last_sent)
+                with self._stats_lock:
+                    self._send_intervals.append(now - last_sent)
             last_sent = now
             if woke:
                 next_t = now + period        # an urgent send restarts the cadence
             else:
                 next_t += period
                 if next_t < now - period:    # we fell far behind (suspend, overload): do not burst
-                    self._counts["send_overruns"] = self._counts.get("send_overruns", 0) + 1
+                    self._inc("send_overruns")
                     next_t = now + period
 
     # ------------------------------------------------------------------ navdata
@@ -222,7 +230,7 @@ class LinkIO:
                     self._trouble("navdata_unreachable", f"drone navdata port {d.host}:{d.navdata_port} "
                                   f"unreachable: {exc.strerror or exc}", "error")
                 last_init = now
-                self._counts["navdata_inits"] = self._counts.get("navdata_inits", 0) + 1
+                self._inc("navdata_inits")
                 if last is not None and not silent_reported:
                     silent_reported = True
                     self._trouble("navdata_silent", f"no navdata for {timeout:g} s: restarting navdata", "warning")
@@ -273,7 +281,7 @@ class LinkIO:
             with self._lock:
                 self.core.video_reconnected()
             self._video_connected = True
-            self._counts["video_connects"] = self._counts.get("video_connects", 0) + 1
+            self._inc("video_connects")
             log.info("link: video connected to %s", where)
             last_data = time.monotonic()
             reason = ""
