@@ -137,7 +137,7 @@ class BundleAdjuster:
     def _residuals(self, T: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Camera-frame points P (M,3), residuals r (M,2) in pixels, valid (in front) mask."""
         R = T[self.cam, :3, :3]
-        P = np.einsum("mij,mj->mi", R, X[self.pt]) + T[self.cam, :3, 3]
+        P = np.einsum("mij,mj->mi", R, X[self.pt], optimize=True) + T[self.cam, :3, 3]
         z = P[:, 2]
         valid = z > 1e-6
         zs = np.where(valid, z, 1.0)
@@ -192,17 +192,17 @@ class BundleAdjuster:
         free_obs = fi >= 0
         nf = self.n_free
         # camera blocks and gradient
-        Hcc_obs = np.einsum("mai,maj->mij", wJc, Jc)
-        bc_obs = np.einsum("mai,ma->mi", wJc, r)
+        Hcc_obs = np.einsum("mai,maj->mij", wJc, Jc, optimize=True)
+        bc_obs = np.einsum("mai,ma->mi", wJc, r, optimize=True)
         Hcc = np.zeros((nf, 6, 6))
         bc = np.zeros((nf, 6))
         if nf:
             fo = fi[free_obs]
             Hcc = _bincount_blocks(fo, Hcc_obs[free_obs], nf)
             bc = _bincount_blocks(fo, bc_obs[free_obs], nf)
-        Hpp = _bincount_blocks(self.pt, np.einsum("mai,maj->mij", wJp, Jp), Np)
-        bp = _bincount_blocks(self.pt, np.einsum("mai,ma->mi", wJp, r), Np)
-        Wm = np.einsum("mai,maj->mij", wJc, Jp)                         # (M,6,3)
+        Hpp = _bincount_blocks(self.pt, np.einsum("mai,maj->mij", wJp, Jp, optimize=True), Np)
+        bp = _bincount_blocks(self.pt, np.einsum("mai,ma->mi", wJp, r, optimize=True), Np)
+        Wm = np.einsum("mai,maj->mij", wJc, Jp, optimize=True)          # (M,6,3)
 
         accepted = False
         for _ in range(8):
@@ -244,8 +244,8 @@ class BundleAdjuster:
         nf = self.n_free
         dp_rhs = -bp
         if nf == 0:
-            return np.zeros((0, 6)), np.einsum("pij,pj->pi", Hpp_inv, dp_rhs)
-        Y = np.einsum("mij,mjk->mik", Wm, Hpp_inv[self.pt])                # (M,6,3) W Hpp^-1
+            return np.zeros((0, 6)), np.einsum("pij,pj->pi", Hpp_inv, dp_rhs, optimize=True)
+        Y = np.einsum("mij,mjk->mik", Wm, Hpp_inv[self.pt], optimize=True)  # (M,6,3) W Hpp^-1
         S = np.zeros((nf * 6, nf * 6))
         eye6 = np.eye(6)
         Hcc_d = Hcc + (lam + 1e-9) * Hcc * eye6 + 1e-12 * eye6
@@ -253,7 +253,7 @@ class BundleAdjuster:
             S[6 * k:6 * k + 6, 6 * k:6 * k + 6] += Hcc_d[k]
         a, b = self.pair_a, self.pair_b
         if len(a):
-            blocks = np.einsum("nij,nkj->nik", Y[a], Wm[b])                # (pairs,6,6)
+            blocks = np.einsum("nij,nkj->nik", Y[a], Wm[b], optimize=True)  # (pairs,6,6)
             ca, cb = fi[a], fi[b]
             rows = (6 * ca)[:, None, None] + np.arange(6)[None, :, None]
             cols = (6 * cb)[:, None, None] + np.arange(6)[None, None, :]
@@ -261,7 +261,7 @@ class BundleAdjuster:
             S -= np.bincount(flat, blocks.ravel(), minlength=S.size).reshape(S.shape)
         rhs = -bc.reshape(-1)
         fo = np.flatnonzero(free_obs)
-        corr = np.einsum("mij,mj->mi", Y[fo], bp[self.pt[fo]])              # W Hpp^-1 bp
+        corr = np.einsum("mij,mj->mi", Y[fo], bp[self.pt[fo]], optimize=True)  # W Hpp^-1 bp
         rhs += _bincount_blocks(fi[fo], corr, nf).reshape(-1)
         try:
             dc = np.linalg.solve(S, rhs).reshape(nf, 6)
@@ -271,9 +271,9 @@ class BundleAdjuster:
             return None, None
         # back-substitute the points: Hpp dp = -bp - W^T dc
         wt_dc = np.zeros((len(self.cam), 3))
-        wt_dc[fo] = np.einsum("mij,mi->mj", Wm[fo], dc[fi[fo]])
+        wt_dc[fo] = np.einsum("mij,mi->mj", Wm[fo], dc[fi[fo]], optimize=True)
         rhs_p = dp_rhs - _bincount_blocks(self.pt, wt_dc, len(self.X))
-        dp = np.einsum("pij,pj->pi", Hpp_inv, rhs_p)
+        dp = np.einsum("pij,pj->pi", Hpp_inv, rhs_p, optimize=True)
         return dc, dp
 
     def _finish(self) -> None:
