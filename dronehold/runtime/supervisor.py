@@ -319,6 +319,7 @@ class Supervisor:
                                     or now - self.started > STARTUP_GRACE_S):
             self.ready_sent = True
             self.notifier.ready()
+            self._next_status = now       # say at once what is running
             log.info("daemon ready: %s", self.status_line())
         if self.notifier.watchdog_period_s and now >= self._next_watchdog:
             self._next_watchdog = now + self.notifier.watchdog_period_s
