@@ -213,7 +213,8 @@ async def test_help_overlay_keeps_flight_keys_alive():
         await pilot.press("question_mark")
         await pilot.pause()
         assert isinstance(app.screen, HelpScreen)
-        assert "EMERGENCY" in screen_text(app)
+        text = screen_text(app)
+        assert "tilt forward" in text and "EMERGENCY: motors off" in text and "Shift-Q" in text
         await pilot.press("space")                  # emergency works with help open
         await settle(pilot, client)
         assert client.actions() == ["emergency"]
@@ -269,3 +270,15 @@ async def test_start_screen_replay_choice():
         await pilot.click("#ok")
         await pilot.pause()
         assert chosen == [StartChoice("replay", S.application.replay_file)]
+
+
+async def test_escape_on_start_screen_keeps_the_prefilled_choice_and_does_not_quit():
+    chosen = []
+    app, client, _ = make_app(interactive=True, start=StartChoice("replay", "flight7"), on_start=chosen.append)
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.pause()
+        await pilot.press("escape")
+        await pilot.pause()
+        await pilot.pause()
+        assert chosen == [StartChoice("replay", "flight7")] and app.is_running
+        assert "REPLAY flight7" in screen_text(app)

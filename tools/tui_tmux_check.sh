@@ -66,7 +66,7 @@ done
 echo "daemon answers"
 
 tmux new-session -d -s "$SESSION" -x 100 -y 30 \
-    "RUNTIME_DIRECTORY='$RUNTIME_DIRECTORY' '$PY' -m dronehold tui --no-interactive 2>'$WORK/tui.err'; sleep 30" \
+    "RUNTIME_DIRECTORY='$RUNTIME_DIRECTORY' '$PY' -m dronehold tui --no-interactive; echo TUI EXITED \$?; sleep 30" \
     || fail "cannot start tmux"
 
 wait_screen "drone ok|DRONE LINK LOST" 20 || fail "no telemetry reached the TUI"
@@ -92,8 +92,7 @@ wait_screen "land: ok" 10 || fail "land request not acknowledged"
 wait_screen " landed " "$WAIT" || fail "the drone did not land"
 echo "==== after Shift-Y (land) ===="; tmux capture-pane -p -t "$SESSION"
 
-tmux send-keys -t "$SESSION" Escape                        # Esc: quit the TUI
-sleep 1
-if [ -s "$WORK/tui.err" ]; then echo "---- tui stderr ----"; cat "$WORK/tui.err"; fi
+tmux send-keys -t "$SESSION" Escape                        # Esc: quit the TUI (textual draws on stderr:
+wait_screen "TUI EXITED 0" 10 || fail "the TUI did not quit cleanly on Esc"   # a traceback would show here)
 echo "PASS: took off, held and landed the simulated drone from the TUI in a real terminal"
 exit 0

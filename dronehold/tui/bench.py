@@ -45,6 +45,10 @@ async def measure(hz: float, seconds: float, size: tuple[int, int]) -> dict:
                 await asyncio.sleep(due - now)
             client.feed(sample_telemetry(step, hz))
             step += 1
+        for _ in range(500):            # let the app take what is still queued
+            if client.pending() == 0:
+                break
+            await asyncio.sleep(0.01)
         await pilot.pause()
         elapsed = loop.time() - t0
         cpu = time.process_time() - cpu0

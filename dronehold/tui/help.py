@@ -20,6 +20,7 @@ class HelpScreen(ModalScreen[None]):
     HelpScreen { align: center middle; }
     HelpScreen > Vertical { width: auto; max-width: 100%; height: auto; max-height: 100%;
                             border: round $accent; background: $panel; padding: 0 1; }
+    HelpScreen #help-text { width: auto; }
     """
 
     def compose(self) -> ComposeResult:

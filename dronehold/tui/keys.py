@@ -65,7 +65,7 @@ BINDINGS: tuple[Binding, ...] = (
     Binding(("E", " "), "emergency", "EMERGENCY: motors off at once"),
     Binding(("t",), "ftrim", "flat trim (only when the drone stands level)"),
     Binding(("k",), "keyframe", "add a keyframe to the map"),
-    Binding(("i",), "init_map", "initialise the map (move the drone ~10 cm sideways between presses)"),
+    Binding(("i",), "init_map", "initialise the map (press, move ~10 cm sideways, press)"),
     Binding(("p",), "toggle_points", "show/hide tracked points on the camera view"),
     Binding(("?", "f1"), "help", "this help"),
     Binding(("escape",), "quit", "quit the client (the daemon keeps flying)"),

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from textual import events
 from textual.app import ComposeResult
 from textual.containers import Horizontal, Vertical
 from textual.screen import ModalScreen
@@ -84,5 +85,7 @@ class StartScreen(ModalScreen[StartChoice]):
     def on_button_pressed(self, event: Button.Pressed) -> None:
         self.dismiss(self.current())
 
-    def key_escape(self) -> None:
-        self.dismiss(self.initial)
+    def on_key(self, event: events.Key) -> None:
+        if event.key == "escape":
+            event.stop()            # not on to the app, where Esc means quit
+            self.dismiss(self.initial)
