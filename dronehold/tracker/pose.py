@@ -108,17 +108,18 @@ def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs:
         w = tukey_weights(rn, sigma) * front
         if w.sum() < MIN_POINTS * 0.5:
             break
-        # chain with dXc/d(delta) = [I, -[Xc]x]
-        Jx = np.zeros((n, 3, 6))
-        Jx[:, :, :3] = np.eye(3)
-        x_, y_, z_ = Xc[:, 0], Xc[:, 1], Xc[:, 2]
-        Jx[:, 0, 4], Jx[:, 0, 5] = z_, -y_
-        Jx[:, 1, 3], Jx[:, 1, 5] = -z_, x_
-        Jx[:, 2, 3], Jx[:, 2, 4] = y_, -x_
-        J = np.einsum("nij,njk->nik", Jp, Jx) * inv_scale[:, None, None]   # (N, 2, 6)
-        Jw = J * w[:, None, None]
-        H = np.einsum("nij,nik->jk", Jw, J)
-        g = np.einsum("nij,ni->j", Jw, r)
+        # chain with dXc/d(delta) = [I, -[Xc]x]: a row j of d(pixel)/d(Xc) gives
+        # j @ -[Xc]x = cross(Xc, j) for the rotation columns
+        J = np.empty((n, 2, 6))
+        J[:, :, :3] = Jp
+        J[:, 0, 3:] = np.cross(Xc, Jp[:, 0, :])
+        J[:, 1, 3:] = np.cross(Xc, Jp[:, 1, :])
+        J *= inv_scale[:, None, None]                    # (N, 2, 6)
+        J2 = J.reshape(2 * n, 6)
+        w2 = np.repeat(w, 2)
+        Jw2 = J2 * w2[:, None]
+        H = Jw2.T @ J2
+        g = Jw2.T @ r.reshape(-1)
         # Gauss-Newton step; Levenberg-Marquardt damping only when the step does not
         # lower the weighted cost (damping always would crawl along the weak
         # translation/rotation direction of a far, nearly planar scene)
@@ -126,7 +127,7 @@ def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs:
         lam = damping
         accepted = False
         for _ in range(4):
-            Hd = H + lam * np.diag(np.diag(H)) + 1e-9 * np.trace(H) * np.eye(6)
+            Hd = H + (lam * np.diag(np.diag(H)) if lam > 0.0 else 0.0) + 1e-9 * np.trace(H) * np.eye(6)
             try:
                 delta = -np.linalg.solve(Hd, g)
             except np.linalg.LinAlgError:
@@ -139,7 +140,7 @@ def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs:
                 accepted = True
                 break
             lam = max(lam * 10.0, 1e-3)
-        if not accepted or np.abs(delta).max() < 1e-8:
+        if not accepted or np.abs(delta).max() < 1e-6:
             break
     # covariance: inverse information, scaled by the weighted residual variance (>= 0.5 px)
     r = np.nan_to_num((camera.project(X @ T[:3, :3].T + T[:3, 3]) - uv_obs) * inv_scale[:, None], nan=0.0)

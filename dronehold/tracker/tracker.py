@@ -42,7 +42,10 @@ from dronehold.vision.pyramid import Pyramid, build_pyramid, from_level, to_leve
 
 MIN_CORNERS = 20            # fewer FAST corners than this in the whole pyramid: nothing to track (covered lens)
 WARP_REUSE_TOL = 0.05       # re-warp a cached template when its sampling matrix changed by more than this
-SUBPIXEL_ITERATIONS = 6
+SUBPIXEL_ITERATIONS = 5
+# skip the coarse stage when the prior is our own pose moved less than this (PTAM's
+# small-motion test): level-0 pixels of predicted image motion at the scene depth
+COARSE_MOTION_PX = 4.0
 MIN_TEMPLATE_ENERGY = 64 * 9.0   # zero-mean sum of squares: flatter templates (std < 3 grey levels) are unmatchable
 TEMPLATE_BORDER = 1
 
@@ -110,9 +113,9 @@ class Tracker:
 
     def track(self, image: np.ndarray, prior_T_cam_from_map: np.ndarray | None = None,
               pyramid: Pyramid | None = None) -> TrackResult:
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         pyr = pyramid if pyramid is not None else build_pyramid(image, self.levels, self.s.fast_thresholds)
-        t_pyr = (time.perf_counter() - t0) * 1e3
+        t_pyr = (time.thread_time() - t0) * 1e3
         self.frames += 1
         corners = pyr.corners_per_level
         empty = TrackResult("lost", None, np.eye(6) * 1e6, 0, 0, np.zeros((0, 2)), corners, {"pyramid": t_pyr})
@@ -138,7 +141,7 @@ class Tracker:
         best: TrackResult | None = None
         timings = {"pyramid": t_pyr, "projection": 0.0, "search": 0.0, "pose": 0.0}
         for i, T0 in enumerate(priors):
-            res = self._track_from(pyr, T0, timings)
+            res = self._track_from(pyr, T0, timings, coarse=self._needs_coarse(T0))
             res.relocalised = reloc and i >= len(priors) - 2 and prior_T_cam_from_map is None
             if best is None or res.n_found > best.n_found or (best.quality == "lost" and res.quality != "lost"):
                 best = res
@@ -158,34 +161,44 @@ class Tracker:
     def _lost(self) -> None:
         self.lost_frames += 1
 
+    def _needs_coarse(self, T_prior: np.ndarray) -> bool:
+        """The coarse stage pays off only when the prior may be far off: a prior that is
+        not our own recent pose, or predicted image motion above COARSE_MOTION_PX."""
+        if self.T_last is None or self.lost_frames > 0:
+            return True
+        D = T_prior @ invert(self.T_last)
+        angle = np.arccos(np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
+        shift = np.linalg.norm(D[:3, 3]) / max(self.replica.scene_depth(), 1e-6)
+        return float(self.camera.fx * (angle + shift)) > COARSE_MOTION_PX
+
     # ------------------------------------------------------------------ stages
-    def _track_from(self, pyr: Pyramid, T: np.ndarray, timings: dict) -> TrackResult:
+    def _track_from(self, pyr: Pyramid, T: np.ndarray, timings: dict, coarse: bool = True) -> TrackResult:
         s = self.s
         corners = pyr.corners_per_level
         coarse_done = False
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         cand = self.replica.candidates(invert(T))
         proj = self._project(cand, T)
-        timings["projection"] += (time.perf_counter() - t0) * 1e3
-        if s.coarse_points > 0 and len(proj.slots) and self.levels > 1:
+        timings["projection"] += (time.thread_time() - t0) * 1e3
+        if coarse and s.coarse_points > 0 and len(proj.slots) and self.levels > 1:
             coarse_level = max(1, self.levels - 2)
             idx = np.flatnonzero(proj.level >= coarse_level)
             if len(idx) >= MIN_POINTS * 2:
                 if len(idx) > s.coarse_points:
                     idx = np.sort(self.rng.choice(idx, s.coarse_points, replace=False))
-                t0 = time.perf_counter()
+                t0 = time.thread_time()
                 m_slots, m_uv, m_lv, _ = self._search(pyr, proj, idx, s.coarse_radius_px)
-                timings["search"] += (time.perf_counter() - t0) * 1e3
+                timings["search"] += (time.thread_time() - t0) * 1e3
                 if len(m_slots) >= MIN_POINTS * 2:
-                    t0 = time.perf_counter()
+                    t0 = time.thread_time()
                     res = optimise_pose(self.camera, T, self.replica.xyz[m_slots], m_uv, m_lv, iterations=8)
-                    timings["pose"] += (time.perf_counter() - t0) * 1e3
+                    timings["pose"] += (time.thread_time() - t0) * 1e3
                     if (res.weights > 0).sum() >= MIN_POINTS * 2:
                         T = res.T_cam_from_map
                         coarse_done = True
-                        t0 = time.perf_counter()
+                        t0 = time.thread_time()
                         proj = self._project(cand, T)
-                        timings["projection"] += (time.perf_counter() - t0) * 1e3
+                        timings["projection"] += (time.thread_time() - t0) * 1e3
         n = len(proj.slots)
         if n < MIN_POINTS:
             return TrackResult("lost", T, np.eye(6) * 1e6, 0, n, np.zeros((0, 2)), corners)
@@ -193,15 +206,15 @@ class Tracker:
         if n > s.fine_points:
             idx = np.sort(self.rng.choice(idx, s.fine_points, replace=False))
         radius = s.fine_radius_px * (0.5 if coarse_done else 1.0)
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         m_slots, m_uv, m_lv, _ = self._search(pyr, proj, idx, radius)
-        timings["search"] += (time.perf_counter() - t0) * 1e3
+        timings["search"] += (time.thread_time() - t0) * 1e3
         searched = len(idx)
         if len(m_slots) < MIN_POINTS:
             return TrackResult("lost", T, np.eye(6) * 1e6, len(m_slots), searched, m_uv, corners)
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         res = optimise_pose(self.camera, T, self.replica.xyz[m_slots], m_uv, m_lv, iterations=10)
-        timings["pose"] += (time.perf_counter() - t0) * 1e3
+        timings["pose"] += (time.thread_time() - t0) * 1e3
         inl = res.weights > 0
         found = int(inl.sum())
         ratio = found / max(searched, 1)
@@ -315,7 +328,7 @@ class Tracker:
             if len(bp) == 0:
                 continue
             sel = pts[bp]
-            pos, ok, fin = refine_subpixel(lvl.image, tpl[sel], lvl.corners[bc].astype(np.float32),
+            pos, ok, fin = refine_subpixel(lvl.image_f32, tpl[sel], lvl.corners[bc].astype(np.float32),
                                            SUBPIXEL_ITERATIONS, max_shift_px=2.0)
             ok &= fin < max_ssd
             out_slots.append(slots[sel[ok]])
@@ -348,24 +361,18 @@ def _pairs_within(pred: np.ndarray, corners: np.ndarray, radius: float, shape: t
     cy = (corners[:, 1] // cell).astype(np.int64)
     cid = cy * ncx + cx
     order = np.argsort(cid, kind="stable")
-    sorted_id = cid[order]
+    per_cell = np.bincount(cid, minlength=ncx * ncy)
+    cell_start = np.concatenate([[0], np.cumsum(per_cell)[:-1]])
     px = np.floor(pred[:, 0] / cell).astype(np.int64)
     py = np.floor(pred[:, 1] / cell).astype(np.int64)
-    starts, counts, owners = [], [], []
-    for dy in (-1, 0, 1):
-        for dx in (-1, 0, 1):
-            qx, qy = px + dx, py + dy
-            valid = (qx >= 0) & (qy >= 0) & (qx < ncx) & (qy < ncy)
-            q = np.where(valid, qy * ncx + qx, -1)
-            lo = np.searchsorted(sorted_id, q, "left")
-            hi = np.searchsorted(sorted_id, q, "right")
-            cnt = np.where(valid, hi - lo, 0)
-            starts.append(lo)
-            counts.append(cnt)
-            owners.append(np.arange(len(pred)))
-    starts = np.concatenate(starts)
-    counts = np.concatenate(counts)
-    owners = np.concatenate(owners)
+    d = np.array([-1, 0, 1])
+    qx = np.broadcast_to(px[:, None, None] + d[None, None, :], (len(pred), 3, 3)).reshape(len(pred), 9)
+    qy = np.broadcast_to(py[:, None, None] + d[None, :, None], (len(pred), 3, 3)).reshape(len(pred), 9)
+    valid = (qx >= 0) & (qy >= 0) & (qx < ncx) & (qy < ncy)
+    q = np.where(valid, qy * ncx + qx, 0).ravel()
+    counts = np.where(valid.ravel(), per_cell[q], 0)
+    starts = cell_start[q]
+    owners = np.repeat(np.arange(len(pred)), 9)
     total = int(counts.sum())
     if total == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)

@@ -15,6 +15,7 @@ are 2-D uint8 or float32 arrays; positions are (x, y) pixels.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from dronehold.errors import DroneholdError
@@ -95,11 +96,36 @@ def zmssd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return (d * d).sum(axis=-1)
 
 
+def sample_patches(image: np.ndarray, centres: np.ndarray, size: int = PATCH_SIZE) -> np.ndarray:
+    """(N, size*size) unwarped float32 patches at float centres (bilinear; cv2.remap on
+    a float image is exact bilinear and several times faster than numpy gathers).
+    Samples outside the image repeat the border."""
+    c = np.asarray(centres, np.float32).reshape(-1, 2)
+    n = len(c)
+    if n == 0:
+        return np.zeros((0, size * size), np.float32)
+    o = _offsets_flat(size)
+    mx = (c[:, 0, None] + o[None, :, 0]).reshape(-1, size)
+    my = (c[:, 1, None] + o[None, :, 1]).reshape(-1, size)
+    img = image if image.dtype == np.float32 else image.astype(np.float32)
+    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(n, -1)
+
+
+_OFFSETS: dict[int, np.ndarray] = {}
+
+
+def _offsets_flat(size: int) -> np.ndarray:
+    if size not in _OFFSETS:
+        _OFFSETS[size] = patch_offsets(size).reshape(-1, 2)
+    return _OFFSETS[size]
+
+
 def refine_subpixel(image: np.ndarray, templates: np.ndarray, start: np.ndarray, iterations: int = 6,
                     max_shift_px: float = 3.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sub-pixel positions of templates near `start` (N, 2), by Gauss-Newton on a
     translation and a brightness offset (inverse-compositional style: the template's
-    own gradients, so the 3x3 normal matrix is fixed per template).
+    own gradients, so the 3x3 normal matrix is fixed per template). Patches that
+    have converged (step < 0.05 px) stop iterating.
 
     templates: (N, S+2, S+2) patches with a one-pixel border (`warp_patches(...,
     border=1)`). Returns (positions (N, 2), ok (N,) bool — converged and moved less
@@ -115,27 +141,41 @@ def refine_subpixel(image: np.ndarray, templates: np.ndarray, start: np.ndarray,
     inner = T[:, 1:-1, 1:-1].reshape(n, -1)
     gx = (0.5 * (T[:, 1:-1, 2:] - T[:, 1:-1, :-2])).reshape(n, -1)
     gy = (0.5 * (T[:, 2:, 1:-1] - T[:, :-2, 1:-1])).reshape(n, -1)
-    ones = np.ones_like(gx)
-    J = np.stack([gx, gy, -ones], axis=-1)                      # (N, P, 3): d residual / d (dx, dy, bias)
-    H = np.einsum("npi,npj->nij", J, J) + np.eye(3, dtype=np.float32) * 1e-3
+    # normal matrix of J = [gx, gy, -1] per template, inverted once
+    H = np.empty((n, 3, 3), np.float32)
+    H[:, 0, 0] = (gx * gx).sum(1) + 1e-3
+    H[:, 1, 1] = (gy * gy).sum(1) + 1e-3
+    H[:, 2, 2] = float(gx.shape[1]) + 1e-3
+    H[:, 0, 1] = H[:, 1, 0] = (gx * gy).sum(1)
+    H[:, 0, 2] = H[:, 2, 0] = -gx.sum(1)
+    H[:, 1, 2] = H[:, 2, 1] = -gy.sum(1)
     Hinv = np.linalg.inv(H)
-    o = patch_offsets(size).reshape(-1, 2)
+    G = np.stack([gx, gy, -np.ones_like(gx)], axis=1)     # (N, 3, P)
+    image = image if image.dtype == np.float32 else image.astype(np.float32)
     pos = start.copy()
     bias = np.zeros(n, np.float32)
-    step = np.zeros((n, 3), np.float32)
+    active = np.arange(n)
+    last_step = np.full(n, np.inf, np.float32)
     for _ in range(iterations):
-        px = pos[:, None, 0] + o[None, :, 0]
-        py = pos[:, None, 1] + o[None, :, 1]
-        r = sample_bilinear(image, px, py) - inner - bias[:, None]   # residual (N, P)
-        step = -np.einsum("nij,nj->ni", Hinv, np.einsum("npi,np->ni", J, r))
-        pos += step[:, :2]
-        bias += step[:, 2]
-    px = pos[:, None, 0] + o[None, :, 0]
-    py = pos[:, None, 1] + o[None, :, 1]
-    final = zmssd(sample_bilinear(image, px, py), inner)
+        if len(active) == 0:
+            break
+        if len(active) == n:       # no fancy indexing while everything still iterates
+            r = sample_patches(image, pos, size) - inner - bias[:, None]
+            step = -np.einsum("nij,nj->ni", Hinv, np.einsum("nkp,np->nk", G, r))
+            pos += step[:, :2]
+            bias += step[:, 2]
+        else:
+            r = sample_patches(image, pos[active], size) - inner[active] - bias[active, None]
+            step = -np.einsum("nij,nj->ni", Hinv[active], np.einsum("nkp,np->nk", G[active], r))
+            pos[active] += step[:, :2]
+            bias[active] += step[:, 2]
+        mag = np.abs(step[:, :2]).max(axis=1)
+        last_step[active] = mag
+        active = active[(mag >= 0.05) & (np.abs(pos[active] - start[active]).max(axis=1) <= max_shift_px + 1.0)]
+    final = zmssd(sample_patches(image, pos, size), inner)
     h, w = image.shape
-    inside = (pos[:, 0] >= size / 2) & (pos[:, 1] >= size / 2) & (pos[:, 0] <= w - 1 - size / 2) & (pos[:, 1] <= h - 1 - size / 2)
-    ok = (np.abs(step[:, :2]).max(axis=1) < 0.1) & (np.abs(pos - start).max(axis=1) <= max_shift_px) & inside
+    inside = (pos[:, 0] >= size / 2) & (pos[:, 1] >= size / 2) & (pos[:, 0] <= w - 2 - size / 2) & (pos[:, 1] <= h - 2 - size / 2)
+    ok = (last_step < 0.1) & (np.abs(pos - start).max(axis=1) <= max_shift_px) & inside
     return pos, ok, final
 
 

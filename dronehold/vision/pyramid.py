@@ -37,6 +37,15 @@ class PyramidLevel:
     def shape(self) -> tuple[int, int]:
         return self.image.shape  # type: ignore[return-value]
 
+    @property
+    def image_f32(self) -> np.ndarray:
+        """The level image as float32 (made once; sub-pixel sampling works on it)."""
+        f = self.__dict__.get("_f32")
+        if f is None:
+            f = self.image.astype(np.float32)
+            self.__dict__["_f32"] = f
+        return f
+
 
 @dataclass
 class Pyramid:
