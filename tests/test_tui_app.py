@@ -282,3 +282,26 @@ async def test_escape_on_start_screen_keeps_the_prefilled_choice_and_does_not_qu
         await pilot.pause()
         assert chosen == [StartChoice("replay", "flight7")] and app.is_running
         assert "REPLAY flight7" in screen_text(app)
+
+
+async def test_start_screen_alone_returns_the_choice():
+    from dronehold.tui.start import _StartApp
+    app = _StartApp(StartChoice("flight", "a"))
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.pause()
+        await pilot.click("#replay")
+        await pilot.click("#ok")
+        await pilot.pause()
+    assert app.return_value == StartChoice("replay", "a")
+
+
+def test_start_options():
+    from dronehold.errors import DroneholdError
+    from dronehold.tui.start import choice_from_options
+    assert choice_from_options(None, None, "replay123") == StartChoice("flight", "replay123")
+    assert choice_from_options("old.mcap", None, "x") == StartChoice("replay", "old.mcap")
+    assert choice_from_options(None, "today", "x") == StartChoice("flight", "today")
+    with pytest.raises(DroneholdError):
+        choice_from_options("a", "b", "x")
+    with pytest.raises(DroneholdError):
+        StartChoice("fly", "x")

@@ -157,3 +157,13 @@ def test_run_in_a_pty_flies_and_quits():
     finally:
         os.close(master)
         os.close(slave)
+
+
+def test_cli_errors_are_clear(capsys, monkeypatch):
+    from dronehold import cli
+    monkeypatch.setattr("sys.stdin", io.StringIO(""))
+    monkeypatch.setattr("os.isatty", lambda fd: False)
+    assert cli.main(["teleop"]) == 1
+    assert "teleop needs a terminal" in capsys.readouterr().err
+    assert cli.main(["tui", "--replay", "a.mcap", "--record", "b", "--no-interactive"]) == 1
+    assert "exclude each other" in capsys.readouterr().err

@@ -7,8 +7,9 @@ seed's "double Enter") starts; Esc skips with the pre-filled choice.
 
 The choice itself is a `StartChoice`; the TUI shows it in its header and hands
 it to its `on_start` callback — whoever starts the daemon or the replay
-(`dronehold demo`) decides what to do with it. The TUI only ever talks to the
-daemon's API.
+(`dronehold demo`) decides what to do with it, and `ask_start(initial)` shows
+the screen alone and returns the choice for a launcher that must know it
+before it starts anything. The TUI only ever talks to the daemon's API.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from textual import events
-from textual.app import ComposeResult
+from textual.app import App, ComposeResult
 from textual.containers import Horizontal, Vertical
 from textual.screen import ModalScreen
 from textual.widgets import Button, Input, Label, RadioButton, RadioSet
@@ -89,3 +90,21 @@ class StartScreen(ModalScreen[StartChoice]):
         if event.key == "escape":
             event.stop()            # not on to the app, where Esc means quit
             self.dismiss(self.initial)
+
+
+class _StartApp(App[StartChoice]):
+    """Only the start screen, for a launcher that must know the choice before it
+    starts anything (the seed asks first, then connects or replays)."""
+
+    def __init__(self, initial: StartChoice) -> None:
+        super().__init__()
+        self.initial = initial
+
+    def on_mount(self) -> None:
+        self.push_screen(StartScreen(self.initial), self.exit)
+
+
+def ask_start(initial: StartChoice) -> StartChoice:
+    """Show the start screen in the terminal and return the operator's choice
+    (the pre-filled one if the screen is closed some other way)."""
+    return _StartApp(initial).run() or initial

@@ -245,12 +245,16 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--telemetry", metavar="ENDPOINT", help="the daemon's telemetry PUB (default from the config)")
     ap.add_argument("--config", metavar="FILE", help="configuration file (default etc/dronehold.toml)")
     args = ap.parse_args(argv)
-    if not os.isatty(sys.stdin.fileno()):
+    try:
+        fd_in = sys.stdin.fileno()
+    except (OSError, ValueError):       # stdin replaced by something without a descriptor
+        fd_in = -1
+    if fd_in < 0 or not os.isatty(fd_in):
         raise DroneholdError("teleop needs a terminal on stdin (it reads single key presses)")
     settings = config.load(args.config)
     from dronehold.client import Client
     client = Client(api_endpoint=args.connect, telemetry_endpoint=args.telemetry, settings=settings, name="teleop")
     try:
-        return run(TeleopSession(client, settings), sys.stdin.fileno(), sys.stdout)
+        return run(TeleopSession(client, settings), fd_in, sys.stdout)
     finally:
         client.close()
