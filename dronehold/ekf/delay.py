@@ -1,0 +1,363 @@
+"""Delay compensation: every measurement fused at its own capture time.
+
+`DelayedFusion` is the EKF stage's core (`dronehold.ekf.stage` is its only
+caller). It keeps, over the last `history_s` seconds, a time-ordered timeline of
+navdata and visual measurements, the commands the controller sent (as the
+times they take effect on the drone: sent + control delay), and a snapshot of
+the filter (x, P and the increment context) after every navdata packet.
+
+- A measurement newer than the filter is fused after predicting up to it.
+- A late one (a visual pose 100-150 ms old, an out-of-order navdata packet)
+  is inserted into the timeline; the filter is restored from the newest
+  snapshot before it and every measurement from there on is applied again in
+  time order (re-propagation), so the filter ends at "now" again.
+- `predict_ahead(horizon_s)` predicts a copy of the filter to now + horizon
+  with the queued commands (the controller's PredictedState).
+
+Visual poses are gated (Mahalanobis distance of the innovation) when first
+applied; the decision is kept for later replays so re-propagation is
+deterministic. After `reanchor_after` consecutive rejections whose residuals
+agree with each other (the map relocalised somewhere the filter does not
+believe), the position/yaw covariance is reset and the pose accepted: the
+filter re-anchors instead of coasting forever.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dronehold.ekf import sensors
+from dronehold.ekf.filter import Ekf
+from dronehold.ekf.model import DX, DY, DZ, N_STATE, PITCH, ROLL, X, Y, YAW, Z, FlightModel
+from dronehold.geometry import wrap_deg
+
+
+@dataclass
+class NoiseModel:
+    """Measurement noise and gates (the [ekf] settings)."""
+    nav_velocity_good_m_s: float = 0.1
+    nav_velocity_lost_m_s: float = 0.05
+    nav_velocity_gate_m_s: float = 1.0
+    nav_attitude_deg: float = 1.0
+    nav_yaw_deg: float = 2.0
+    nav_altitude_m: float = 0.03
+    floor_step_m: float = 0.12
+    vision_yaw_deg: float = 3.0
+    vision_gate_sigma: float = 6.0
+    reanchor_after: int = 15
+    reanchor_spread_m: float = 0.3
+    command_timeout_s: float = 0.2
+
+
+@dataclass
+class NavEntry:
+    t: float
+    vx_m_s: float
+    vy_m_s: float
+    roll_deg: float
+    pitch_deg: float
+    yaw_deg: float
+    altitude_m: float
+    flying: bool
+    vision_good: bool          # vision state at arrival: chooses the velocity noise
+    floor_step: bool = False   # set at first application
+
+
+@dataclass
+class VisionEntry:
+    t: float
+    position_m: np.ndarray
+    yaw_deg: float
+    R_position: np.ndarray
+    action: str = ""           # "" (not applied yet) | "fuse" | "reject" | "reanchor"
+    mahalanobis: float = 0.0
+
+
+@dataclass
+class _Context:
+    """What the increment measurements need from the previous navdata."""
+    t: float | None = None
+    altitude_m: float = 0.0
+    yaw_nav_deg: float = 0.0
+    z_m: float = 0.0           # filter z after that navdata
+    yaw_deg: float = 0.0       # filter yaw after that navdata
+    flying: bool = False
+
+    def copy(self) -> "_Context":
+        return _Context(self.t, self.altitude_m, self.yaw_nav_deg, self.z_m, self.yaw_deg, self.flying)
+
+
+@dataclass
+class FusionCounters:
+    navdata: int = 0
+    navdata_late: int = 0
+    vision_fused: int = 0
+    vision_rejected: int = 0
+    vision_reanchored: int = 0
+    too_old: int = 0
+    floor_steps: int = 0
+    velocity_gated: int = 0
+    replays: int = 0
+    replayed_entries: int = 0
+
+
+class DelayedFusion:
+    def __init__(self, model: FlightModel, noise: NoiseModel, predict_dt_s: float = 0.01,
+                 history_s: float = 1.0, initial_sigma_m: float = 0.1) -> None:
+        self.ekf = Ekf(model)
+        self.noise = noise
+        self.predict_dt_s = predict_dt_s
+        self.history_s = history_s
+        self.initial_sigma_m = initial_sigma_m
+        self.ctx = _Context()
+        self.t_filter: float | None = None     # time the filter is at
+        self.t_now: float | None = None        # newest navdata time
+        self._entries: list = []               # NavEntry | VisionEntry, sorted by t
+        self._entry_t: list[float] = []
+        self._snap_t: list[float] = []
+        self._snaps: list[tuple[np.ndarray, np.ndarray, _Context]] = []
+        self._cmd_t: list[float] = []          # time a command takes effect on the drone
+        self._cmd_u: list = []
+        self._reject_streak: list[np.ndarray] = []
+        self.counters = FusionCounters()
+        # metric odometry for the scale estimator: (t, position) from navdata alone
+        self._odom_t: list[float] = []
+        self._odom_p: list[np.ndarray] = []
+        self._odom = np.zeros(3)
+        self._odom_alt = 0.0
+        self.last_vision_action = ""
+
+    # ------------------------------------------------------------- commands
+    def add_command(self, t_effect: float, u: tuple[float, float, float, float] | None) -> None:
+        """A command acting on the drone from t_effect on (None = no control term)."""
+        i = bisect.bisect_right(self._cmd_t, t_effect)
+        self._cmd_t.insert(i, t_effect)
+        self._cmd_u.insert(i, u)
+        if len(self._cmd_t) > 4096:
+            del self._cmd_t[:2048], self._cmd_u[:2048]
+
+    def control_at(self, t: float) -> tuple[float, float, float, float] | None:
+        i = bisect.bisect_right(self._cmd_t, t) - 1
+        if i < 0 or t - self._cmd_t[i] > self.noise.command_timeout_s:
+            return None
+        return self._cmd_u[i]
+
+    # ----------------------------------------------------------- prediction
+    def _predict_to(self, t: float, max_dt: float | None = None) -> None:
+        """Predict the filter from t_filter to t in equal steps <= max_dt."""
+        if self.t_filter is None:
+            self.t_filter = t
+            return
+        span = t - self.t_filter
+        if span <= 0.0:
+            return
+        step = max_dt or self.predict_dt_s
+        n = max(1, math.ceil(span / step - 1e-9))
+        h = span / n
+        t0 = self.t_filter
+        for i in range(n):
+            self.ekf.predict(h, self.control_at(t0 + i * h), self.ctx.flying)
+        self.t_filter = t
+
+    def predict_ahead(self, horizon_s: float, max_dt: float = 0.025) -> tuple[np.ndarray, np.ndarray]:
+        """(x, P) predicted from now to now + horizon_s with the queued commands;
+        the filter itself is left unchanged."""
+        snap, t_keep = self.ekf.snapshot(), self.t_filter
+        try:
+            if self.t_filter is not None:
+                self._predict_to(self.t_filter + horizon_s, max_dt)
+            return self.ekf.x.copy(), self.ekf.P.copy()
+        finally:
+            self.ekf.restore(snap)
+            self.t_filter = t_keep
+
+    # ---------------------------------------------------------- measurements
+    def add_navdata(self, e: NavEntry) -> bool:
+        """Fuse one navdata packet at its time; True if it is the newest (a new "now")."""
+        if self.t_now is not None and e.t <= self.t_now - self.history_s:
+            self.counters.too_old += 1
+            return False
+        newest = self.t_now is None or e.t > self.t_now
+        self._insert(e)
+        self.counters.navdata += 1
+        if newest:
+            self.t_now = e.t
+            self._odometry(e)
+            self._trim()
+        else:
+            self.counters.navdata_late += 1
+        return newest
+
+    def add_vision(self, e: VisionEntry) -> str:
+        """Fuse one visual measurement at its capture time; returns the decision
+        ("fuse" | "reject" | "reanchor" | "too_old")."""
+        if self.t_now is None or e.t <= self.t_now - self.history_s or not self._snap_t or e.t <= self._snap_t[0]:
+            self.counters.too_old += 1
+            return "too_old"
+        # a pose captured after the newest navdata is applied at "now" (<= one navdata period off)
+        e.t = min(e.t, self.t_now)
+        self._insert(e)
+        return e.action
+
+    def _insert(self, e) -> None:
+        if self.t_filter is None or e.t >= self.t_filter:
+            self._predict_to(e.t)
+            self._apply(e)
+            self._entry_t.append(e.t)
+            self._entries.append(e)
+            return
+        # late: restore the newest snapshot strictly before e.t and replay from there
+        i = bisect.bisect_left(self._snap_t, e.t) - 1
+        if i < 0:
+            self.counters.too_old += 1
+            return
+        j = bisect.bisect_right(self._entry_t, e.t)
+        self._entry_t.insert(j, e.t)
+        self._entries.insert(j, e)
+        t_snap = self._snap_t[i]
+        x, P, ctx = self._snaps[i]
+        self.ekf.set(x, P)
+        self.ctx = ctx.copy()
+        self.t_filter = t_snap
+        del self._snap_t[i + 1:], self._snaps[i + 1:]
+        k = bisect.bisect_right(self._entry_t, t_snap)
+        self.counters.replays += 1
+        for entry in self._entries[k:]:
+            self._predict_to(entry.t)
+            self._apply(entry)
+            self.counters.replayed_entries += 1
+
+    def _apply(self, e) -> None:
+        if isinstance(e, NavEntry):
+            self._apply_navdata(e)
+            self._snap_t.append(e.t)
+            self._snaps.append((self.ekf.x.copy(), self.ekf.P.copy(), self.ctx.copy()))
+        else:
+            self._apply_vision(e)
+
+    def _initialise(self, e: NavEntry) -> None:
+        """The first navdata defines the world frame's height and heading until a map
+        anchors it: z = ultrasonic altitude, yaw = navdata yaw."""
+        psi = math.radians(e.yaw_deg)
+        x = np.zeros(N_STATE)
+        x[Z] = e.altitude_m
+        x[DX] = e.vx_m_s * math.sin(psi) + e.vy_m_s * math.cos(psi)
+        x[DY] = e.vx_m_s * math.cos(psi) - e.vy_m_s * math.sin(psi)
+        x[ROLL], x[PITCH], x[YAW] = e.roll_deg, e.pitch_deg, wrap_deg(e.yaw_deg)
+        sig = self.initial_sigma_m
+        P = np.diag([sig ** 2] * 3 + [0.5 ** 2] * 3 + [self.noise.nav_attitude_deg ** 2] * 2
+                    + [self.noise.nav_yaw_deg ** 2, 10.0 ** 2])
+        self.ekf.set(x, P)
+
+    def _apply_navdata(self, e: NavEntry) -> None:
+        n = self.noise
+        c = self.ctx
+        if c.t is None:
+            self._initialise(e)
+        else:
+            x = self.ekf.x
+            yaw_obs = c.yaw_deg + wrap_deg(e.yaw_deg - c.yaw_nav_deg)
+            d_alt = e.altitude_m - c.altitude_m
+            d_pred = x[Z] - c.z_m
+            step = abs(d_alt - d_pred) > n.floor_step_m
+            if step and not e.floor_step:
+                e.floor_step = True
+                self.counters.floor_steps += 1
+            z_obs = None if step else c.z_m + d_alt
+            sigma_v = n.nav_velocity_good_m_s if e.vision_good else n.nav_velocity_lost_m_s
+            psi = math.radians(x[YAW])
+            vx_pred = x[DX] * math.sin(psi) + x[DY] * math.cos(psi)
+            vy_pred = x[DX] * math.cos(psi) - x[DY] * math.sin(psi)
+            use_v = max(abs(e.vx_m_s - vx_pred), abs(e.vy_m_s - vy_pred)) <= n.nav_velocity_gate_m_s
+            if not use_v:
+                self.counters.velocity_gated += 1
+            m = sensors.navdata_measurement(x, e.vx_m_s, e.vy_m_s, e.roll_deg, e.pitch_deg, yaw_obs, z_obs,
+                                            sigma_v, n.nav_attitude_deg, n.nav_yaw_deg, n.nav_altitude_m,
+                                            use_velocity=use_v)
+            self.ekf.update(m)
+        x = self.ekf.x
+        self.ctx = _Context(e.t, e.altitude_m, e.yaw_deg, float(x[Z]), float(x[YAW]), e.flying)
+
+    def _apply_vision(self, e: VisionEntry) -> None:
+        m = sensors.visual_measurement(self.ekf.x, e.position_m, e.yaw_deg, e.R_position, self.noise.vision_yaw_deg)
+        if not e.action:
+            e.mahalanobis = math.sqrt(max(0.0, self.ekf.mahalanobis2(m)))
+            if e.mahalanobis <= self.noise.vision_gate_sigma:
+                e.action = "fuse"
+                self._reject_streak.clear()
+                self.counters.vision_fused += 1
+            else:
+                self._reject_streak.append(m.z - m.hx)
+                streak = np.array(self._reject_streak)
+                spread = float(np.max(np.std(streak[:, :3], axis=0)))
+                if len(streak) >= self.noise.reanchor_after and spread <= self.noise.reanchor_spread_m:
+                    e.action = "reanchor"
+                    self._reject_streak.clear()
+                    self.counters.vision_reanchored += 1
+                else:
+                    e.action = "reject"
+                    self.counters.vision_rejected += 1
+                    if len(self._reject_streak) >= self.noise.reanchor_after:
+                        self._reject_streak.pop(0)
+            self.last_vision_action = e.action
+        if e.action == "reject":
+            return
+        if e.action == "reanchor":
+            # forget position and yaw, keep velocities and attitude (navdata still good)
+            self.ekf.inflate([X, Y, Z, YAW], 1e4)
+            m = sensors.visual_measurement(self.ekf.x, e.position_m, e.yaw_deg, e.R_position,
+                                           self.noise.vision_yaw_deg)
+        z_before, yaw_before = float(self.ekf.x[Z]), float(self.ekf.x[YAW])
+        self.ekf.update(m)
+        # the increments are relative to the filter at the previous navdata: move that
+        # reference with the visual correction, or the next navdata would undo it
+        x = self.ekf.x
+        self.ctx.z_m += float(x[Z]) - z_before
+        self.ctx.yaw_deg += wrap_deg(float(x[YAW]) - yaw_before)
+
+    # ------------------------------------------------------------- odometry
+    def _odometry(self, e: NavEntry) -> None:
+        """Metric position from navdata alone (body velocities rotated by the filter's
+        yaw, altitude increments without floor steps), for the scale estimator."""
+        if self._odom_t:
+            dt = e.t - self._odom_t[-1]
+            psi = math.radians(self.ekf.x[YAW])
+            self._odom[0] += dt * (e.vx_m_s * math.sin(psi) + e.vy_m_s * math.cos(psi))
+            self._odom[1] += dt * (e.vx_m_s * math.cos(psi) - e.vy_m_s * math.sin(psi))
+            if not e.floor_step:
+                self._odom[2] += e.altitude_m - self._odom_alt
+        self._odom_alt = e.altitude_m
+        self._odom_t.append(e.t)
+        self._odom_p.append(self._odom.copy())
+
+    def odometry_at(self, t: float) -> np.ndarray | None:
+        """Interpolated navdata odometry position at time t (None outside the history)."""
+        i = bisect.bisect_left(self._odom_t, t)
+        if i <= 0 or i >= len(self._odom_t):
+            return self._odom_p[-1].copy() if self._odom_t and i == len(self._odom_t) and t - self._odom_t[-1] < 0.02 else None
+        t0, t1 = self._odom_t[i - 1], self._odom_t[i]
+        a = (t - t0) / (t1 - t0) if t1 > t0 else 1.0
+        return (1 - a) * self._odom_p[i - 1] + a * self._odom_p[i]
+
+    def state_at(self, t: float) -> np.ndarray | None:
+        """The filter state saved at the newest navdata at or before t."""
+        i = bisect.bisect_right(self._snap_t, t) - 1
+        return None if i < 0 else self._snaps[i][0].ravel().copy()
+
+    # --------------------------------------------------------------- housekeeping
+    def _trim(self) -> None:
+        """Drop what is older than the history (keep one snapshot before it)."""
+        limit = self.t_now - self.history_s
+        i = bisect.bisect_left(self._snap_t, limit) - 1
+        if i > 32:
+            del self._snap_t[:i], self._snaps[:i]
+        k = bisect.bisect_right(self._entry_t, self._snap_t[0]) if self._snap_t else 0
+        if k > 32:
+            del self._entry_t[:k], self._entries[:k]
+        o = bisect.bisect_left(self._odom_t, limit - 4.0 * self.history_s - 10.0) - 1
+        if o > 256:
+            del self._odom_t[:o], self._odom_p[:o]

@@ -1,0 +1,136 @@
+"""The flight model of the 10-state EKF: state transition f, its Jacobian, and Q.
+
+Called by `dronehold.ekf.filter.Ekf.predict` for every prediction step (<= 10 ms)
+and by the delay compensator when it re-propagates or predicts ahead. Pure
+numpy, no state of its own apart from the constants it is built with (from the
+`[ekf]` settings: the tum_ardrone constants "used at run time", see
+docs/flight-model.md).
+
+State x (10,), world frame x right, y forward, z up; angles in degrees:
+
+    x = (x, y, z, dx, dy, dz, phi, theta, psi, dpsi)
+         m  m  m  m/s m/s m/s deg  deg    deg  deg/s
+
+Control u = (u_roll, u_pitch, u_yaw, u_gaz) in [-1, 1] (the PCMD values), or
+None when no command acts (landed, stale > 200 ms, hover-by-firmware is u = 0).
+
+One step of length dt (tum_ardrone form):
+
+    phi+   = phi   + dt*c3*(c4*clip(u_roll, .5)  - phi)        (u given)
+    theta+ = theta + dt*c3*(c4*clip(u_pitch, .5) - theta)      (u given)
+    dpsi+  = dpsi  + dt*c5*(c6*u_yaw - dpsi)                    (u given)
+    psi+   = psi   + dt*dpsi
+    Fx = cos(psi) sin(phi) cos(theta) - sin(psi) sin(theta)
+    Fy = -sin(psi) sin(phi) cos(theta) - cos(psi) sin(theta)
+    dx+ = dx + dt*c1*(c2*Fx - dx)                               (flying)
+    dy+ = dy + dt*c1*(c2*Fy - dy)                               (flying)
+    dz+ = dz + dt*c7*(c8*g - dz),  g = u_gaz (x2 when < 0)      (u given)
+    p+  = p + dt*v + dt*(v+ - v)/2
+
+Without a command the attitude and the yaw rate keep their values (random walk
+through Q); while landed the velocities do not change by the model either.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from dronehold.geometry import wrap_deg
+
+DEG = math.pi / 180.0
+
+# state indices, named so the sensor models and the stage read like the maths
+X, Y, Z, DX, DY, DZ, ROLL, PITCH, YAW, DYAW = range(10)
+N_STATE = 10
+
+
+@dataclass(frozen=True)
+class FlightModel:
+    c: tuple[float, ...] = (0.58, 17.5, 7.0, 24.0, 25.0, 90.0, 0.8, 0.6)   # c1..c8
+    accel_sigma_xy: float = 8.0        # m/s^2, white acceleration noise
+    accel_sigma_z: float = 2.0         # m/s^2
+    attitude_sigma_deg_s: float = 60.0  # roll/pitch random-walk rate
+    yaw_rate_sigma_deg_s2: float = 200.0  # yaw acceleration noise
+
+    def step(self, x: np.ndarray, u: tuple[float, float, float, float] | None, dt: float,
+             flying: bool) -> tuple[np.ndarray, np.ndarray]:
+        """One prediction step: returns (x+, F = df/dx), x a flat (10,) array."""
+        c1, c2, c3, c4, c5, c6, c7, c8 = self.c
+        phi, theta, psi, dpsi = x[ROLL], x[PITCH], x[YAW], x[DYAW]
+        sp, cp = math.sin(phi * DEG), math.cos(phi * DEG)
+        st, ct = math.sin(theta * DEG), math.cos(theta * DEG)
+        ss, cs = math.sin(psi * DEG), math.cos(psi * DEG)
+        F = np.eye(N_STATE)
+        xn = x.copy()
+
+        if u is not None:
+            ur = min(0.5, max(-0.5, u[0]))
+            up = min(0.5, max(-0.5, u[1]))
+            xn[ROLL] = phi + dt * c3 * (c4 * ur - phi)
+            xn[PITCH] = theta + dt * c3 * (c4 * up - theta)
+            F[ROLL, ROLL] = F[PITCH, PITCH] = 1.0 - dt * c3
+            xn[DYAW] = dpsi + dt * c5 * (c6 * u[2] - dpsi)
+            F[DYAW, DYAW] = 1.0 - dt * c5
+            gaz = u[3] * 2.0 if u[3] < 0.0 else u[3]
+            xn[DZ] = x[DZ] + dt * c7 * (c8 * gaz - x[DZ])
+            F[DZ, DZ] = 1.0 - dt * c7
+        xn[YAW] = wrap_deg(psi + dt * dpsi)
+        F[YAW, DYAW] = dt
+
+        if flying:
+            fx = cs * sp * ct - ss * st
+            fy = -ss * sp * ct - cs * st
+            xn[DX] = x[DX] + dt * c1 * (c2 * fx - x[DX])
+            xn[DY] = x[DY] + dt * c1 * (c2 * fy - x[DY])
+            k = dt * c1 * c2 * DEG     # d(dx+)/d(angle in deg) = k * dF/d(angle in rad)
+            F[DX, DX] = F[DY, DY] = 1.0 - dt * c1
+            F[DX, ROLL] = k * (cs * cp * ct)
+            F[DX, PITCH] = k * (-cs * sp * st - ss * ct)
+            F[DX, YAW] = k * (-ss * sp * ct - cs * st)
+            F[DY, ROLL] = k * (-ss * cp * ct)
+            F[DY, PITCH] = k * (ss * sp * st - cs * ct)
+            F[DY, YAW] = k * (-cs * sp * ct + ss * st)
+
+        # p+ = p + dt*(v + v+)/2, so dp+/dx = dt/2 * (dv/dx + dv+/dx)
+        for p, v in ((X, DX), (Y, DY), (Z, DZ)):
+            xn[p] = x[p] + 0.5 * dt * (x[v] + xn[v])
+            F[p] = 0.5 * dt * F[v]
+            F[p, p] = 1.0
+            F[p, v] += 0.5 * dt
+        return xn, F
+
+    def process_noise(self, dt: float) -> np.ndarray:
+        """Q for one step of length dt: white acceleration on each position axis
+        (discrete Wiener model: [dt^4/4, dt^3/2; dt^3/2, dt^2] * sigma^2), a random
+        walk on roll/pitch, white acceleration on yaw."""
+        Q = np.zeros((N_STATE, N_STATE))
+        d2, d3, d4 = dt * dt, dt ** 3 / 2.0, dt ** 4 / 4.0
+        for p, v, s in ((X, DX, self.accel_sigma_xy), (Y, DY, self.accel_sigma_xy), (Z, DZ, self.accel_sigma_z)):
+            s2 = s * s
+            Q[p, p] = d4 * s2
+            Q[p, v] = Q[v, p] = d3 * s2
+            Q[v, v] = d2 * s2
+        Q[ROLL, ROLL] = Q[PITCH, PITCH] = (self.attitude_sigma_deg_s * dt) ** 2
+        s2 = self.yaw_rate_sigma_deg_s2 ** 2
+        Q[YAW, YAW] = d4 * s2
+        Q[YAW, DYAW] = Q[DYAW, YAW] = d3 * s2
+        Q[DYAW, DYAW] = d2 * s2
+        return Q
+
+
+def control_from_command(kind: str, roll: float, pitch: float, yaw: float, gaz: float,
+                         ) -> tuple[float, float, float, float] | None:
+    """The model's u for a Command: "move" -> its four values, "hover" -> zeros (the
+    firmware levels the drone), anything else (takeoff, land, ...) -> None. A value
+    outside +-1.01 means a corrupt command: no control term (flight-model.md)."""
+    if kind == "hover":
+        return (0.0, 0.0, 0.0, 0.0)
+    if kind != "move":
+        return None
+    u = (float(roll), float(pitch), float(yaw), float(gaz))
+    if any(not math.isfinite(v) or abs(v) > 1.01 for v in u):
+        return None
+    return u

@@ -1,0 +1,94 @@
+"""Measurement models h(x) with their Jacobians H for the EKF's two sensors.
+
+Called by the delay compensator (`dronehold.ekf.delay`) when it applies a
+navdata packet or a visual pose at its capture time. Each builder returns a
+`Measurement` (z, h(x), H, R, which rows are angles) that
+`dronehold.ekf.filter.Ekf.update` consumes; angles are unwrapped next to the
+state before they get here, so every residual is small.
+
+Navdata (body frame: vx forward, vy right; yaw psi clockwise, heading (sin psi, cos psi)):
+
+    vx_body = dx sin(psi) + dy cos(psi)
+    vy_body = dx cos(psi) - dy sin(psi)
+    roll = phi,  pitch = theta
+    yaw increment:      z_yaw = psi(at previous navdata) + wrap(yaw_nav - yaw_nav_prev)   h = psi
+    altitude increment: z_z   = z(at previous navdata)   + (alt - alt_prev)               h = z
+
+(the increments make the navdata yaw drift and the ultrasonic's floor height
+irrelevant; an altitude jump the state does not explain is a floor step and is
+not fused). Visual pose: the camera pose in the world frame
+(`WorldFromMap.world_from_map_pose` with the current metric scale), moved to the
+body centre by `geometry.body_from_camera_pose`:
+
+    z = (x, y, z, psi)   h = (x, y, z, psi)   H = selection rows
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from dronehold.ekf.model import DEG, DX, DY, N_STATE, PITCH, ROLL, X, Y, YAW, Z
+from dronehold.geometry import wrap_deg
+
+
+@dataclass
+class Measurement:
+    z: np.ndarray          # (k,) observed values (angles unwrapped next to h)
+    hx: np.ndarray         # (k,) predicted values h(x)
+    H: np.ndarray          # (k, 10) Jacobian dh/dx
+    R: np.ndarray          # (k, k) noise covariance
+
+
+def unwrap_near(angle_deg: float, reference_deg: float) -> float:
+    """The representation of `angle_deg` (mod 360) closest to `reference_deg`."""
+    return reference_deg + wrap_deg(angle_deg - reference_deg)
+
+
+def navdata_measurement(x: np.ndarray, vx_body: float, vy_body: float, roll_deg: float, pitch_deg: float,
+                        yaw_obs_deg: float | None, z_obs_m: float | None,
+                        sigma_v: float, sigma_att: float, sigma_yaw: float, sigma_alt: float,
+                        use_velocity: bool = True) -> Measurement:
+    """Rows: [vx_body, vy_body] (if use_velocity), roll, pitch, [yaw], [z]."""
+    psi = x[YAW] * DEG
+    s, c = math.sin(psi), math.cos(psi)
+    rows_z: list[float] = []
+    rows_h: list[float] = []
+    rows_H: list[np.ndarray] = []
+    var: list[float] = []
+    if use_velocity:
+        h1 = np.zeros(N_STATE)
+        h1[DX], h1[DY], h1[YAW] = s, c, (x[DX] * c - x[DY] * s) * DEG
+        h2 = np.zeros(N_STATE)
+        h2[DX], h2[DY], h2[YAW] = c, -s, (-x[DX] * s - x[DY] * c) * DEG
+        rows_z += [vx_body, vy_body]
+        rows_h += [x[DX] * s + x[DY] * c, x[DX] * c - x[DY] * s]
+        rows_H += [h1, h2]
+        var += [sigma_v ** 2] * 2
+    for idx, value, sigma in ((ROLL, roll_deg, sigma_att), (PITCH, pitch_deg, sigma_att),
+                              (YAW, yaw_obs_deg, sigma_yaw), (Z, z_obs_m, sigma_alt)):
+        if value is None:
+            continue
+        row = np.zeros(N_STATE)
+        row[idx] = 1.0
+        if idx == YAW:
+            value = unwrap_near(value, x[YAW])
+        rows_z.append(value)
+        rows_h.append(x[idx])
+        rows_H.append(row)
+        var.append(sigma ** 2)
+    return Measurement(np.array(rows_z), np.array(rows_h), np.array(rows_H), np.diag(var))
+
+
+def visual_measurement(x: np.ndarray, position_m: np.ndarray, yaw_deg: float,
+                       R_position: np.ndarray, sigma_yaw_deg: float) -> Measurement:
+    """Body position and yaw from the visual pose (already in the world frame)."""
+    H = np.zeros((4, N_STATE))
+    H[0, X] = H[1, Y] = H[2, Z] = H[3, YAW] = 1.0
+    z = np.array([position_m[0], position_m[1], position_m[2], unwrap_near(yaw_deg, x[YAW])])
+    R = np.zeros((4, 4))
+    R[:3, :3] = R_position
+    R[3, 3] = sigma_yaw_deg ** 2
+    return Measurement(z, H @ x, H, R)

@@ -1,0 +1,299 @@
+"""The EKF stage: navdata + visual poses + commands in, State and PredictedState out.
+
+Runs under either runtime (`dronehold.stage.Stage`). For every navdata packet
+that is the newest so far it publishes the filter at "now" (that packet's
+capture time) as `State`, and the filter predicted to now + delays.control_s
+with the queued commands as `PredictedState` (what the controller steers on).
+Late visual poses, out-of-order navdata and commands go through
+`dronehold.ekf.delay.DelayedFusion`, which applies each at its own time.
+
+Visual poses arrive in map units; the anchor from the mapper's `MapUpdate`
+(`dronehold.frames.WorldFromMap`) and the metric scale from
+`dronehold.ekf.scale.ScaleEstimator` put them into the world frame. A new
+map_id means a new anchor and a scale reset. A map with no anchor (a mapper
+that sends none) is anchored here at its first pose so that pose agrees with
+the filter. Visual noise grows as tracking gets worse ("bad", few points
+found); while it is "lost" the filter coasts on navdata and the flight model.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import ClassVar
+
+import numpy as np
+
+from dronehold.config import Settings
+from dronehold.ekf.delay import DelayedFusion, NavEntry, NoiseModel, VisionEntry
+from dronehold.ekf.model import (DX, DY, DYAW, DZ, PITCH, ROLL, X, Y, YAW, Z, FlightModel,
+                                 control_from_command)
+from dronehold.ekf.scale import ScaleEstimator
+from dronehold.errors import MessageError
+from dronehold.frames import WorldFromMap
+from dronehold.geometry import R_world_from_body, T_world_from_cam, body_from_camera_pose
+from dronehold.messages import Command, Event, MapUpdate, Message, Navdata, PredictedState, State, VisualPose
+from dronehold.stage import Stage
+
+FLYING_CTRL_MAJOR = (3, 4, 6, 7, 8)   # flying, hovering, taking off, go-to-fix, landing
+
+
+def is_flying(nav: Navdata) -> bool:
+    """Navdata state bit 0, or a ctrl_state major that means airborne."""
+    return bool(nav.state & 1) or (nav.ctrl_state >> 16) in FLYING_CTRL_MAJOR
+
+
+class EkfStage(Stage):
+    name: ClassVar[str] = "ekf"
+    inputs: ClassVar[tuple[type[Message], ...]] = (Navdata, VisualPose, Command, MapUpdate)
+
+    def __init__(self, settings: Settings) -> None:
+        super().__init__(settings)
+        e = settings.ekf
+        self.cfg = e
+        model = FlightModel(tuple(e.model_c), e.accel_sigma_xy, e.accel_sigma_z, e.attitude_sigma_deg_s,
+                            e.yaw_rate_sigma_deg_s2)
+        noise = NoiseModel(e.nav_velocity_sigma_m_s, e.nav_velocity_lost_sigma_m_s, e.nav_velocity_gate_m_s,
+                           e.nav_attitude_sigma_deg, e.nav_yaw_sigma_deg, e.nav_altitude_sigma_m, e.floor_step_m,
+                           e.vision_yaw_sigma_deg, e.vision_gate_sigma, e.vision_reanchor_after,
+                           e.vision_reanchor_spread_m, e.command_timeout_s)
+        self.fusion = DelayedFusion(model, noise, e.predict_dt_s, e.history_s)
+        self.scale_estimator = ScaleEstimator(e.scale_window_s, e.scale_sigma_visual, e.scale_sigma_metric_m,
+                                              e.scale_z_weight, e.scale_min_motion_m,
+                                              prior_sigma=e.scale_prior_sigma)
+        self.scale = 1.0                     # metres per map unit, in use
+        self.scale_confidence = 0.0
+        self._scale_target = 1.0             # the estimator's value; `scale` follows it rate-limited
+        self._anchors: dict[int, WorldFromMap] = {}
+        self._self_anchored: set[int] = set()
+        self.map_id: int | None = None
+        self.vision = "lost"                 # the tracker's newest quality
+        self._t_last_fused: float | None = None
+        self._last_nav: Navdata | None = None
+        self._last_publish_t: float | None = None
+        self._seen: dict[tuple[int, float], None] = {}   # recent (drone_seq, t), drops duplicates
+        self._events: list[Event] = []
+        self._last_event_t: dict[str, float] = {}
+        self._scale_reported = 1.0
+        self.duplicates = 0
+        self._navdata_us: list[float] = []
+        self._vision_us: list[float] = []
+
+    # ------------------------------------------------------------------ inputs
+    def handle(self, msg: Message) -> list[Message]:
+        if isinstance(msg, Navdata):
+            return self._on_navdata(msg)
+        if isinstance(msg, VisualPose):
+            t0 = time.perf_counter()   # profiling only (info()), never used as time
+            self._on_visual_pose(msg)
+            self._vision_us.append((time.perf_counter() - t0) * 1e6)
+            del self._vision_us[:-200]
+        elif isinstance(msg, Command):
+            self._on_command(msg)
+        elif isinstance(msg, MapUpdate):
+            self._on_map_update(msg)
+        return self._take_events()
+
+    def _on_command(self, cmd: Command) -> None:
+        u = control_from_command(cmd.kind, cmd.roll, cmd.pitch, cmd.yaw, cmd.gaz)
+        self.fusion.add_command(cmd.t + self.settings.delays.control_s, u)
+
+    def _on_map_update(self, mu: MapUpdate) -> None:
+        if mu.world_from_map:
+            try:
+                anchor = WorldFromMap.from_list(mu.world_from_map)
+            except ValueError as exc:
+                raise MessageError(f"map_update.world_from_map: {exc}") from None
+            if not (math.isfinite(anchor.s) and anchor.s > 0 and np.all(np.isfinite(anchor.t))):
+                raise MessageError("map_update.world_from_map: scale must be positive and values finite")
+            self._anchors[mu.map_id] = anchor
+            self._self_anchored.discard(mu.map_id)
+        if mu.map_id != self.map_id and (mu.world_from_map or mu.reset):
+            self._new_map(mu.map_id, mu.t)
+
+    def _new_map(self, map_id: int, t: float) -> None:
+        if self.map_id is not None:
+            self._event(t, "map_changed", f"map {self.map_id} -> {map_id}: new anchor, scale reset to 1.0",
+                        force=True)
+        self.map_id = map_id
+        self.scale_estimator.reset()
+        self.scale = self._scale_target = self._scale_reported = 1.0
+        self.scale_confidence = 0.0
+
+    def _on_navdata(self, nav: Navdata) -> list[Message]:
+        t0 = time.perf_counter()   # profiling only
+        key = (nav.drone_seq, nav.t)
+        if key in self._seen:
+            self.duplicates += 1
+            return []
+        self._seen[key] = None
+        if len(self._seen) > 2048:
+            for k in list(self._seen)[:1024]:
+                del self._seen[k]
+        values = (nav.t, nav.vx_m_s, nav.vy_m_s, nav.roll_deg, nav.pitch_deg, nav.yaw_deg, nav.altitude_m)
+        if not all(math.isfinite(v) for v in values):
+            raise MessageError("navdata with a non-finite value")
+        entry = NavEntry(nav.t, nav.vx_m_s, nav.vy_m_s, nav.roll_deg, nav.pitch_deg, nav.yaw_deg,
+                         nav.altitude_m, is_flying(nav), self._vision_state(nav.t) == "good")
+        prev_now = self.fusion.t_now
+        if not self.fusion.add_navdata(entry):
+            return self._take_events()
+        if prev_now is not None:
+            self._follow_scale(nav.t - prev_now)
+        self._last_nav = nav
+        out: list[Message] = []
+        min_period = 1.0 / self.cfg.publish_hz
+        if self._last_publish_t is None or nav.t - self._last_publish_t >= 0.5 * min_period:
+            self._last_publish_t = nav.t
+            out = self._publish(nav)
+        self._navdata_us.append((time.perf_counter() - t0) * 1e6)
+        del self._navdata_us[:-400]
+        return out + self._take_events()
+
+    def _vision_state(self, t: float) -> str:
+        if self._t_last_fused is None or t - self._t_last_fused > self.cfg.vision_timeout_s:
+            return "lost"
+        return self.vision
+
+    def _follow_scale(self, dt: float) -> None:
+        """Move the scale in use towards the estimate, at most scale_rate (relative) per
+        second, so the visual positions shift gradually and the filter follows them."""
+        if self.scale == self._scale_target or dt <= 0:
+            return
+        step = self.cfg.scale_rate * dt * self.scale
+        self.scale += max(-step, min(step, self._scale_target - self.scale))
+
+    # ------------------------------------------------------------- vision
+    def _on_visual_pose(self, vp: VisualPose) -> None:
+        self.vision = vp.quality if vp.quality in ("good", "bad", "lost") else "lost"
+        if self.vision == "lost" or not vp.T_map_from_cam:
+            self.vision = "lost"
+            self.scale_estimator.break_window()
+            return
+        if len(vp.T_map_from_cam) != 16 or not all(math.isfinite(v) for v in vp.T_map_from_cam):
+            raise MessageError("visual_pose.T_map_from_cam must be 16 finite numbers")
+        if self.fusion.t_now is None:
+            return
+        T_map_from_cam = np.array(vp.T_map_from_cam, float).reshape(4, 4)
+        if vp.map_id != self.map_id:
+            self._new_map(vp.map_id, vp.t)
+        anchor = self._anchors.get(vp.map_id)
+        if anchor is None:
+            anchor = self._self_anchor(vp, T_map_from_cam)
+            if anchor is None:
+                return
+        T_wc = anchor.world_from_map_pose(T_map_from_cam, self.scale)
+        position, roll, pitch, yaw = body_from_camera_pose(T_wc, self.settings.camera.offset_m)
+        R_pos = self._vision_covariance(vp, anchor)
+        action = self.fusion.add_vision(VisionEntry(vp.t, position, math.degrees(yaw), R_pos))
+        if action in ("fuse", "reanchor"):
+            self._t_last_fused = vp.t
+        if action == "reject":
+            self._event(vp.t, "vision_gated", f"visual pose rejected by the gate ({self.fusion.counters.vision_rejected} so far)")
+        elif action == "reanchor":
+            self._event(vp.t, "vision_reanchor", "consistent visual poses disagreed with the filter: re-anchored to vision",
+                        force=True)
+            self.scale_estimator.break_window()
+        if self.vision == "good" and action in ("fuse", "reanchor"):
+            self._scale_sample(vp.t, anchor, T_map_from_cam, roll, pitch, yaw)
+
+    def _vision_covariance(self, vp: VisualPose, anchor: WorldFromMap) -> np.ndarray:
+        """R of the visual position: the configured sigmas, times vision_bad_factor for
+        "bad" tracking and sqrt(vision_ref_points / n_found) (>= 1, <= 10) for few
+        points, plus the tracker's own translation covariance when it sends one."""
+        e = self.cfg
+        k = e.vision_bad_factor if vp.quality == "bad" else 1.0
+        if vp.n_found > 0:
+            k *= min(10.0, max(1.0, math.sqrt(e.vision_ref_points / vp.n_found)))
+        R = np.diag([(k * e.vision_xy_sigma_m) ** 2] * 2 + [(k * e.vision_z_sigma_m) ** 2])
+        if len(vp.covariance) == 36 and all(math.isfinite(v) for v in vp.covariance):
+            C = np.array(vp.covariance, float).reshape(6, 6)[:3, :3]
+            s = self.scale * anchor.s
+            Rw = anchor.R
+            extra = s * s * (Rw @ C @ Rw.T)
+            if np.all(np.linalg.eigvalsh(0.5 * (extra + extra.T)) >= -1e-12):
+                R = R + np.clip(extra, -1.0, 1.0)
+        return R
+
+    def _self_anchor(self, vp: VisualPose, T_map_from_cam: np.ndarray) -> WorldFromMap | None:
+        """No anchor from the mapper: choose one that puts this pose where the filter
+        believes the camera was (position and yaw; roll/pitch from the map)."""
+        x = self.fusion.state_at(vp.t)
+        if x is None:
+            return None
+        T_wc = T_world_from_cam(x[:3], math.radians(x[ROLL]), math.radians(x[PITCH]), math.radians(x[YAW]),
+                                self.settings.camera.offset_m)
+        R = T_wc[:3, :3] @ T_map_from_cam[:3, :3].T
+        t = T_wc[:3, 3] - R @ T_map_from_cam[:3, 3]
+        anchor = WorldFromMap(1.0, R, t)
+        self._anchors[vp.map_id] = anchor
+        self._self_anchored.add(vp.map_id)
+        self._event(vp.t, "self_anchor", f"map {vp.map_id} has no world_from_map anchor: anchored at the filter's pose",
+                    force=True)
+        return anchor
+
+    def _scale_sample(self, t: float, anchor: WorldFromMap, T_map_from_cam: np.ndarray,
+                      roll: float, pitch: float, yaw: float) -> None:
+        odom = self.fusion.odometry_at(t)
+        if odom is None:
+            return
+        visual = anchor.s * (anchor.R @ T_map_from_cam[:3, 3])       # map units, world axes
+        metric = odom + R_world_from_body(roll, pitch, yaw) @ np.array([0.0, self.settings.camera.offset_m, 0.0])
+        if self.scale_estimator.add(t, visual, metric):
+            est = self.scale_estimator.estimate
+            self._scale_target = est.scale
+            self.scale_confidence = est.confidence
+            if abs(est.scale - self._scale_reported) > 0.05 * self._scale_reported:
+                self._scale_reported = est.scale
+                self._event(t, "scale", f"metric scale {est.scale:.3f} m/unit (confidence {est.confidence:.2f}, "
+                                        f"{est.pairs} pairs, {est.rejected} outliers)")
+
+    # ------------------------------------------------------------- output
+    def _state_fields(self, x: np.ndarray, P: np.ndarray, nav: Navdata, t: float) -> dict:
+        return dict(t=t, seq=nav.seq, x=float(x[X]), y=float(x[Y]), z=float(x[Z]), vx=float(x[DX]),
+                    vy=float(x[DY]), vz=float(x[DZ]), roll_deg=float(x[ROLL]), pitch_deg=float(x[PITCH]),
+                    yaw_deg=float(x[YAW]), yaw_rate_deg_s=float(x[DYAW]), covariance=P.ravel().tolist(),
+                    vision=self._vision_state(nav.t), scale=float(self.scale),
+                    scale_confidence=float(self.scale_confidence), flying=is_flying(nav),
+                    battery_pct=int(nav.battery_pct), source_t=float(nav.t))
+
+    def _publish(self, nav: Navdata) -> list[Message]:
+        now = nav.t
+        ekf = self.fusion.ekf
+        state = State(**self._state_fields(ekf.x, ekf.P, nav, now))
+        horizon = self.settings.delays.control_s
+        xp, Pp = self.fusion.predict_ahead(horizon, self.cfg.predict_ahead_dt_s)
+        predicted = PredictedState(**self._state_fields(xp, Pp, nav, now + horizon), horizon_s=horizon)
+        return [state, predicted]
+
+    def current_state(self) -> State | None:
+        """The filter at now as a State (None before the first navdata)."""
+        if self._last_nav is None:
+            return None
+        return State(**self._state_fields(self.fusion.ekf.x, self.fusion.ekf.P, self._last_nav, self.fusion.t_now))
+
+    def _event(self, t: float, name: str, text: str, force: bool = False) -> None:
+        """Events sparingly: one per name per 2 s unless forced (re-anchor, new map)."""
+        last = self._last_event_t.get(name)
+        if not force and last is not None and t - last < 2.0:
+            return
+        self._last_event_t[name] = t
+        severity = "warning" if name in ("vision_reanchor", "self_anchor") else "info"
+        self._events.append(Event(t=t, source=self.name, kind="info", name=name, text=text, severity=severity))
+
+    def _take_events(self) -> list[Message]:
+        out, self._events = self._events, []
+        return out
+
+    def info(self) -> dict:
+        c = self.fusion.counters
+        return {
+            "vision": self._vision_state(self.fusion.t_now or 0.0), "scale": round(float(self.scale), 4),
+            "scale_confidence": round(self.scale_confidence, 3), "map_id": self.map_id,
+            "self_anchored": sorted(self._self_anchored),
+            "vision_fused": c.vision_fused, "vision_gated": c.vision_rejected,
+            "vision_reanchored": c.vision_reanchored, "floor_steps": c.floor_steps,
+            "navdata_late": c.navdata_late, "duplicates": self.duplicates, "too_old": c.too_old,
+            "navdata_us": round(float(np.median(self._navdata_us)), 1) if self._navdata_us else 0.0,
+            "vision_us": round(float(np.median(self._vision_us)), 1) if self._vision_us else 0.0,
+        }
