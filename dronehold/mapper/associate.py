@@ -20,7 +20,7 @@ import numpy as np
 
 from dronehold.camera import Camera
 from dronehold.mapper.map import Map, MapKeyframe
-from dronehold.vision.patch import PATCH_SIZE, affine_warps, patch_plane_steps, refine_subpixel, warp_patches, zmssd
+from dronehold.vision.patch import PATCH_SIZE, affine_warps, patch_plane_steps, refine_subpixel, warp_patches
 from dronehold.vision.pyramid import from_level, to_level
 
 
