@@ -19,16 +19,19 @@ def test_link_core_flies_the_simulated_drone():
     drone = sim_core.SimDrone.from_scene_file(str(config.SCENES_DIR / "room.toml"), s, seed=3)
     core = LinkCore(s)
     drone.receive_navdata_init(0.0)
-    msgs, ready_t, k = [], None, 0
-    while k * 0.005 < 5.5:
-        k += 1
-        t = round(k * 0.005, 6)
+    msgs, ready_t, k, t = [], None, 0, 0.0
+    while t < 5.5:
+        # exact delivery times (the next queued packet or the next 30 ms send slot)
+        t_send = (k + 1) * s.link.send_period_s
+        t_next = drone.next_event_time()
+        t = min(t_send, t_next if t_next is not None else t_send, t + 0.005)
         for out in drone.take_outgoing(t):
             if out.channel == "navdata":
                 msgs += core.on_navdata(out.data, t)
             elif out.channel == "video":
                 msgs += core.on_video(out.data, t)
-        if k % 6 == 0:                                   # every 30 ms
+        if t >= t_send - 1e-12:
+            k += 1
             for datagram in core.datagrams_due(t):
                 drone.receive_at(datagram, t)
             msgs += core.drain_outputs()
@@ -59,3 +62,10 @@ def test_link_core_flies_the_simulated_drone():
           f"std {1000 * err.std():.1f} ms (arrival - delay: std {1000 * err_naive.std():.1f} ms)")
     assert abs(err.mean()) < 0.015
     assert err.std() < 0.5 * err_naive.std()
+    # full-mode navdata: de-jittered with the time option the same way
+    nerr = np.array([n.t - n.drone_time_s for n in full])[400:]
+    nerr_naive = np.array([n.t_arrival - s.delays.navdata_s - n.drone_time_s for n in full])[400:]
+    print(f"[link+sim] navdata time error mean {1000 * nerr.mean():.1f} ms std {1000 * nerr.std():.1f} ms "
+          f"(arrival - delay: std {1000 * nerr_naive.std():.1f} ms)")
+    assert abs(nerr.mean()) < 0.01
+    assert nerr.std() < 0.75 * nerr_naive.std()      # the sim keeps navdata in order: its delays are correlated

@@ -20,16 +20,13 @@ Inbound:
 Problems are counted (`stats()`) and reported as `Event`s, at most one per
 problem kind per second; never as exceptions.
 
-Capture time of a frame (de-jittering). The PaVE header carries the drone's
-capture timestamp in ms. For frame i, `d_i = t_arrival_i - ts_i` is the fixed
-clock offset plus that frame's transport delay; the delay varies frame to
-frame (encoder, Wi-Fi, TCP), the offset only drifts slowly. The link keeps
-`d` over the last `DEJITTER_WINDOW_S` of drone time and estimates
-`t_capture_i = ts_i + median(d) - delays.video_s`: the drone's own frame
-spacing is kept exactly, the per-frame jitter is removed, and on average the
-estimate equals `t_arrival - delays.video_s`. It is clamped so it is never
-after the arrival. A timestamp that goes backwards or jumps more than the
-window (drone restart, u32 wrap, reconnect) restarts the window.
+Times. `Navdata.t` = arrival - delays.navdata_s; `Frame.t` = arrival -
+delays.video_s: the estimated sample/capture time. Both arrivals are first
+de-jittered with the drone's own clock (`dronehold.link.dejitter`): the PaVE
+timestamp for frames, the time option for full-mode navdata (demo packets
+carry no time: their raw arrival is used). The estimate keeps the drone's
+sample spacing, equals the raw formula on average and is never after the
+arrival.
 
 Outbound, `datagrams_due(now)` (call it every `link.send_period_s`) returns
 the AT datagrams to send now, each also queued as `LinkBytes("at")` for
@@ -55,13 +52,12 @@ the AT datagrams to send now, each also queued as `LinkBytes("at")` for
 
 from __future__ import annotations
 
-import bisect
 import logging
 import math
-from collections import deque
 
 from dronehold.config import Settings
 from dronehold.errors import ProtocolError
+from dronehold.link.dejitter import DroneClock
 from dronehold.link.video import H264Decoder
 from dronehold.messages import COMMAND_KINDS, Command, Event, Frame, LinkBytes, Message, Navdata, OperatorRequest
 from dronehold.protocol import at, navdata as nd, pave
@@ -106,10 +102,8 @@ class LinkCore:
         self._state_t = -math.inf              # arrival of the newest navdata
         self._seen_navdata = False
         # video
-        self._offsets: deque[tuple[float, float]] = deque()   # (drone_ts_s, t_arrival - drone_ts_s)
-        self._sorted_offsets: list[float] = []
-        self._last_ts_ms: int | None = None
-        self._ts_unwrapped_ms = 0
+        self._video_clock = DroneClock(DEJITTER_WINDOW_S, wrap_s=2.0 ** 32 / 1000.0)    # PaVE ms, u32
+        self._navdata_clock = DroneClock(DEJITTER_WINDOW_S, wrap_s=2048.0)              # 11 bits of seconds
         self._last_frame_number: int | None = None
         self._last_resyncs = 0
         # command
@@ -225,7 +219,10 @@ class LinkCore:
         if pkt.wind is not None and math.isfinite(pkt.wind.speed_m_s):
             wind = pkt.wind.speed_m_s
         demo_mode = bool(pkt.state & nd.StateBits.NAVDATA_DEMO) or pkt.tags == [nd.Tag.DEMO]
-        return Navdata(t=t_arrival - self.settings.delays.navdata_s, seq=self._next_seq(), t_arrival=t_arrival,
+        arrival = t_arrival
+        if pkt.drone_time_s is not None:
+            arrival = min(t_arrival, self._navdata_clock.arrival(pkt.drone_time_s, t_arrival))
+        return Navdata(t=arrival - self.settings.delays.navdata_s, seq=self._next_seq(), t_arrival=t_arrival,
                        drone_seq=pkt.sequence, state=pkt.state, ctrl_state=d.ctrl_state,
                        battery_pct=max(0, min(100, d.battery_pct)),
                        roll_deg=d.phi_mdeg / 1000.0, pitch_deg=d.theta_mdeg / 1000.0,
@@ -241,36 +238,9 @@ class LinkCore:
         restart the timestamp window."""
         self.framer.reset()
         self.decoder.reset()
-        self._offsets.clear()
-        self._sorted_offsets.clear()
-        self._last_ts_ms = None
+        self._video_clock.reset()
         self._last_frame_number = None
         self._count("video_connections")
-
-    def _capture_time(self, ts_ms: int, t_arrival: float) -> float:
-        if self._last_ts_ms is None:
-            restart = True
-        else:
-            step = (ts_ms - self._last_ts_ms) & 0xFFFFFFFF
-            restart = step > DEJITTER_WINDOW_S * 1000.0     # also catches going backwards (huge step mod 2^32)
-            if not restart:
-                self._ts_unwrapped_ms += step
-        if restart:
-            self._offsets.clear()
-            self._sorted_offsets.clear()
-            self._ts_unwrapped_ms = ts_ms
-        self._last_ts_ms = ts_ms
-        ts_s = self._ts_unwrapped_ms / 1000.0
-        offset = t_arrival - ts_s
-        self._offsets.append((ts_s, offset))
-        bisect.insort(self._sorted_offsets, offset)
-        while self._offsets and self._offsets[0][0] < ts_s - DEJITTER_WINDOW_S:
-            _, old = self._offsets.popleft()
-            del self._sorted_offsets[bisect.bisect_left(self._sorted_offsets, old)]
-        s = self._sorted_offsets
-        n = len(s)
-        median = s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
-        return min(t_arrival, ts_s + median - self.settings.delays.video_s)
 
     def on_video(self, data: bytes, t_arrival: float) -> list[Message]:
         self._now = max(self._now, t_arrival)
@@ -291,7 +261,8 @@ class LinkCore:
             self._last_frame_number = header.frame_number
             errors_before = self.decoder.decode_errors
             image = self.decoder.decode(header, payload)
-            t_capture = self._capture_time(header.timestamp_ms, t_arrival)
+            t_capture = min(t_arrival, self._video_clock.arrival(header.timestamp_ms / 1000.0, t_arrival)
+                            - self.settings.delays.video_s)
             if image is None:
                 if self.decoder.decode_errors != errors_before:
                     self._count("video_decode_errors")
