@@ -138,15 +138,25 @@ class Tracker:
             # no pose yet: start from the first keyframe's view
             kf = next(iter(self.replica.keyframes.values()))
             priors.append(invert(kf.T_map_from_cam))
-        best: TrackResult | None = None
         timings = {"pyramid": t_pyr, "projection": 0.0, "search": 0.0, "pose": 0.0}
-        for i, T0 in enumerate(priors):
-            res = self._track_from(pyr, T0, timings, coarse=self._needs_coarse(T0))
-            res.relocalised = reloc and i >= len(priors) - 2 and prior_T_cam_from_map is None
-            if best is None or res.n_found > best.n_found or (best.quality == "lost" and res.quality != "lost"):
-                best = res
-            if res.quality != "lost":
-                break
+        best: TrackResult | None = None
+        if len(priors) > 2 or reloc:
+            # several candidate poses (lost, relocalising): screen them with the cheap
+            # coarse stage and run the fine stage only from the best one
+            screened = [(self._coarse(pyr, T0, timings), i) for i, T0 in enumerate(priors)]
+            (n_in, T_best, proj), i_best = max(screened, key=lambda s: s[0][0])
+            if n_in >= MIN_POINTS * 2:
+                best = self._fine(pyr, T_best, proj, True, timings)
+                best.relocalised = reloc and i_best >= (len(priors) - len(screened)) and i_best > 0
+            else:
+                best = TrackResult("lost", None, np.eye(6) * 1e6, 0, 0, np.zeros((0, 2)), corners)
+        else:
+            for T0 in priors:
+                res = self._track_from(pyr, T0, timings, coarse=self._needs_coarse(T0))
+                if best is None or res.n_found > best.n_found or (best.quality == "lost" and res.quality != "lost"):
+                    best = res
+                if res.quality != "lost":
+                    break
         assert best is not None
         best.timings_ms = timings
         if best.quality == "lost":
@@ -173,32 +183,54 @@ class Tracker:
 
     # ------------------------------------------------------------------ stages
     def _track_from(self, pyr: Pyramid, T: np.ndarray, timings: dict, coarse: bool = True) -> TrackResult:
-        s = self.s
-        corners = pyr.corners_per_level
         coarse_done = False
+        proj = None
+        if coarse:
+            n_in, T_c, proj_c = self._coarse(pyr, T, timings)
+            if n_in >= MIN_POINTS * 2:
+                T, proj, coarse_done = T_c, proj_c, True
+        if proj is None or not coarse_done:
+            t0 = time.thread_time()
+            proj = self._project(self.replica.candidates(invert(T)), T)
+            timings["projection"] += (time.thread_time() - t0) * 1e3
+        return self._fine(pyr, T, proj, coarse_done, timings)
+
+    def _coarse(self, pyr: Pyramid, T: np.ndarray, timings: dict):
+        """Coarse stage from prior T: (inliers, refined T, projection with the refined T).
+        Inliers 0 (and T unchanged) when there are too few coarse-level points or matches."""
+        s = self.s
         t0 = time.thread_time()
         cand = self.replica.candidates(invert(T))
         proj = self._project(cand, T)
         timings["projection"] += (time.thread_time() - t0) * 1e3
-        if coarse and s.coarse_points > 0 and len(proj.slots) and self.levels > 1:
-            coarse_level = max(1, self.levels - 2)
-            idx = np.flatnonzero(proj.level >= coarse_level)
-            if len(idx) >= MIN_POINTS * 2:
-                if len(idx) > s.coarse_points:
-                    idx = np.sort(self.rng.choice(idx, s.coarse_points, replace=False))
-                t0 = time.thread_time()
-                m_slots, m_uv, m_lv, _ = self._search(pyr, proj, idx, s.coarse_radius_px)
-                timings["search"] += (time.thread_time() - t0) * 1e3
-                if len(m_slots) >= MIN_POINTS * 2:
-                    t0 = time.thread_time()
-                    res = optimise_pose(self.camera, T, self.replica.xyz[m_slots], m_uv, m_lv, iterations=8)
-                    timings["pose"] += (time.thread_time() - t0) * 1e3
-                    if (res.weights > 0).sum() >= MIN_POINTS * 2:
-                        T = res.T_cam_from_map
-                        coarse_done = True
-                        t0 = time.thread_time()
-                        proj = self._project(cand, T)
-                        timings["projection"] += (time.thread_time() - t0) * 1e3
+        if s.coarse_points <= 0 or self.levels < 2 or len(proj.slots) == 0:
+            return 0, T, proj
+        coarse_level = max(1, self.levels - 2)
+        idx = np.flatnonzero(proj.level >= coarse_level)
+        if len(idx) < MIN_POINTS * 2:
+            return 0, T, proj
+        if len(idx) > s.coarse_points:
+            idx = np.sort(self.rng.choice(idx, s.coarse_points, replace=False))
+        t0 = time.thread_time()
+        m_slots, m_uv, m_lv, _ = self._search(pyr, proj, idx, s.coarse_radius_px)
+        timings["search"] += (time.thread_time() - t0) * 1e3
+        if len(m_slots) < MIN_POINTS * 2:
+            return 0, T, proj
+        t0 = time.thread_time()
+        res = optimise_pose(self.camera, T, self.replica.xyz[m_slots], m_uv, m_lv, iterations=8)
+        timings["pose"] += (time.thread_time() - t0) * 1e3
+        n_in = int((res.weights > 0).sum())
+        if n_in < MIN_POINTS * 2:
+            return 0, T, proj
+        t0 = time.thread_time()
+        proj = self._project(cand, res.T_cam_from_map)
+        timings["projection"] += (time.thread_time() - t0) * 1e3
+        return n_in, res.T_cam_from_map, proj
+
+    def _fine(self, pyr: Pyramid, T: np.ndarray, proj: "_Projection", coarse_done: bool, timings: dict) -> TrackResult:
+        """Fine stage: up to fine_points over all levels, final pose, quality."""
+        s = self.s
+        corners = pyr.corners_per_level
         n = len(proj.slots)
         if n < MIN_POINTS:
             return TrackResult("lost", T, np.eye(6) * 1e6, 0, n, np.zeros((0, 2)), corners)
