@@ -172,3 +172,11 @@ def test_view_deduplicates_events():
     assert texts.count("failsafe stale_state ON") == 1
     v.on_message(Event(t=4.0, source="mapper", kind="keyframe", text="keyframe 7 added"), 0.4)
     assert v.log[-1].text == "keyframe: keyframe 7 added" and v.log[-1].source == "mapper"
+
+
+def test_no_state_yet_draws_no_drone_and_blanks_the_attitude():
+    tel = Telemetry(mode="MANUAL", flight_state="landed", battery_pct=80, link_ok=True)   # EKF not publishing yet
+    plain = render_trajectory(W, H, tel).plain
+    assert not _find(plain, ARROWS) and "no position estimate" in plain and _find(plain, "□")
+    ind = render_indicators(42, tel).plain
+    assert "no state estimate" in ind and "80 %" in ind and "0.00 m" not in ind and "+0.0°" not in ind

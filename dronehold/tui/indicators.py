@@ -103,6 +103,7 @@ def render_indicators(width: int, tel: Telemetry | None, rate_hz: float = 0.0) -
             lines.append(t)
         return Text("\n").join(lines)
 
+    has_state = isinstance(tel.state, dict) and bool(tel.state)   # the EKF may not have published yet
     roll, pitch = state_value(tel, "roll_deg"), state_value(tel, "pitch_deg")
     yaw, z, vz = state_value(tel, "yaw_deg"), state_value(tel, "z"), state_value(tel, "vz")
     v_right, v_forward = body_velocity(tel)
@@ -112,27 +113,36 @@ def render_indicators(width: int, tel: Telemetry | None, rate_hz: float = 0.0) -
     _field(t, "  ", tel.flight_state, Style(bold=True))
     lines.append(t)
 
-    t = Text()
-    _field(t, "roll  ", f"{roll:+5.1f}° ")
-    t.append_text(bar(bar_w, roll / MAX_TILT_DEG, v_right / MAX_SPEED_M_S, "L", "R"))
-    _field(t, " v ", f"{v_right:+.2f}")
-    lines.append(t)
+    if has_state:
+        t = Text()
+        _field(t, "roll  ", f"{roll:+5.1f}° ")
+        t.append_text(bar(bar_w, roll / MAX_TILT_DEG, v_right / MAX_SPEED_M_S, "L", "R"))
+        _field(t, " v ", f"{v_right:+.2f}")
+        lines.append(t)
+
+        t = Text()
+        _field(t, "pitch ", f"{pitch:+5.1f}° ")
+        # seed: forward tilt (pitch < 0) and forward speed point the indicator left
+        t.append_text(bar(bar_w, pitch / MAX_TILT_DEG, -v_forward / MAX_SPEED_M_S, "F", "B"))
+        _field(t, " v ", f"{v_forward:+.2f}")
+        lines.append(t)
+
+        t = Text()
+        _field(t, "yaw   ", f"{yaw % 360.0:5.1f}° ")
+        t.append_text(compass_tape(bar_w + 2, yaw))
+        lines.append(t)
+    else:
+        for label in ("roll  ", "pitch ", "yaw   "):
+            t = Text(label, LABEL)
+            t.append("-- (no state estimate yet)" if label == "roll  " else "--", BLANK)
+            lines.append(t)
 
     t = Text()
-    _field(t, "pitch ", f"{pitch:+5.1f}° ")
-    # seed: forward tilt (pitch < 0) and forward speed point the indicator left
-    t.append_text(bar(bar_w, pitch / MAX_TILT_DEG, -v_forward / MAX_SPEED_M_S, "F", "B"))
-    _field(t, " v ", f"{v_forward:+.2f}")
-    lines.append(t)
-
-    t = Text()
-    _field(t, "yaw   ", f"{yaw % 360.0:5.1f}° ")
-    t.append_text(compass_tape(bar_w + 2, yaw))
-    lines.append(t)
-
-    t = Text()
-    _field(t, "alt   ", f"{z:5.2f} m")
-    _field(t, " vz ", f"{vz:+.2f}")
+    if has_state:
+        _field(t, "alt   ", f"{z:5.2f} m")
+        _field(t, " vz ", f"{vz:+.2f}")
+    else:
+        _field(t, "alt   ", "--", BLANK)
     battery = tel.battery_pct
     _field(t, "  bat ", f"{battery:3d} %", WARN if battery <= 20 else Style(color="green"))
     lines.append(t)
@@ -146,10 +156,13 @@ def render_indicators(width: int, tel: Telemetry | None, rate_hz: float = 0.0) -
     lines.append(t)
 
     t = Text()
-    scale = state_value(tel, "scale", 1.0)
-    conf = state_value(tel, "scale_confidence", 0.0)
-    _field(t, "scale ", f"{scale:.3f} m/unit")
-    _field(t, "  conf ", f"{conf * 100:.0f} %")
+    if has_state:
+        scale = state_value(tel, "scale", 1.0)
+        conf = state_value(tel, "scale_confidence", 0.0)
+        _field(t, "scale ", f"{scale:.3f} m/unit")
+        _field(t, "  conf ", f"{conf * 100:.0f} %")
+    else:
+        _field(t, "scale ", "--", BLANK)
     lines.append(t)
 
     t = Text()

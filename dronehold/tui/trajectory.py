@@ -146,7 +146,8 @@ def render_trajectory(width: int, height: int, tel: Telemetry | None, status: st
     holds = _pairs(tel.hold_history)
     x, y = state_value(tel, "x"), state_value(tel, "y")
     yaw = state_value(tel, "yaw_deg")
-    marks = trail + holds + [(x, y)]
+    has_state = isinstance(tel.state, dict) and bool(tel.state)   # the EKF may not have published yet
+    marks = trail + holds + ([(x, y)] if has_state else [])
     if len(tel.hold_point) >= 2:
         marks.append((tel.hold_point[0], tel.hold_point[1]))
     if len(tel.waypoint) >= 2:
@@ -165,7 +166,11 @@ def render_trajectory(width: int, height: int, tel: Telemetry | None, status: st
         grid.plot(tel.waypoint[0], tel.waypoint[1], "◇", STYLE_WAYPOINT)
     if len(tel.hold_point) >= 2:
         grid.plot(tel.hold_point[0], tel.hold_point[1], "H", STYLE_HOLD_NOW)
-    grid.plot(x, y, heading_arrow(yaw), STYLE_DRONE)
+    if has_state:
+        grid.plot(x, y, heading_arrow(yaw), STYLE_DRONE)
+    else:
+        note = " no position estimate "[:width]
+        grid.text_at(max((width - len(note)) // 2, 0), max(grid.cy - 2, 0), note, STYLE_STALE)
     grid.text_at(0, 0, "+y", Style(dim=True))   # which way is up (world +y)
 
     text = grid.to_text()
