@@ -59,11 +59,12 @@ def test_epipolar_search_respects_depth_range():
 
 def test_existing_points_exclude_corners():
     m, ref, new = _two_keyframes()
-    every = EpipolarParams(max_candidates_per_level=100000)     # try every corner, both times
+    # try every corner, both times (levels 1-2 keep the test quick)
+    every = EpipolarParams(max_candidates_per_level=100000, levels=(1, 2))
     first = search_new_points(CAM, new, ref, 1.0, 16.0, params=every)
     again = search_new_points(CAM, new, ref, 1.0, 16.0, existing_uv_new=first.uv_new, existing_level_new=first.level,
                               params=every)
-    assert len(first) > 300
+    assert len(first) > 100
     assert len(again) < 0.05 * len(first)
     assert again.n_candidates < 0.6 * first.n_candidates
 

@@ -26,7 +26,7 @@ from dronehold.vision.pyramid import from_level, to_level
 
 @dataclass
 class AssociationParams:
-    radius_px: float = 6.0              # search radius around the prediction, level pixels
+    radius_px: float = 4.0              # search radius around the prediction, level pixels (the tracker pose is close)
     max_ssd_per_pixel: float = 500.0
     border_px: float = 6.0              # predictions closer than this to the border are skipped (level pixels)
 
@@ -71,10 +71,12 @@ def find_points(camera: Camera, m: Map, kf: MapKeyframe, point_ids: list[int],
         # reference patches warped into this keyframe's view
         warps = np.empty((len(sel), 2, 2))
         templates = np.empty((len(sel), PATCH_SIZE + 2, PATCH_SIZE + 2), np.float32)
-        for src in np.unique([pts[i].source_kf for i in sel]):
-            group = np.array([k for k, i in enumerate(sel) if pts[i].source_kf == src])
-            skf = m.keyframes[src]
-            uv_src = np.array([pts[sel[k]].uv for k in group])
+        src_of = np.array([pts[i].source_kf for i in sel], np.int64)
+        uv_of = np.array([pts[i].uv for i in sel], float)
+        for src in np.unique(src_of):
+            group = np.flatnonzero(src_of == src)
+            skf = m.keyframes[int(src)]
+            uv_src = uv_of[group]
             du, dv = patch_plane_steps(camera, uv_src, skf.T_map_from_cam, X[sel[group]])
             A = affine_warps(camera, T, X[sel[group]], du, dv)               # source -> this keyframe
             det = np.linalg.det(A)

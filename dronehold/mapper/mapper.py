@@ -173,8 +173,9 @@ class MapMaker:
         # re-find the points the neighbouring keyframes see
         candidates = sorted(set().union(*(m.keyframes[i].points for i in neighbours)))
         found = find_points(self.camera, m, kf, candidates, self.assoc_params)
-        for pid, uv, lv in zip(found.point_ids, found.uv, found.level):
-            m.add_observation(int(pid), kf.id, uv, int(lv))
+        found_xy = self.camera.unproject(found.uv)[:, :2] if len(found.uv) else np.zeros((0, 2))
+        for pid, uv, lv, xy in zip(found.point_ids, found.uv, found.level, found_xy):
+            m.add_observation(int(pid), kf.id, uv, int(lv), xy)
             m.points[int(pid)].n_found += 1
         for pid in found.missed_ids:
             m.points[int(pid)].n_missed += 1
@@ -304,6 +305,7 @@ class MapMaker:
     def _cull(self, point_ids: list[int]) -> None:
         m = self.map
         assert m is not None
+        depth_row = {k: kf.T_cam_from_map[2] for k, kf in m.keyframes.items()}   # z of a map point in each camera
         for pid in point_ids:
             pt = m.points.get(pid)
             if pt is None:
@@ -312,8 +314,8 @@ class MapMaker:
             bad |= pt.n_missed >= MAX_MISSES and pt.n_found < 0.5 * pt.n_missed
             if not bad:
                 for kid in pt.obs:
-                    T = m.keyframes[kid].T_cam_from_map
-                    if T[2, :3] @ pt.xyz + T[2, 3] <= 0:
+                    row = depth_row[kid]
+                    if row[:3] @ pt.xyz + row[3] <= 0:
                         bad = True
                         break
             if bad:
