@@ -242,3 +242,32 @@ def test_link_io_unreachable_drone_is_reported_not_fatal():
     assert "video_connect_failed" in names and "navdata_unreachable" in names
     assert st["at_datagrams"] > 5 and st["io_video_connect_failed"] >= 2 and not st["ready"]
     assert stop_s < 3.0
+
+
+def test_link_io_survives_a_core_bug_and_bounds_its_queue(monkeypatch):
+    from dronehold.link import io as link_io
+    s = Settings().replace(drone={"host": "127.0.0.1", "at_port": _free_port(socket.SOCK_DGRAM),
+                                  "navdata_port": _free_port(socket.SOCK_DGRAM),
+                                  "video_port": _free_port(socket.SOCK_STREAM)})
+    link = LinkIO(s)
+    calls = {"n": 0}
+    real = link.core.datagrams_due
+
+    def flaky(now):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise RuntimeError("boom")
+        return real(now)
+
+    link.core.datagrams_due = flaky
+    monkeypatch.setattr(link_io, "MAX_QUEUED", 20)
+    link.start()
+    try:
+        assert wait_for(lambda: calls["n"] >= 30, 5.0)
+        st = link.stats()
+    finally:
+        link.stop()
+    msgs = link.poll(0)
+    assert st["io_internal_error"] == 1 and st["at_datagrams"] >= 28         # the send thread kept going
+    assert len(msgs) <= 20 and st["io_queue_dropped"] > 0                    # nobody polled: bounded
+    assert isinstance(msgs[-1], LinkBytes)                                   # the newest are kept

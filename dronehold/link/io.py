@@ -37,6 +37,7 @@ NAVDATA_INIT_PERIOD_S = 0.1        # resend the init bytes this often while navd
 VIDEO_IDLE_S = 2.0                 # a connected video socket silent this long is replaced
 RECV_TIMEOUT_S = 0.05
 SEND_PERIOD_HISTORY = 2000         # send intervals kept for stats()
+MAX_QUEUED = 20000                 # messages kept for poll(); older ones are dropped (and counted) beyond this
 
 
 class LinkIO:
@@ -128,12 +129,31 @@ class LinkIO:
 
     # ----------------------------------------------------------------- helpers
 
+    def _core_call(self, fn, *args, default):
+        """One call into the core under the lock. A bug in the core must not
+        silently kill a socket thread: it is logged with its traceback,
+        counted and reported, and the thread goes on."""
+        try:
+            with self._lock:
+                return fn(*args)
+        except Exception as exc:   # noqa: BLE001 - last line of defence of a socket thread
+            log.exception("link: internal error in %s", getattr(fn, "__name__", fn))
+            self._trouble("internal_error", f"internal error in LinkCore.{getattr(fn, '__name__', fn)}: "
+                          f"{type(exc).__name__}: {exc}", "error")
+            return default
+
     def _emit(self, msgs: list[Message]) -> None:
         if not msgs:
             return
         with self._cond:
             self._queue.extend(msgs)
+            overflow = len(self._queue) - MAX_QUEUED
+            for _ in range(max(0, overflow)):
+                self._queue.popleft()          # nobody polls: keep the newest, count the loss
             self._cond.notify_all()
+        if overflow > 0:
+            with self._stats_lock:
+                self._counts["queue_dropped"] = self._counts.get("queue_dropped", 0) + overflow
 
     def _inc(self, name: str) -> int:
         with self._stats_lock:
@@ -168,9 +188,8 @@ class LinkIO:
                 break
             self._wake.clear()
             now = time.monotonic()
-            with self._lock:
-                datagrams = self.core.datagrams_due(now)
-                outputs = self.core.drain_outputs()
+            datagrams = self._core_call(self.core.datagrams_due, now, default=[])
+            outputs = self._core_call(self.core.drain_outputs, default=[])
             for dgram in datagrams:
                 try:
                     self._at_sock.sendto(dgram, target)
@@ -253,9 +272,7 @@ class LinkIO:
                 silent_reported = False
                 self._trouble("navdata_restored", "navdata arriving again", "info", active=False)
             self._navdata_last_t = t_arrival
-            with self._lock:
-                msgs = self.core.on_navdata(data, t_arrival)
-            self._emit(msgs)
+            self._emit(self._core_call(self.core.on_navdata, data, t_arrival, default=[]))
         if sock is not None:
             sock.close()
 
@@ -300,9 +317,7 @@ class LinkIO:
                     reason = "the drone closed the video connection"
                     break
                 last_data = t_arrival = time.monotonic()
-                with self._lock:
-                    msgs = self.core.on_video(data, t_arrival)
-                self._emit(msgs)
+                self._emit(self._core_call(self.core.on_video, data, t_arrival, default=[]))
             sock.close()
             self._video_connected = False
             if self._running.is_set():
