@@ -8,6 +8,9 @@
 # be drawn (start square and the drone's heading arrow).
 #
 # usage: tools/tui_tmux_check.sh [WAIT_SECONDS]   (exit 0 = pass; prints the captured screens)
+#        DRONEHOLD_TUI_CHECK_PARTS=1 tools/tui_tmux_check.sh   (no demo: `dronehold sim` on free
+#        ports + `dronehold daemon`; DRONEHOLD_TUI_CHECK_DAEMON_ARGS adds daemon options, e.g.
+#        "--stages link,ekf,controller,api")
 # Everything runs in a private runtime directory, so it does not touch a daemon
 # you may have running. Needs tmux. tests/test_tui_tmux.py runs it when tmux and
 # the demo exist.
@@ -30,6 +33,7 @@ cleanup() {
         for _ in $(seq 50); do kill -0 "$DEMO_PID" 2>/dev/null || break; sleep 0.1; done
         kill -KILL "$DEMO_PID" 2>/dev/null
     fi
+    if [ -n "$SIM_PID" ]; then kill -TERM "$SIM_PID" 2>/dev/null; sleep 0.5; kill -KILL "$SIM_PID" 2>/dev/null; fi
     rm -rf "$WORK"
 }
 trap cleanup EXIT
@@ -37,7 +41,7 @@ trap cleanup EXIT
 fail() {
     echo "FAIL: $*"
     echo "---- last screen ----"; tmux capture-pane -p -t "$SESSION" 2>/dev/null
-    echo "---- demo log (tail) ----"; tail -n 30 "$WORK/demo.log" 2>/dev/null
+    echo "---- demo/daemon log (tail) ----"; tail -n 30 "$WORK/demo.log" 2>/dev/null
     exit 1
 }
 
@@ -53,9 +57,31 @@ wait_screen() {
 
 command -v tmux >/dev/null || { echo "SKIP: tmux not installed"; exit 77; }
 
-echo "starting: dronehold demo --headless (runtime dir $RUNTIME_DIRECTORY)"
-"$PY" -m dronehold demo --headless >"$WORK/demo.log" 2>&1 &
-DEMO_PID=$!
+SIM_PID=""
+if [ "${DRONEHOLD_TUI_CHECK_PARTS:-0}" = "1" ]; then
+    # without the demo: `dronehold sim` on free ports + `dronehold daemon` pointed at it
+    read -r AT NAV VID CTL < <("$PY" - <<'PYEOF'
+import socket
+socks = [socket.socket(socket.AF_INET, kind) for kind in (socket.SOCK_DGRAM, socket.SOCK_DGRAM, socket.SOCK_STREAM, socket.SOCK_STREAM)]
+for s in socks:
+    s.bind(("127.0.0.1", 0))
+print(*[s.getsockname()[1] for s in socks])
+PYEOF
+)
+    echo "starting: dronehold sim (AT $AT, navdata $NAV, video $VID, config $CTL) + dronehold daemon"
+    "$PY" -m dronehold sim --at-port "$AT" --navdata-port "$NAV" --video-port "$VID" --control-port "$CTL" \
+        --seed 1 >"$WORK/sim.log" 2>&1 &
+    SIM_PID=$!
+    sleep 1
+    "$PY" -m dronehold daemon --set drone.at_port="$AT" --set drone.navdata_port="$NAV" \
+        --set drone.video_port="$VID" --set drone.control_port="$CTL" ${DRONEHOLD_TUI_CHECK_DAEMON_ARGS:-} \
+        >"$WORK/demo.log" 2>&1 &
+    DEMO_PID=$!
+else
+    echo "starting: dronehold demo --headless (runtime dir $RUNTIME_DIRECTORY)"
+    "$PY" -m dronehold demo --headless >"$WORK/demo.log" 2>&1 &
+    DEMO_PID=$!
+fi
 
 deadline=$((SECONDS + WAIT))
 until "$PY" -m dronehold status --timeout 0.5 >/dev/null 2>&1; do
