@@ -9,8 +9,7 @@ an argument (`t_arrival`, `now`).
 
 Inbound:
 - `on_navdata(datagram, t_arrival)` -> `LinkBytes("navdata")` for the
-  recorder, then a `Navdata` (SI units, degrees; t = t_arrival -
-  delays.navdata_s) unless the packet is malformed, fails its checksum, is
+  recorder, then a `Navdata` (SI units, degrees; t below) unless the packet is malformed, fails its checksum, is
   older than or equal to the last one (a jump back by more than
   `SEQUENCE_RESET_GAP` is a drone restart and is accepted), or is a bootstrap
   packet (state only: it feeds the config handshake and the watchdog).
@@ -43,11 +42,14 @@ the AT datagrams to send now, each also queued as `LinkBytes("at")` for
   back to bootstrap;
 - one-shot FTRIM / CALIB;
 - REF with the flying level, and the current PCMD every time, so the drone's
-  watchdog never fires. A take-off while the drone is in emergency first
-  sends REF with bit 8 (take-off bit low) until the emergency clears, so the
-  take-off level that follows is a rising edge. The PCMD is hover (flag 0) until a "move" Command
+  watchdog never fires. The PCMD is hover (flag 0) until a "move" Command
   arrives and whenever the newest Command is older than
-  `link.command_stale_s`.
+  `link.command_stale_s`. A take-off while the drone is in emergency first
+  sends REF with bit 8 (take-off bit low) until the emergency clears, so the
+  take-off level that follows is a rising edge.
+
+`on_message` returns the Events a command causes; `urgent` is set after an
+emergency so the caller sends at once instead of at the next period.
 """
 
 from __future__ import annotations
