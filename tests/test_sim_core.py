@@ -156,8 +156,7 @@ def test_com_watchdog_hover_then_land():
 
 
 def test_latencies_within_their_ranges():
-    d = _drone(video=True)
-    d.video_fps = 15
+    d = _drone(video=True, video_fps=15)
     p = Pilot(d)
     p.configure(navdata_demo=True)
     p.wait(1.5)
@@ -225,8 +224,7 @@ def test_bad_input_is_counted_never_raised(garbage):
 
 
 def test_occlusion_and_dropouts():
-    d = _drone(video=True)
-    d.video_fps = 15
+    d = _drone(video=True, video_fps=15)
     p = Pilot(d)
     p.configure()
     d.occlude(1.0, 1.5)
@@ -240,3 +238,14 @@ def test_occlusion_and_dropouts():
     assert after[0].frame_type == pave.FRAME_IDR        # the stream restarts with an IDR
     nav_t = [pk.demo for t, pk in p.navdata]
     assert nav_t
+
+
+def test_codec_fps_config_sets_the_frame_rate():
+    d = _drone(video=True, video_fps=30)
+    p = Pilot(d)
+    p.wait(1.0)
+    p.send(p.enc.config("video:codec_fps", "15"))
+    p.wait(2.5)
+    ts = np.array([pave.parse_header(o.data).timestamp_ms / 1000.0 for o in p.video])
+    assert 27 <= np.sum(ts < 1.0) <= 30                   # 30 fps (1 % random drops)
+    assert 28 <= np.sum((ts >= 1.2) & (ts < 3.2)) <= 30   # then 15 fps

@@ -4,7 +4,8 @@ Prints render ms/frame per shipped scene (the camera moving through the scene),
 H.264 encode ms/frame, lockstep speed (simulated seconds per wall second, with
 and without video), and the CPU share of a real `dronehold sim` process at
 30 fps with full-mode navdata (200 Hz) and one video client, measured from the
-child's rusage. Figures only; nothing is asserted.
+child's rusage; and FAST-20 corner counts of each scene after H.264 next to the
+real drone's capture (`video-pave64.bin`, ~180). Figures only; nothing is asserted.
 """
 
 from __future__ import annotations
@@ -61,6 +62,52 @@ def bench_render(frames: int) -> dict:
     sizes = [len(enc.encode(img, i, i * 33)) for i, img in enumerate(room_imgs)]
     encode_ms = (time.perf_counter() - t0) / frames * 1e3
     return {"render_ms": res, "encode_ms": encode_ms, "bitrate_mbit_s": sum(sizes) * 8 * 30 / frames / 1e6}
+
+
+def _real_capture_frames() -> list[np.ndarray]:
+    """Decoded frames of the real drone's capture video-pave64.bin, if the shared data is here."""
+    import os
+    from pathlib import Path
+
+    import av
+
+    from dronehold.config import REPO_ROOT
+    from dronehold.protocol.pave import PaveFramer
+    env = os.environ.get("DRONEHOLD_SHARED")
+    for base in ([Path(env)] if env else []) + [REPO_ROOT.parent / "shared", Path("/work/shared")]:
+        f = base / "data" / "ardrone2" / "video-pave64.bin"
+        if f.exists():
+            codec = av.CodecContext.create("h264", "r")
+            frames = []
+            for h, payload in PaveFramer().feed(f.read_bytes()):
+                try:
+                    frames += [fr.to_ndarray(format="gray")[:360] for fr in codec.decode(av.Packet(payload))]
+                except av.error.InvalidDataError:
+                    pass   # P frames before the first IDR
+            return frames
+    return []
+
+
+def bench_fast_corners() -> dict:
+    """FAST-20 corners per frame: each scene rendered, H.264-encoded and decoded, vs the real capture."""
+    import av
+    import cv2
+    fast = cv2.FastFeatureDetector_create(20)
+    cam = Camera.from_settings(Settings().camera)
+    out = {}
+    real = _real_capture_frames()
+    if real:
+        out["real_capture"] = float(np.mean([len(fast.detect(f)) for f in real]))
+    for name in SCENES:
+        r = Renderer(Scene.load(SCENES_DIR / f"{name}.toml"), cam)
+        enc, dec = VideoEncoder(30), av.CodecContext.create("h264", "r")
+        counts = []
+        for i, T in enumerate(_poses(20)):
+            rec = enc.encode(r.render(T, noise_seed=i), i, i * 33)
+            for fr in dec.decode(av.Packet(rec[64:])):
+                counts.append(len(fast.detect(fr.to_ndarray(format="gray")[:360])))
+        out[name] = float(np.mean(counts))
+    return out
 
 
 def bench_lockstep(seconds: float) -> dict:
@@ -147,7 +194,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--seconds", type=float, default=8.0, help="length of the server CPU measurement")
     ap.add_argument("--no-server", action="store_true", help="skip the real-time server CPU measurement")
     args = ap.parse_args(argv)
-    res = {"render": bench_render(max(5, args.frames)), "lockstep_x_realtime": bench_lockstep(5.0)}
+    res = {"render": bench_render(max(5, args.frames)), "fast20_corners": bench_fast_corners(),
+           "lockstep_x_realtime": bench_lockstep(5.0)}
     if not args.no_server:
         res["server"] = bench_server_cpu(max(2.0, args.seconds))
     if args.json:
@@ -158,6 +206,8 @@ def main(argv: list[str]) -> int:
     for name, ms in r["render_ms"].items():
         print(f"  render {name:<9} {ms:6.1f} ms/frame")
     print(f"  H.264 encode     {r['encode_ms']:6.1f} ms/frame  ({r['bitrate_mbit_s']:.2f} Mbit/s at 30 fps)")
+    fc = res["fast20_corners"]
+    print("  FAST-20 corners  " + ", ".join(f"{k} {v:.0f}" for k, v in fc.items()) + "  (after H.264)")
     ls = res["lockstep_x_realtime"]
     print(f"  lockstep         {ls['no_video']:6.1f}x real time without video, {ls['with_video']:.1f}x with 30 fps video")
     if "server" in res:

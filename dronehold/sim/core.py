@@ -149,10 +149,25 @@ class SimDrone:
         self.video_fps = int(video_fps or settings.drone.video_fps)
         self._frame_number = 0
         self._next_capture_step = 0
+        self._capture_origin_step = 0        # capture k happens at origin + k / fps
+        self._captured_since_origin = 0
         self._was_video_dropout = False
         self.camera = Camera.from_settings(settings.camera)
         self._renderer = None
         self._encoder = None
+        self._config_version = 0
+
+    def _apply_video_config(self) -> None:
+        """video:codec_fps (15..30 on the real drone) changes the capture rate."""
+        try:
+            fps = int(self.firmware.config.get("video:codec_fps", self.video_fps))
+        except ValueError:
+            return
+        if 1 <= fps <= 30 and fps != self.video_fps:
+            self.video_fps = fps
+            # restart the capture clock at the next step
+            self._capture_origin_step, self._captured_since_origin = self._step + 1, 0
+            self._next_capture_step = self._step + 1
 
     @classmethod
     def from_scene_file(cls, path: str | Path, settings: Settings, seed: int = 0, **kw) -> "SimDrone":
@@ -304,6 +319,9 @@ class SimDrone:
         while fw.config_dump_requests:
             fw.config_dump_requests -= 1
             self._emit("control", self._latency("control", t, CONTROL_LATENCY_S), fw.config_text())
+        if fw.config_version != self._config_version:
+            self._config_version = fw.config_version
+            self._apply_video_config()
         self._run_disturbances(t)
         wind = self._wind_now()
         ground_z, _ = self.scene.floor_below(float(self.body.position_m[0]), float(self.body.position_m[1]))
@@ -319,7 +337,8 @@ class SimDrone:
         if self.video_enabled and self._step >= self._next_capture_step:
             self._capture(t)
             self._frame_number += 1
-            self._next_capture_step = round(self._frame_number / self.video_fps / DT_S)
+            self._captured_since_origin += 1
+            self._next_capture_step = self._capture_origin_step + round(self._captured_since_origin / self.video_fps / DT_S)
 
     # ------------------------------------------------------------------ navdata
 

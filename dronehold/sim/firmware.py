@@ -105,6 +105,7 @@ class Firmware:
         self.ref_emergency = False
         self.pcmd = (0, 0.0, 0.0, 0.0, 0.0)   # flag, roll, pitch, gaz, yaw in [-1, 1]
         self.config_dump_requests = 0
+        self.config_version = 0             # bumped by every CONFIG (the core re-reads video:codec_fps)
         self.ftrim_requests = 0
         self.calib_requests = 0
         self.counters = Counters()
@@ -228,6 +229,7 @@ class Firmware:
         if ":" not in key:
             raise ProtocolError(f"AT*CONFIG key {key!r} is not section:name")
         self.config[key] = value
+        self.config_version += 1
         if key == "general:navdata_demo":
             self.navdata_configured = True
         self.ack_pending = True
