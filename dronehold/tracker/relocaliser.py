@@ -3,9 +3,10 @@
 Every keyframe gets a thumbnail on arrival: the image shrunk to 40 pixels wide,
 blurred and made zero-mean. When the tracker has been lost for a few frames it
 asks `Relocaliser.candidates` for poses to try: the keyframes whose thumbnails
-match the current one best (zero-mean SSD), each corrected by the in-plane
-Euclidean alignment of the two thumbnails (cv2.findTransformECC) turned into a
-small camera rotation (image shift -> pan/tilt, image rotation -> roll). The
+match the current one best (zero-mean SSD), each corrected by the image shift
+between the two thumbnails (cv2.findTransformECC, translation only: on a 40-pixel
+thumbnail an in-plane rotation estimate is mostly noise, and a hovering drone
+barely rolls) turned into a small camera pan/tilt. The
 tracker then runs its normal two-stage tracking from each candidate and keeps
 the first that tracks.
 """
@@ -17,7 +18,7 @@ import math
 import cv2
 import numpy as np
 
-from dronehold.geometry import rot_x, rot_y, rot_z
+from dronehold.geometry import rot_x, rot_y
 
 THUMB_WIDTH = 40
 THUMB_BLUR_SIGMA = 1.5
@@ -57,21 +58,19 @@ class Relocaliser:
         return out
 
     def _rotation(self, kf_thumb: np.ndarray, cur_thumb: np.ndarray) -> np.ndarray:
-        """Camera rotation (current from keyframe) that best explains the in-plane
-        motion between the thumbnails; identity when the alignment fails."""
+        """Camera rotation (current from keyframe) that best explains the image shift
+        between the thumbnails; identity when the alignment fails."""
         W = np.eye(2, 3, dtype=np.float32)
         try:
             _, W = cv2.findTransformECC(kf_thumb.astype(np.float32), cur_thumb.astype(np.float32), W,
-                                        cv2.MOTION_EUCLIDEAN,
+                                        cv2.MOTION_TRANSLATION,
                                         (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 1e-4), None, 1)
         except cv2.error:
             return np.eye(3)
         # W maps keyframe thumbnail pixels to where they appear in the current one
-        c = np.array([(self.camera.cx + 0.5) / self.px_per_thumb - 0.5, (self.camera.cy + 0.5) / self.px_per_thumb - 0.5])
-        shift = (W[:, :2] @ c + W[:, 2] - c) * self.px_per_thumb         # level-0 pixels at the principal point
-        if not np.all(np.isfinite(shift)) or np.abs(shift).max() > self.camera.width:
+        shift = W[:, 2].astype(float) * self.px_per_thumb          # level-0 pixels
+        if not np.all(np.isfinite(shift)) or np.abs(shift).max() > self.camera.width / 2:
             return np.eye(3)
-        roll = math.atan2(float(W[1, 0]), float(W[0, 0]))
         pan = math.atan2(float(shift[0]), self.camera.fx)          # image moves right: camera turned about +y
         tilt = -math.atan2(float(shift[1]), self.camera.fy)        # image moves down: camera turned about -x
-        return rot_z(roll) @ rot_y(pan) @ rot_x(tilt)
+        return rot_y(pan) @ rot_x(tilt)

@@ -1,0 +1,157 @@
+"""The tracker on rendered sequences with known poses, through an occlusion, and on
+the real AR.Drone 2 capture."""
+
+import math
+
+import numpy as np
+import pytest
+
+from dronehold import config, geometry
+from dronehold.camera import camera_from_settings_or_file
+from dronehold.geometry import invert, so3_log
+from dronehold.messages import Event, Frame, VisualPose, decode, encode
+from dronehold.tracker.known_map import map_update_from_views, plane_depth_fn, scene_depth_fn
+from dronehold.tracker.relocaliser import Relocaliser
+from dronehold.tracker.replica import MapReplica
+from dronehold.tracker.stage import TrackerStage
+from dronehold.tracker.tracker import Tracker
+
+FPS = 30
+
+
+@pytest.fixture(scope="module")
+def room():
+    from dronehold.sim.render import Renderer
+    from dronehold.sim.scene import Scene
+
+    settings = config.Settings()
+    cam = camera_from_settings_or_file(settings)
+    scene = Scene.load(config.DEFAULT_CONFIG.parent / "scenes" / "room.toml")
+    renderer = Renderer(scene, cam)
+    kf_poses = [pose(0.0, 0.0, 1.0), pose(0.1, 0.0, 1.0)]
+    images = [renderer.render(T, noise_seed=900 + i) for i, T in enumerate(kf_poses)]
+    update = map_update_from_views(images, kf_poses, scene_depth_fn(scene, cam))
+    return settings, cam, scene, renderer, update
+
+
+def pose(x, y, z, yaw_deg=0.0, roll_deg=0.0, pitch_deg=0.0):
+    return geometry.T_world_from_cam(np.array([x, y, z]), math.radians(roll_deg), math.radians(pitch_deg),
+                                     math.radians(yaw_deg), 0.2)
+
+
+def errors(T_est_map_from_cam, T_true):
+    d = invert(T_true) @ T_est_map_from_cam
+    return float(np.linalg.norm(T_est_map_from_cam[:3, 3] - T_true[:3, 3])), math.degrees(np.linalg.norm(so3_log(d[:3, :3])))
+
+
+def test_tracks_a_rendered_flight_with_small_pose_error(room):
+    settings, cam, scene, renderer, update = room
+    replica = MapReplica(cam)
+    replica.apply(update)
+    tracker = Tracker(cam, replica, settings.tracker)
+    pos_err, rot_err = [], []
+    for i in range(75):
+        t = i / FPS
+        # sideways sweep of 20 cm with height, yaw, roll and pitch wobble (a drone moving about its hold point)
+        T = pose(0.2 * math.sin(0.8 * t), 0.08 * math.sin(0.6 * t), 1.0 + 0.05 * math.sin(1.3 * t),
+                 6 * math.sin(0.9 * t), 3 * math.sin(1.7 * t), 3 * math.sin(1.1 * t))
+        res = tracker.track(renderer.render(T, noise_seed=i))
+        assert res.quality != "lost", f"lost at frame {i} ({res.n_found}/{res.n_searched})"
+        e_p, e_r = errors(res.T_map_from_cam, T)
+        pos_err.append(e_p)
+        rot_err.append(e_r)
+        assert res.covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(res.covariance) > 0)
+        assert len(res.corners_per_level) == 4 and all(c > 0 for c in res.corners_per_level)
+    # the map is in world metres here, so no alignment is needed
+    assert np.median(pos_err) < 0.01 and max(pos_err) < 0.03
+    assert np.median(rot_err) < 0.3 and max(rot_err) < 1.0
+
+
+def test_occlusion_is_lost_then_relocalised_within_a_second(room):
+    settings, cam, scene, renderer, update = room
+    stage = TrackerStage(settings, cam)
+    stage.handle(update)
+    qualities, events, recovered_at = [], [], None
+    for i in range(int(4.5 * FPS)):
+        t = i / FPS
+        occluded = 1.0 <= t < 3.0
+        # while the lens is covered the drone drifts 12 cm right, 5 cm up and turns 6 degrees
+        a = min(max((t - 1.0) / 2.0, 0.0), 1.0)
+        T = pose(0.12 * a, 0.0, 1.0 + 0.05 * a, 6.0 * a)
+        img = renderer.render(T, noise_seed=i, occluded=occluded)
+        out = stage.handle(Frame(t=t, frame_number=i, width=cam.width, height=cam.height, image=img.tobytes()))
+        vp = next(m for m in out if isinstance(m, VisualPose))
+        events += [m.name for m in out if isinstance(m, Event)]
+        qualities.append(vp.quality)
+        if occluded and t > 1.1:
+            assert vp.quality == "lost" and vp.T_map_from_cam == []
+        if t >= 3.0 and vp.quality != "lost" and recovered_at is None:
+            recovered_at = t
+            e_p, _ = errors(np.array(vp.T_map_from_cam).reshape(4, 4), T)
+            assert e_p < 0.03
+        if not occluded and t < 1.0:
+            assert vp.quality == "good"
+    assert recovered_at is not None and recovered_at - 3.0 <= 1.0
+    assert "tracking_lost" in events and "tracking_recovered" in events
+    # good from the recovery to the end
+    assert all(q == "good" for q in qualities[int(recovered_at * FPS):])
+
+
+def test_relocaliser_turns_a_thumbnail_shift_into_the_right_rotation(room):
+    settings, cam, scene, renderer, update = room
+    replica = MapReplica(cam)
+    reloc = Relocaliser(cam)
+    replica.thumbnail_fn = reloc.thumbnail
+    replica.apply(update)
+    T_true = pose(0.0, 0.0, 1.0, 3.0, 0.0, 1.5)          # keyframe 0's place, turned 3 deg right, 1.5 deg pitch
+    cands = reloc.candidates(renderer.render(T_true, noise_seed=5), replica.keyframes)
+    assert cands and cands[0][0] in (0, 1)
+    kf_id, T_guess, _ = cands[0]
+    _, rot_guess = errors(T_guess, T_true)
+    _, rot_kf = errors(replica.keyframes[kf_id].T_map_from_cam, T_true)
+    assert rot_guess < 0.5 * rot_kf
+    assert reloc.candidates(np.full((cam.height, cam.width), 20, np.uint8), replica.keyframes) == []
+
+
+def _decode_capture(path):
+    import av
+
+    from dronehold.protocol.pave import PaveFramer
+
+    codec = av.CodecContext.create("h264", "r")
+    frames = []
+    for _header, payload in PaveFramer().feed(path.read_bytes()):
+        try:
+            for packet in codec.parse(payload):
+                frames += [f.to_ndarray(format="gray") for f in codec.decode(packet)]
+        except av.error.InvalidDataError:
+            continue          # P frames before the first IDR
+    try:
+        frames += [f.to_ndarray(format="gray") for f in codec.decode(None)]
+    except av.error.EOFError:
+        pass
+    return [np.ascontiguousarray(f[:360, :640]) for f in frames]
+
+
+def test_real_capture_tracks_a_plane_initialisation(ardrone_data, capsys):
+    settings = config.Settings()
+    cam = camera_from_settings_or_file(settings)
+    frames = _decode_capture(ardrone_data / "video-pave64.bin")
+    assert len(frames) >= 16 and frames[0].shape == (360, 640)
+    # a map from frame 0 with every corner assumed on a wall 2 m ahead (no ground truth)
+    update = map_update_from_views([frames[0]], [np.eye(4)], plane_depth_fn(cam, 2.0))
+    stage = TrackerStage(settings, cam)
+    stage.handle(update)
+    rows = []
+    for i, img in enumerate(frames[1:], start=1):
+        out = stage.handle(Frame(t=i / 15, frame_number=i, width=640, height=360, image=img.tobytes()))
+        vp = next(m for m in out if isinstance(m, VisualPose))
+        assert decode(encode(vp)) == vp
+        assert len(vp.corners_per_level) == 4 and vp.corners_per_level[0] > 50
+        rows.append((i, vp.quality, vp.n_found, vp.n_searched, vp.corners_per_level))
+    with capsys.disabled():
+        print("\nreal capture: frame quality found/searched corners_per_level")
+        for r in rows:
+            print(f"  {r[0]:2d} {r[1]:<5} {r[2]:4d}/{r[3]:<4d} {r[4]}")
+    # the drone barely moves in this excerpt: the plane map must hold on most frames
+    assert sum(1 for r in rows if r[1] != "lost") >= 0.8 * len(rows)
