@@ -43,7 +43,7 @@ from typing import Any
 
 from dronehold import config
 from dronehold.errors import DroneholdError
-from dronehold.messages import Command, PredictedState, VisualPose
+from dronehold.messages import Command, PredictedState, State, VisualPose
 
 VARIANTS = ("dronehold", "seed", "firmware")
 RETURN_BAND_M = 0.05
@@ -53,6 +53,7 @@ OCCLUSION_AT_S = 4.0            # occlusion profile: covered from hold + 4 s ...
 OCCLUSION_S = 2.0               # ... for 2 s
 TAKEOFF_TIMEOUT_S = 10.0
 INIT_STEP_M = 0.10              # the seed's initial translation, to the right
+INIT_ATTEMPTS = 3
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,7 @@ class Trace:
     t: list[float] = field(default_factory=list)
     xy: list[tuple[float, float]] = field(default_factory=list)
     vision_lost: list[bool] = field(default_factory=list)
+    est_err: list[float] = field(default_factory=list)    # |estimated xy - hold target xy| (what the controller sees)
     t_hold: float = 0.0
     t_push: float = 0.0
     ref_xy: tuple[float, float] = (0.0, 0.0)
@@ -113,6 +115,8 @@ class _Watch:
 
     def __init__(self) -> None:
         self.predicted: PredictedState | None = None
+        self.state: State | None = None
+        self.target: list[float] = []
         self.pose: VisualPose | None = None
         self.events: list[str] = []
         self.commands = 0
@@ -120,11 +124,14 @@ class _Watch:
     def __call__(self, msg: Any) -> None:
         if isinstance(msg, PredictedState):
             self.predicted = msg
+        elif isinstance(msg, State):
+            self.state = msg
         elif isinstance(msg, VisualPose):
             self.pose = msg
         elif isinstance(msg, Command):
             self.commands += 1
-        elif msg.TYPE == "event" and msg.kind in ("failsafe", "mode", "goto", "map", "error"):
+            self.target = msg.target
+        elif msg.TYPE == "event" and msg.kind != "gains":
             self.events.append(f"{msg.t:7.2f} {msg.source}:{msg.kind}:{msg.name}{'' if msg.active else ' off'} {msg.text}")
 
 
@@ -137,8 +144,22 @@ def _run_until(rt, t: float, cond=None, step_s: float = 0.1) -> bool:
     return cond() if cond is not None else True
 
 
+def _goto(rt, watch: _Watch, x: float, y: float, z: float, yaw_deg: float, tolerance_m: float = 0.02,
+          timeout_s: float = 5.0) -> bool:
+    """GOTO and wait until the estimate is within tolerance_m (tighter than the
+    controller's goto_tolerance_m: the seed's 10 cm step needs to be a real 10 cm)."""
+    rt.request("goto", x=x, y=y, z=z, yaw_deg=yaw_deg)
+
+    def there() -> bool:
+        p = watch.predicted
+        return p is not None and math.hypot(p.x - x, p.y - y) < tolerance_m and abs(p.vx) + abs(p.vy) < 0.05
+
+    return _run_until(rt, rt.now + timeout_s, there)
+
+
 def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: str, seed: int,
-        push_m: float, push_dir_deg: float, duration_s: float, stages=None) -> Trace:
+        push_m: float, push_dir_deg: float, duration_s: float, stages=None,
+        pre_push_s: float = PRE_PUSH_HOLD_S) -> Trace:
     """One flight of the experiment for one variant."""
     from dronehold.runtime.lockstep import Lockstep
     from dronehold.sim.core import SimDrone
@@ -161,20 +182,23 @@ def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: 
     if not _run_until(rt, rt.now + TAKEOFF_TIMEOUT_S, lambda: ctl.flying):
         raise DroneholdError(f"bench hold ({variant}): the drone did not take off within {TAKEOFF_TIMEOUT_S} s")
     _run_until(rt, rt.now + 2.0)
-    # the seed's map initialisation: keyframe, ~10 cm to the right, keyframe
-    rt.request("init_map")
-    p = watch.predicted
-    if p is None:
-        raise DroneholdError(f"bench hold ({variant}): no state estimate after take-off")
-    rt.request("goto", x=p.x + INIT_STEP_M, y=p.y, z=p.z, yaw_deg=p.yaw_deg)
-    _run_until(rt, rt.now + 4.0, lambda: ctl.mode.name == "HOLD")
-    if not vision_ok():
-        rt.request("keyframe")
-    trace.init_ok = _run_until(rt, rt.now + 5.0, vision_ok)
+    # the seed's map initialisation: keyframe, ~10 cm sideways, keyframe (retried
+    # from where the drone is, alternating right and left, if the mapper refuses)
+    for attempt in range(INIT_ATTEMPTS):
+        p = watch.predicted
+        if p is None:
+            raise DroneholdError(f"bench hold ({variant}): no state estimate after take-off")
+        rt.request("init_map")
+        step_m = INIT_STEP_M if attempt % 2 == 0 else -INIT_STEP_M
+        _goto(rt, watch, p.x + step_m, p.y, p.z, p.yaw_deg)
+        if not vision_ok():
+            rt.request("keyframe")
+        trace.init_ok = _run_until(rt, rt.now + 4.0, vision_ok)
+        if trace.init_ok:
+            break
     # fly back over the start to add keyframes, then hover without HOLD
     p = watch.predicted
-    rt.request("goto", x=p.x - INIT_STEP_M, y=p.y, z=p.z, yaw_deg=p.yaw_deg)
-    _run_until(rt, rt.now + 4.0, lambda: ctl.mode.name == "HOLD")
+    _goto(rt, watch, p.x - INIT_STEP_M, p.y, p.z, p.yaw_deg)
     rt.request("hold", on=False)
     _run_until(rt, rt.now + 2.0)
 
@@ -182,13 +206,16 @@ def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: 
     trace.t_hold = rt.now
     tr = rt.truth()
     trace.ref_xy = (float(tr.position_m[0]), float(tr.position_m[1]))
+    hold_target: list[float] = []
     if variant != "firmware":
         reply = rt.request("hold", on=True)
         if not reply.ok:
             raise DroneholdError(f"bench hold ({variant}): HOLD refused: {reply.error}")
+    elif watch.state is not None:
+        hold_target = [watch.state.x, watch.state.y]   # firmware: where the estimate was at "X"
     if profile.occlusion:
         drone.occlude(trace.t_hold + OCCLUSION_AT_S, trace.t_hold + OCCLUSION_AT_S + OCCLUSION_S)
-    trace.t_push = trace.t_hold + PRE_PUSH_HOLD_S
+    trace.t_push = trace.t_hold + pre_push_s
     pushed = False
     t_end = trace.t_push + duration_s
     while rt.now < t_end - 1e-9:
@@ -200,6 +227,8 @@ def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: 
         trace.t.append(rt.now)
         trace.xy.append((float(tr.position_m[0]), float(tr.position_m[1])))
         trace.vision_lost.append(watch.predicted is None or watch.predicted.vision == "lost")
+        st, tg = watch.state, (watch.target or hold_target)
+        trace.est_err.append(math.hypot(st.x - tg[0], st.y - tg[1]) if st is not None and tg else float("nan"))
     trace.cpu_s = time.process_time() - cpu0
     trace.sim_s = rt.now
     trace.compute = rt.compute_stats()
@@ -238,6 +267,21 @@ def figures(trace: Trace, push_dir_deg: float) -> dict[str, Any]:
     along = [(x - rx) * ux + (y - ry) * uy for _, _, (x, y) in post]
     out["overshoot_m"] = max(0.0, -min(along)) if along else None
     out["occlusion_max_m"] = max(occ) if occ else None
+    # the same two figures as the controller sees them (EKF estimate vs its target):
+    # the gap to the truth figures is estimation error (map drift, scale), not control
+    est_pre = [e for ti, e in zip(t, trace.est_err) if trace.t_hold + 1.0 <= ti < trace.t_push and e == e]
+    est_20 = [e for ti, e in zip(t, trace.est_err) if ti >= trace.t_push + 20.0 - 1e-9 and e == e]
+    out["est_rms_hold_m"] = math.sqrt(sum(e * e for e in est_pre) / len(est_pre)) if est_pre else None
+    out["est_dev_20s_m"] = est_20[0] if est_20 else None
+    # relative to where it actually held before the push (mean of the last 2 s): the
+    # push response alone, without the offset the map refinement put into the hold point
+    last2 = [xy for ti, xy in zip(t, trace.xy) if trace.t_push - 2.0 <= ti < trace.t_push]
+    if last2 and at20:
+        mx, my = sum(x for x, _ in last2) / len(last2), sum(y for _, y in last2) / len(last2)
+        x20, y20 = next(xy for ti, xy in zip(t, trace.xy) if ti >= trace.t_push + 20.0 - 1e-9)
+        out["dev_20s_vs_prepush_m"] = math.hypot(x20 - mx, y20 - my)
+    else:
+        out["dev_20s_vs_prepush_m"] = None
     hold_mask = [ti >= trace.t_hold for ti in t]
     out["vision_lost_s"] = SAMPLE_S * sum(1 for m, lost in zip(hold_mask, trace.vision_lost) if m and lost)
     out["cpu_s_per_sim_s"] = trace.cpu_s / trace.sim_s if trace.sim_s else None
@@ -250,7 +294,8 @@ def figures(trace: Trace, push_dir_deg: float) -> dict[str, Any]:
 
 def run_experiment(settings: config.Settings, scene_file: Path, profile: str = "calm", *, push_m: float = 0.2,
                    push_dir_deg: float = 90.0, duration_s: float = 25.0, seed: int = 1,
-                   variants: tuple[str, ...] = VARIANTS, stages=None) -> tuple[dict, list[Trace]]:
+                   variants: tuple[str, ...] = VARIANTS, stages=None,
+                   pre_push_s: float = PRE_PUSH_HOLD_S) -> tuple[dict, list[Trace]]:
     if profile not in PROFILES:
         raise DroneholdError(f"bench hold: unknown profile {profile!r} (one of {', '.join(PROFILES)})")
     if not scene_file.is_file():
@@ -259,7 +304,9 @@ def run_experiment(settings: config.Settings, scene_file: Path, profile: str = "
         raise DroneholdError(f"bench hold: --push must be in (0, 2] m, got {push_m}")
     if duration_s < 20.5:
         raise DroneholdError(f"bench hold: --duration must be at least 20.5 s (the figure is taken 20 s after the push), got {duration_s}")
-    traces = [fly(settings, scene_file, PROFILES[profile], v, seed, push_m, push_dir_deg, duration_s, stages)
+    if profile == "occlusion" and pre_push_s < OCCLUSION_AT_S + OCCLUSION_S + 3.0:
+        raise DroneholdError(f"bench hold: the occlusion profile needs >= {OCCLUSION_AT_S + OCCLUSION_S + 3.0} s before the push")
+    traces = [fly(settings, scene_file, PROFILES[profile], v, seed, push_m, push_dir_deg, duration_s, stages, pre_push_s)
               for v in variants]
     result = {"scene": scene_file.stem, "scene_file": str(scene_file), "profile": profile, "seed": seed,
               "push_m": push_m, "push_direction_deg": push_dir_deg, "duration_s": duration_s,
@@ -274,6 +321,8 @@ ROWS = (("dev_20s_m", "deviation 20 s after push", "m"), ("rms_hold_m", "RMS whi
         ("max_hold_m", "max while holding", "m"), ("peak_push_m", "peak after push", "m"),
         ("return_s", "back within 5 cm after", "s"), ("overshoot_m", "overshoot", "m"),
         ("occlusion_max_m", "max around 2 s occlusion", "m"), ("vision_lost_s", "vision lost while holding", "s"),
+        ("dev_20s_vs_prepush_m", "dev 20 s after vs before push", "m"), ("est_rms_hold_m", "RMS as estimated (EKF)", "m"),
+        ("est_dev_20s_m", "dev 20 s after, as estimated", "m"),
         ("cpu_s_per_sim_s", "CPU s per simulated s", ""), ("map_points", "map points", ""))
 
 

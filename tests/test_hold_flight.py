@@ -1,0 +1,68 @@
+"""The seed's experiment in lockstep, in every shipped scene: take off, initialise
+the map, HOLD, push 20 cm, and the drone must be back near the hold point 20 s
+later (measured on the simulator's ground truth). The bound is the seed's
+result (8 cm); the real figures are in the README and `dronehold bench hold`."""
+
+from __future__ import annotations
+
+import pytest
+
+from dronehold.config import SCENES_DIR, Settings
+from dronehold.errors import DroneholdError
+from dronehold.runtime.bench_hold import figures, fly, PROFILES, run_experiment
+
+SCENES = sorted(SCENES_DIR.glob("*.toml"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scene_file", SCENES, ids=[p.stem for p in SCENES])
+def test_hold_after_push_within_seed_result(scene_file):
+    result, traces = run_experiment(Settings(), scene_file, "calm", push_m=0.2, duration_s=20.5, seed=1,
+                                    variants=("dronehold",), pre_push_s=6.0)
+    fig = result["variants"]["dronehold"]
+    assert fig["init_ok"], result["events"]["dronehold"]
+    assert fig["dev_20s_m"] is not None and fig["dev_20s_m"] < 0.08, fig
+    assert fig["vision_lost_s"] < 2.0, fig
+
+
+def test_bad_arguments_are_clear_errors():
+    s = Settings()
+    with pytest.raises(DroneholdError, match="profile"):
+        run_experiment(s, SCENES[0], "storm")
+    with pytest.raises(DroneholdError, match="no scene file"):
+        run_experiment(s, SCENES_DIR / "nope.toml")
+    with pytest.raises(DroneholdError, match="duration"):
+        run_experiment(s, SCENES[0], duration_s=5.0)
+    with pytest.raises(DroneholdError, match="push"):
+        run_experiment(s, SCENES[0], push_m=0.0)
+    assert set(PROFILES) == {"calm", "wind", "occlusion"}
+
+
+def test_figures_from_a_synthetic_trace():
+    from dronehold.runtime.bench_hold import SAMPLE_S, Trace
+
+    tr = Trace("dronehold", t_hold=0.0, t_push=10.0, ref_xy=(1.0, 2.0))
+    n = int(32.0 / SAMPLE_S)
+    for i in range(n):
+        t = i * SAMPLE_S
+        if t < 10.0:
+            dx = 0.01                                  # holding 1 cm off
+        elif t < 11.0:
+            dx = 0.2 * (t - 10.0)                      # pushed 20 cm along +x
+        elif t < 13.0:
+            dx = 0.2 - 0.15 * (t - 11.0)               # back, 10 cm past the point
+        else:
+            dx = -0.1 + 0.1 * min(1.0, (t - 13.0))     # and settled on it
+        tr.t.append(t)
+        tr.xy.append((1.0 + dx, 2.0))
+        tr.vision_lost.append(12.0 <= t < 12.5)
+        tr.est_err.append(abs(dx) / 2)
+    f = figures(tr, push_dir_deg=90.0)
+    assert f["rms_hold_m"] == pytest.approx(0.01) and f["max_hold_m"] == pytest.approx(0.01)
+    assert f["peak_push_m"] == pytest.approx(0.2, abs=0.005)
+    assert f["return_s"] == pytest.approx(1.0 + 0.15 / 0.15, abs=0.05)   # within 5 cm at t = 12.0
+    assert f["overshoot_m"] == pytest.approx(0.1, abs=0.005)
+    assert f["dev_20s_m"] == pytest.approx(0.0, abs=1e-9)
+    assert f["dev_20s_vs_prepush_m"] == pytest.approx(0.01, abs=1e-6)
+    assert f["vision_lost_s"] == pytest.approx(0.5, abs=SAMPLE_S + 1e-9)
+    assert f["est_rms_hold_m"] == pytest.approx(0.005)
