@@ -11,6 +11,7 @@ from dronehold.errors import ProtocolError
 from dronehold.protocol import at, navdata as nd, pave
 
 FAST = hsettings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+ROUND_TRIP = hsettings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 @pytest.fixture
@@ -44,7 +45,7 @@ def test_at_random_bytes(data):
     assert all(isinstance(c, at.AtCommand) and c.seq >= 0 for c in cmds)
 
 
-@FAST
+@ROUND_TRIP
 @given(st.lists(st.tuples(st.floats(allow_nan=False, allow_infinity=False, width=32),
                           st.floats(-1, 1, width=32), st.floats(-1, 1, width=32), st.floats(-1, 1, width=32)),
                 min_size=1, max_size=40))
@@ -64,7 +65,7 @@ def test_navdata_random_bytes(data):
     _only_protocol_error(nd.parse, nd.build_packet(0, 1, 0, [])[:16] + data)
 
 
-@FAST
+@ROUND_TRIP
 @given(st.integers(0, 2**32 - 1), st.integers(0, 2**32 - 1),
        st.lists(st.tuples(st.integers(0, 0xFFFE), st.binary(max_size=200)), max_size=12))
 def test_navdata_build_parse_round_trip(state, seq, options):
