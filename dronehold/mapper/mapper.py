@@ -30,6 +30,7 @@ from dronehold.mapper.ba import BAProblem, BAResult, BundleAdjuster
 from dronehold.mapper.epipolar import EpipolarParams, depth_range, search_new_points
 from dronehold.mapper.map import Map, MapKeyframe
 from dronehold.mapper.twoview import TwoViewParams, initialise_two_view
+from dronehold.vision.pyramid import shi_tomasi_scores
 
 # a point needs this many observations to stay in the map
 MIN_OBSERVATIONS = 2
@@ -70,6 +71,22 @@ class KeyframeReport:
     ba: BAResult | None
 
 
+def spread_corners(kf: MapKeyframe, max_corners: int, cell_px: int = 8) -> np.ndarray:
+    """Level-0 FAST corners of a keyframe, the strongest (Shi-Tomasi) per grid cell,
+    so the initial points cover the image instead of clustering on one poster."""
+    lv = kf.pyramid.levels[0]
+    c = lv.corners
+    if len(c) == 0:
+        return np.zeros((0, 2))
+    scores = shi_tomasi_scores(lv.image, c)
+    cell = (c[:, 1] // cell_px) * (lv.image.shape[1] // cell_px + 1) + c[:, 0] // cell_px
+    order = np.lexsort((-scores, cell))
+    first = np.r_[True, cell[order][1:] != cell[order][:-1]]
+    best = order[first]
+    best = best[np.argsort(-scores[best])][:max_corners]
+    return c[best].astype(float)
+
+
 class MapMaker:
     def __init__(self, camera: Camera, settings: Settings) -> None:
         self.camera = camera
@@ -107,9 +124,10 @@ class MapMaker:
     def initialise(self, img1: np.ndarray, img2: np.ndarray, t1: float = 0.0, t2: float = 0.0,
                    frame1: int = 0, frame2: int = 0) -> InitReport:
         """A new map from two views (raises twoview.InitError with the reason)."""
-        res = initialise_two_view(self.camera, img1, img2, self.ms.init_baseline_m, self.twoview_params)
         m = self._new_map()
         kf1 = m.add_keyframe(img1, np.eye(4), t1, frame1)
+        corners = spread_corners(kf1, self.twoview_params.max_corners)
+        res = initialise_two_view(self.camera, img1, img2, self.ms.init_baseline_m, self.twoview_params, corners1=corners)
         kf2 = m.add_keyframe(img2, invert(res.T_cam2_from_cam1), t2, frame2)
         xy1 = self.camera.unproject(res.uv1)[:, :2]
         xy2 = self.camera.unproject(res.uv2)[:, :2]

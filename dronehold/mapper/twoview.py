@@ -70,10 +70,15 @@ class TwoViewResult:
     median_flow_px: float
 
 
-def klt_matches(img1: np.ndarray, img2: np.ndarray, p: TwoViewParams | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Corners of img1 tracked into img2 by pyramidal KLT, forward-backward checked: (uv1, uv2)."""
+def klt_matches(img1: np.ndarray, img2: np.ndarray, p: TwoViewParams | None = None,
+                corners1: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Corners of img1 (`corners1`, else Shi-Tomasi corners) tracked into img2 by
+    pyramidal KLT, forward-backward checked: (uv1, uv2)."""
     p = p or TwoViewParams()
-    corners = cv2.goodFeaturesToTrack(img1, p.max_corners, p.corner_quality, p.corner_min_distance_px, blockSize=5)
+    if corners1 is not None:
+        corners = np.asarray(corners1, np.float32).reshape(-1, 1, 2)
+    else:
+        corners = cv2.goodFeaturesToTrack(img1, p.max_corners, p.corner_quality, p.corner_min_distance_px, blockSize=5)
     if corners is None or len(corners) < p.min_matches:
         n = 0 if corners is None else len(corners)
         raise InitError("few_corners", f"too few corners in the first keyframe ({n} < {p.min_matches}): point the camera at a textured scene")
@@ -133,15 +138,18 @@ def _refine(T21: np.ndarray, X1: np.ndarray, xy1: np.ndarray, xy2: np.ndarray, i
 
 def initialise_two_view(camera: Camera, img1: np.ndarray | None, img2: np.ndarray | None, baseline_m: float,
                         params: TwoViewParams | None = None,
-                        matches: tuple[np.ndarray, np.ndarray] | None = None) -> TwoViewResult:
-    """Relative pose and initial points from two views; raises InitError with the reason."""
+                        matches: tuple[np.ndarray, np.ndarray] | None = None,
+                        corners1: np.ndarray | None = None) -> TwoViewResult:
+    """Relative pose and initial points from two views; raises InitError with the reason.
+    `corners1`: the pixels of image 1 to track (the mapper passes FAST corners, which
+    the tracker's corner-based patch search can find again)."""
     p = params or TwoViewParams()
     if matches is None:
         if img1 is None or img2 is None:
             raise DroneholdError("initialise_two_view needs two images or a set of matches")
         if img1.shape != img2.shape:
             raise DroneholdError(f"the two init images differ in size: {img1.shape} vs {img2.shape}")
-        uv1, uv2 = klt_matches(img1, img2, p)
+        uv1, uv2 = klt_matches(img1, img2, p, corners1)
     else:
         uv1, uv2 = (np.asarray(m, float).reshape(-1, 2) for m in matches)
         if len(uv1) != len(uv2):
