@@ -358,3 +358,16 @@ def test_takeoff_in_emergency_resets_it_first():
     core2.on_navdata(demo_packet(1), 0.0)
     assert core2.on_message(Command(kind="takeoff"), now=0.01) == []
     assert [c.int_arg(0) for c in commands_of(core2.datagrams_due(0.02)) if c.name == "REF"] == [at.REF_TAKEOFF]
+
+
+def test_config_tries_are_not_used_up_while_navdata_is_silent():
+    s = Settings().replace(link={"ack_timeout_s": 0.1})
+    core = LinkCore(s)
+    drone = ToyDrone()
+    core.on_navdata(drone.packet(), 0.0)
+    configs = 0
+    for i in range(100):                           # 3 s without navdata: CONFIGs resent, none given up
+        configs += sum(c.name == "CONFIG" for c in commands_of(core.datagrams_due(0.03 * i)))
+    assert configs > 5 and core.stats()["config_failed"] == [] and not core.ready
+    run_handshake(core, drone, 3.0)                # navdata back: the handshake completes normally
+    assert core.ready and core.stats()["config_failed"] == []

@@ -37,7 +37,8 @@ the AT datagrams to send now, each also queued as `LinkBytes("at")` for
 - the startup configuration, one `AT*CONFIG` at a time with the handshake:
   send it, wait (<= `link.ack_timeout_s`, then resend) for the command-ACK
   bit in a navdata packet that arrived after the send, send `AT*CTRL=5`
-  until the bit clears, then the next key; `ready` once all are done. It
+  until the bit clears, then the next key (a key is given up after
+  `CONFIG_MAX_TRIES` unanswered sends while navdata was arriving); `ready` once all are done. It
   starts when the first navdata arrives and restarts when the drone falls
   back to bootstrap;
 - one-shot FTRIM / CALIB;
@@ -404,6 +405,10 @@ class LinkCore:
                 self._config_sent_t = now
             elif now - self._config_sent_t >= timeout:
                 key = self._config_queue[0][0]
+                if not fresh:
+                    # no navdata since the send: the drone may never have heard it; a silent
+                    # link must not use up the tries (resend, uncounted)
+                    self._config_tries -= 1
                 if self._config_tries >= CONFIG_MAX_TRIES:
                     self._config_failed.append(key)
                     self._config_queue.pop(0)
