@@ -135,3 +135,43 @@ def test_cli_reports_a_port_in_use(capsys):
                    "--control-port", "0", "--seconds", "0.1"])
     assert rc == 1 and f"port {port}" in capsys.readouterr().err
     taken.close()
+
+
+def test_truth_on_zmq_and_jsonl_and_video_reconnects(tmp_path):
+    import msgpack
+    import zmq
+    probe = socket.socket()
+    probe.bind(("127.0.0.1", 0))
+    zport = probe.getsockname()[1]
+    probe.close()
+    truth_file = tmp_path / "truth.jsonl"
+    drone = SimDrone(_scene(), Settings(), seed=1, video=True, video_fps=15)
+    srv = SimServer(drone, at_port=0, navdata_port=0, video_port=0, control_port=0,
+                    truth_endpoint=f"tcp://127.0.0.1:{zport}", truth_file=str(truth_file))
+    ctx = zmq.Context()
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"")
+    sub.setsockopt(zmq.RCVTIMEO, 3000)
+    sub.connect(f"tcp://127.0.0.1:{zport}")
+    th = threading.Thread(target=srv.serve, daemon=True)
+    th.start()
+    try:
+        msg = msgpack.unpackb(sub.recv())
+        assert {"t", "x", "y", "z", "roll", "pitch", "yaw", "ctrl_state", "flying"} <= set(msg)
+        for _ in range(2):     # connect, read some records, drop the connection, come back
+            s = _video_client(srv.ports["video"])
+            framer, records = PaveFramer(), []
+            end = time.monotonic() + 3.0
+            while len(records) < 5 and time.monotonic() < end:
+                records += framer.feed(s.recv(65536))
+            s.close()
+            assert len(records) >= 5
+    finally:
+        srv.stop()
+        th.join(5)
+        srv.close()
+        sub.close()
+        ctx.term()
+    import json
+    rows = [json.loads(line) for line in truth_file.read_text().splitlines()]
+    assert len(rows) > 10 and rows[-1]["t"] > rows[0]["t"]

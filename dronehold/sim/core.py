@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from dronehold import messages
-from dronehold.camera import Camera
+from dronehold.camera import camera_from_settings_or_file
 from dronehold.config import Settings
 from dronehold.errors import ProtocolError
 from dronehold.geometry import R_BODY_FROM_CAM, T_world_from_cam
@@ -146,16 +146,25 @@ class SimDrone:
         self._gust = np.zeros(2)
         self.reading: Reading = self.sensors.sample(self.body, 0.0, False)
         self.video_enabled = video
+        self.camera = camera_from_settings_or_file(settings)
         self.video_fps = int(video_fps or settings.drone.video_fps)
         self._frame_number = 0
         self._next_capture_step = 0
         self._capture_origin_step = 0        # capture k happens at origin + k / fps
         self._captured_since_origin = 0
         self._was_video_dropout = False
-        self.camera = Camera.from_settings(settings.camera)
         self._renderer = None
         self._encoder = None
+        if video:
+            self._make_camera()
         self._config_version = 0
+
+    def _make_camera(self) -> None:
+        # imported here: lockstep runs without video never load PyAV
+        from dronehold.sim.render import Renderer
+        from dronehold.sim.video import VideoEncoder
+        self._renderer = Renderer(self.scene, self.camera)
+        self._encoder = VideoEncoder(self.video_fps)
 
     def _apply_video_config(self) -> None:
         """video:codec_fps (15..30 on the real drone) changes the capture rate."""
@@ -403,10 +412,7 @@ class SimDrone:
             self._was_video_dropout = self._was_video_dropout or dropout
             return
         if self._renderer is None:
-            from dronehold.sim.render import Renderer
-            from dronehold.sim.video import VideoEncoder
-            self._renderer = Renderer(self.scene, self.camera)
-            self._encoder = VideoEncoder(self.video_fps)
+            self._make_camera()
         b = self.body
         w_body = np.array([b.pitch_rate, b.roll_rate, -b.yaw_rate])
         w_cam = R_BODY_FROM_CAM.T @ w_body
