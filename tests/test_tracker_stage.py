@@ -160,3 +160,47 @@ def test_bad_input_raises_project_errors(world):
     # still works afterwards
     assert of(st.handle(frame(renderer, pose(0.0), 0)), VisualPose)
     assert st.info()["frames"] == 1
+
+
+@pytest.mark.slow
+def test_with_the_mapper_stage_init_by_parallax_then_tracking(world):
+    """The handshake with the real MapperStage: init_map, slide right, auto second keyframe,
+    the mapper's first map, then good tracking whose motion follows the true motion
+    (in map units: the mapper assumes the init baseline was init_baseline_m)."""
+    from dronehold.mapper.stage import MapperStage
+    from dronehold.messages import decode, encode
+
+    settings, cam, scene, renderer = world
+    tracker, mapper = TrackerStage(settings, cam), MapperStage(settings, cam)
+
+    def route(msgs):
+        queue = list(msgs)
+        while queue:
+            m = decode(encode(queue.pop(0)))          # across the wire, as between processes
+            if isinstance(m, Keyframe):
+                queue += mapper.handle(m)
+            elif isinstance(m, (MapUpdate, Event)) and (not isinstance(m, Event) or m.source == "mapper"):
+                queue += tracker.handle(m)
+
+    req = OperatorRequest(t=0.0, action="init_map")
+    tracker.handle(req)
+    mapper.handle(req)
+    second_init_x = None
+    track = []
+    for i in range(100):
+        x = min(0.004 * i, 0.3)
+        out = tracker.handle(frame(renderer, pose(x), i))
+        if i > 0 and any(isinstance(m, Keyframe) and m.reason == "init" for m in out):
+            second_init_x = x
+        route(out)
+        route(mapper.tick(i / 30))
+        vp = of(out, VisualPose)[0]
+        if vp.map_points:
+            assert vp.quality == "good"
+            track.append((x, np.array(vp.T_map_from_cam).reshape(4, 4)[0, 3]))
+    assert second_init_x is not None and len(track) > 40
+    # map units per metre from the init baseline: the tracked x follows x_true * that
+    units_per_m = settings.mapper.init_baseline_m / second_init_x
+    xs = np.array(track)
+    pred = xs[:, 0] * units_per_m
+    assert np.max(np.abs(xs[:, 1] - pred)) < 0.3 * np.ptp(pred) + 0.01

@@ -98,11 +98,17 @@ def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs:
     sigma = sigma_min_px
     H = np.eye(6)
     it = 0
+
+    def evaluate(T_):
+        # camera-frame points, residuals (level pixels) and d(pixel)/d(X_cam) at pose T_
+        Xc_ = X @ T_[:3, :3].T + T_[:3, 3]
+        pred_, Jp_ = projection_jacobian(camera, Xc_)
+        r_ = np.nan_to_num((pred_ - uv_obs) * inv_scale[:, None], nan=1e6)
+        return Xc_, r_, Jp_
+
+    Xc, r, Jp = evaluate(T)
     for it in range(1, iterations + 1):
-        Xc = X @ T[:3, :3].T + T[:3, 3]
         front = Xc[:, 2] > 1e-6
-        pred, Jp = projection_jacobian(camera, Xc)
-        r = (pred - uv_obs) * inv_scale[:, None]         # (N, 2) in level pixels
         rn = np.linalg.norm(r, axis=1)
         sigma = tukey_sigma(rn[front], sigma_min_px)
         w = tukey_weights(rn, sigma) * front
@@ -116,16 +122,17 @@ def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs:
         J[:, 1, 3:] = np.cross(Xc, Jp[:, 1, :])
         J *= inv_scale[:, None, None]                    # (N, 2, 6)
         J2 = J.reshape(2 * n, 6)
-        w2 = np.repeat(w, 2)
-        Jw2 = J2 * w2[:, None]
+        Jw2 = J2 * np.repeat(w, 2)[:, None]
         H = Jw2.T @ J2
         g = Jw2.T @ r.reshape(-1)
         # Gauss-Newton step; Levenberg-Marquardt damping only when the step does not
         # lower the weighted cost (damping always would crawl along the weak
-        # translation/rotation direction of a far, nearly planar scene)
+        # translation/rotation direction of a far, nearly planar scene). The accepted
+        # evaluation is reused by the next iteration.
         cost0 = float((w * (r * r).sum(axis=1)).sum())
         lam = damping
         accepted = False
+        delta = np.zeros(6)
         for _ in range(4):
             Hd = H + (lam * np.diag(np.diag(H)) if lam > 0.0 else 0.0) + 1e-9 * np.trace(H) * np.eye(6)
             try:
@@ -133,17 +140,16 @@ def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs:
             except np.linalg.LinAlgError:
                 break
             T_new = se3_exp(delta) @ T
-            rn_ = (camera.project(X @ T_new[:3, :3].T + T_new[:3, 3]) - uv_obs) * inv_scale[:, None]
-            rn_ = np.nan_to_num(rn_, nan=1e6)
-            if float((w * (rn_ * rn_).sum(axis=1)).sum()) <= cost0 * (1.0 + 1e-9):
-                T = T_new
+            Xc_n, r_n, Jp_n = evaluate(T_new)
+            if float((w * (r_n * r_n).sum(axis=1)).sum()) <= cost0 * (1.0 + 1e-9):
+                T, Xc, r, Jp = T_new, Xc_n, r_n, Jp_n
                 accepted = True
                 break
             lam = max(lam * 10.0, 1e-3)
         if not accepted or np.abs(delta).max() < 1e-6:
             break
     # covariance: inverse information, scaled by the weighted residual variance (>= 0.5 px)
-    r = np.nan_to_num((camera.project(X @ T[:3, :3].T + T[:3, 3]) - uv_obs) * inv_scale[:, None], nan=0.0)
+    r = np.where(np.abs(r) < 1e5, r, 0.0)
     dof = max(2.0 * w.sum() - 6.0, 1.0)
     var = max(float((w * (r * r).sum(axis=1)).sum()) / dof, 0.25)
     try:

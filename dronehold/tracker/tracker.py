@@ -131,6 +131,7 @@ class Tracker:
         if sum(corners) < MIN_CORNERS:
             self._lost()
             return empty
+        n_own = len(priors)                   # priors before the relocaliser's
         if reloc:
             for _, T_map_from_cam, _ in self.relocaliser.candidates(pyr.levels[0].image, self.replica.keyframes):
                 priors.append(invert(T_map_from_cam))
@@ -147,7 +148,7 @@ class Tracker:
             (n_in, T_best, proj), i_best = max(screened, key=lambda s: s[0][0])
             if n_in >= MIN_POINTS * 2:
                 best = self._fine(pyr, T_best, proj, True, timings)
-                best.relocalised = reloc and i_best >= (len(priors) - len(screened)) and i_best > 0
+                best.relocalised = i_best >= n_own
             else:
                 best = TrackResult("lost", None, np.eye(6) * 1e6, 0, 0, np.zeros((0, 2)), corners)
         else:
