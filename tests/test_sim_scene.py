@@ -88,3 +88,19 @@ def test_disturbances_sorted_by_time():
                            {"type": "push", "t_s": 2.0, "distance_m": 0.2, "direction_deg": 90}]}
     scene = Scene.from_dict(raw)
     assert [d.kind for d in scene.disturbances] == ["push", "video_dropout"]
+
+
+def test_chessboard_scene_entry(tmp_path):
+    p = _write(tmp_path, "[scene]\nlight = 1.0\n[[chessboard]]\ncols = 7\nrows = 5\nsquare_m = 0.04\n"
+                         "centre_m = [0.2, 1.5, 1.0]\nyaw_deg = 15\n")
+    scene = Scene.load(p)
+    (board,) = scene.chessboards
+    assert board.pattern_size == (6, 4)
+    corners = board.corners_world()
+    assert corners.mean(axis=0) == pytest.approx([0.2, 1.5, 1.0], abs=1e-9)
+    # the printed side faces a viewer looking along heading 15 deg: board z = that direction
+    z = board.T_world_from_board[:3, 2]
+    assert z == pytest.approx([np.sin(np.radians(15)), np.cos(np.radians(15)), 0.0], abs=1e-9)
+    # rows run down, and neighbouring corners are one square apart
+    assert np.linalg.norm(corners[1] - corners[0]) == pytest.approx(0.04)
+    assert corners[6][2] < corners[0][2]

@@ -77,7 +77,7 @@ class Sensors:
     def flow_quality(self, body: Body) -> float:
         ground_z, texture_q = self.scene.floor_below(float(body.position_m[0]), float(body.position_m[1]))
         height = float(body.position_m[2]) - ground_z
-        light_q = min(1.0, self.scene.light / 0.25)
+        light_q = min(1.0, max(0.0, (self.scene.light - 0.05) / 0.2))   # the bottom camera needs some light
         height_q = 1.0 if 0.25 <= height <= 3.5 else 0.0
         return texture_q * light_q * height_q
 
