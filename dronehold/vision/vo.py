@@ -50,6 +50,7 @@ from dronehold.geometry import quat_from_R
 from dronehold.mapper.align import path_length, umeyama_sim3
 from dronehold.mapper.stage import MapperStage
 from dronehold.messages import Event, Frame, Keyframe, MapUpdate, Message, OperatorRequest, VisualPose
+from dronehold.tracker.stage import TrackerStage
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp", ".tif", ".tiff")
 
@@ -60,6 +61,7 @@ class VoResult:
     T_world_from_cam: list[np.ndarray] = field(default_factory=list)
     frame_index: list[int] = field(default_factory=list)
     frames: int = 0
+    before_map: int = 0                                       # frames before the first map (not tracked)
     good: int = 0
     bad: int = 0
     lost: int = 0
@@ -158,12 +160,8 @@ def write_tum(path: str | Path, times: list[float], poses: list[np.ndarray]) -> 
 
 # ----------------------------------------------------------------------------- pipeline
 
-def _tracker_stage(settings: Settings):
-    try:
-        from dronehold.tracker.stage import TrackerStage
-    except ImportError as exc:
-        raise DroneholdError(f"the tracker stage is not available ({exc})") from None
-    return TrackerStage(settings)
+# events after which the stages wait for a new "init_map" request
+INIT_RESTART_EVENTS = ("init_failed", "init_lost", "init_timeout")
 
 
 def settings_for_camera(settings: Settings, camera: Camera) -> Settings:
@@ -176,7 +174,7 @@ def run_vo(images: Iterable[np.ndarray], times: list[float], camera: Camera, set
            progress: Callable[[int, VoResult], None] | None = None, ba_slices_per_frame: int = 1) -> VoResult:
     """Track and map an image sequence in-process; the trajectory of the frames with a pose."""
     settings = settings_for_camera(settings or Settings(), camera)
-    tracker = _tracker_stage(settings)
+    tracker = TrackerStage(settings, camera)
     mapper = MapperStage(settings, camera)
     res = VoResult()
     anchor = None
@@ -195,6 +193,8 @@ def run_vo(images: Iterable[np.ndarray], times: list[float], camera: Camera, set
                 queue.extend(tracker.handle(m))
             elif isinstance(m, Event):
                 res.events.append(m)
+                if m.source == mapper.name:
+                    queue.extend(tracker.handle(m))     # the tracker follows the mapper's init failures
             elif isinstance(m, VisualPose):
                 pending_poses.append(m)
 
@@ -207,7 +207,7 @@ def run_vo(images: Iterable[np.ndarray], times: list[float], camera: Camera, set
     pending_poses: list[VisualPose] = []
     failures_seen = 0
     for i, (img, t) in enumerate(zip(images, times)):
-        failures = sum(1 for e in res.events if e.name == "init_failed")
+        failures = sum(1 for e in res.events if e.name in INIT_RESTART_EVENTS)
         frame = Frame(t=t, t_arrival=t, seq=i + 1, frame_number=i, width=img.shape[1], height=img.shape[0],
                       image=np.ascontiguousarray(img).tobytes())
         # automatic initialisation: ask at the start and again after each failure
@@ -221,6 +221,9 @@ def run_vo(images: Iterable[np.ndarray], times: list[float], camera: Camera, set
         res.frames += 1
         for vp in pending_poses:
             q = vp.quality
+            if vp.map_points == 0:
+                res.before_map += 1
+                continue
             res.good += q == "good"
             res.bad += q == "bad"
             res.lost += q == "lost"
@@ -233,10 +236,10 @@ def run_vo(images: Iterable[np.ndarray], times: list[float], camera: Camera, set
                 if res.init_frame < 0:
                     res.init_frame = vp.frame_number
         pending_poses.clear()
+        res.keyframes = len(mapper.maker.map.keyframes) if mapper.maker.map else 0
         if progress is not None:
             progress(i, res)
     m = mapper.maker.map
-    res.keyframes = len(m.keyframes) if m else 0
     res.points = len(m.points) if m else 0
     return res
 
@@ -284,19 +287,24 @@ def main(argv: list[str]) -> int:
 
     def progress(i: int, r: VoResult) -> None:
         if not args.quiet and (i % 30 == 29 or i == len(files) - 1):
-            print(f"frame {i + 1}/{len(files)}: good {r.good}, bad {r.bad}, lost {r.lost}", file=sys.stderr, flush=True)
+            print(f"frame {i + 1}/{len(files)}: before map {r.before_map}, good {r.good}, bad {r.bad}, lost {r.lost}, "
+                  f"keyframes {r.keyframes}", file=sys.stderr, flush=True)
 
     res = run_vo(iter_images(files, camera, flip), times, camera, settings, progress)
     write_tum(args.out, res.times, res.T_world_from_cam)
-    print(f"frames {res.frames}: tracked good {res.good}, bad {res.bad}, lost {res.lost}; "
-          f"poses written {len(res.times)} to {args.out}")
+    print(f"frames {res.frames}: {res.before_map} before the map was initialised, then tracked good {res.good}, "
+          f"bad {res.bad}, lost {res.lost}; poses written {len(res.times)} to {args.out}")
     print(f"map: {res.keyframes} keyframes, {res.points} points; initialisation attempts {res.init_attempts}, "
           f"first pose at frame {res.init_frame}")
     for e in res.events:
-        if e.name == "init_failed":
+        if e.name in INIT_RESTART_EVENTS:
             print(f"  {e.text}")
     if gt is not None:
         rmse, length, n = ate(res, *gt)
         pct = 100.0 * rmse / length if length > 0 else math.nan
         print(f"ATE after Sim(3) alignment: {rmse * 100:.2f} cm RMSE over {n} frames, path {length:.2f} m ({pct:.2f} %)")
-    return 0 if res.times else 1
+    if not res.times:
+        print("dronehold vo: no poses: the map was never initialised (the camera must translate, about 10 cm "
+              "sideways for a scene 2-3 m away, early in the sequence)", file=sys.stderr)
+        return 1
+    return 0
