@@ -5,7 +5,8 @@ motion like a holding drone) and tracks it against maps built from the known
 geometry (`tracker.known_map`): ~1000 points in view, then the same view with
 5k and 20k map points in total (extra keyframes looking elsewhere in the room)
 to show the visible-set index keeps the cost flat, plus the 20k map with the
-index switched off (every point projected) for contrast. Figures: median and
+index switched off (every point projected) for contrast, and the 1k map with
+fine_points = 500 (half the fine-stage search) for the cost/accuracy trade. Figures: median and
 p95 CPU ms per frame (thread CPU time, so other load on the machine does
 not inflate it; the wall-clock median is printed beside it), split into pyramid+FAST, projection, patch search and pose;
 found/searched; position error against the true poses. Single-threaded (OpenCV
@@ -159,6 +160,9 @@ def main(argv: list[str]) -> int:
     for total in (1000, 5000, 20000):
         update = build_map(renderer, scene, camera, total)
         cases[f"{total // 1000}k"] = run_case(camera, settings, update, images, poses)
+        if total == 1000:
+            # the cost/accuracy trade: half the fine-stage points
+            cases["1k_fine500"] = run_case(camera, settings.replace(tracker={"fine_points": 500}), update, images, poses)
         if total == 20000:
             cases["20k_no_index"] = run_case(camera, settings, update, images, poses, use_index=False)
     result = {"image": f"{camera.width}x{camera.height}", "frames": len(images), "cases": cases, "local_ba": local_ba()}

@@ -7,13 +7,16 @@ For every frame (`Tracker.track`):
    constant-velocity extrapolation of the tracker's own last two poses.
 3. Coarse stage: project the candidate points (the replica's visible set),
    search up to `coarse_points` of them found at the coarsest levels within
-   `coarse_radius_px`, and update the pose from those matches.
+   `coarse_radius_px`, and update the pose from those matches. As in PTAM it
+   is skipped when the prior is our own recent pose and the predicted image
+   motion is under COARSE_MOTION_PX (a holding drone, most frames).
 4. Fine stage: re-project with the updated pose, search up to `fine_points`
    over all levels within `fine_radius_px` (half of it after a coarse stage),
    and compute the final pose and its covariance (`tracker.pose`).
 5. Quality from found/searched: good >= quality_good, lost < quality_lost.
    After `lost_frames_before_reloc` lost frames the `Relocaliser`'s keyframe
-   poses are tried as priors too.
+   poses are tried as priors too; with several priors each is screened by
+   the coarse stage alone and only the best goes through the fine stage.
 
 Patch search (`_search`) is vectorised per pyramid level: each point's 8x8
 template is warped from its source keyframe by the local affine change
