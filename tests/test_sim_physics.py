@@ -112,6 +112,14 @@ def test_emergency_stops_the_motors_and_the_drone_falls():
     tr = d.truth()
     assert tr.position_m[2] == 0.0 and not tr.flying
     assert p.navdata[-1][1].state & (1 << 31)
+    p.land()
+    p.fly(0.2)
+    p.send(p.enc.ref(False, emergency=True))     # toggled back on the ground
+    p.fly(0.3)
+    assert not p.navdata[-1][1].state & (1 << 31) and d.truth().ctrl_state >> 16 == 2
+    p.takeoff()
+    p.fly(4.0)
+    assert d.truth().flying                      # and it can take off again
 
 
 def test_push_speed_inverts_the_coasting_distance():
