@@ -7,10 +7,9 @@ subsystem cannot stop the others from running.
 from __future__ import annotations
 
 import importlib
-import logging
 import sys
 
-from dronehold import __version__
+from dronehold import __version__, logs
 from dronehold.errors import DroneholdError
 
 # name -> (module, one-line help). Keep alphabetical within groups.
@@ -54,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     if name not in SUBCOMMANDS:
         print(f"dronehold: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logs.setup(name)
     module = importlib.import_module(SUBCOMMANDS[name][0])
     try:
         return int(module.main(rest) or 0)
