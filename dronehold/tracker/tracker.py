@@ -36,11 +36,10 @@ import numpy as np
 
 from dronehold.config import TrackerSettings
 from dronehold.geometry import invert
-from dronehold.tracker.pose import MIN_POINTS, optimise_pose, orthonormalised
+from dronehold.tracker.pose import MIN_POINTS, optimise_pose, orthonormalised, projection_jacobian
 from dronehold.tracker.relocaliser import Relocaliser
 from dronehold.tracker.replica import MapReplica
-from dronehold.vision.patch import (PATCH_SIZE, affine_warps, extract_patches, refine_subpixel, warp_patches,
-                                    zero_mean)
+from dronehold.vision.patch import PATCH_SIZE, extract_patches, refine_subpixel, warp_patches, zero_mean
 from dronehold.vision.pyramid import Pyramid, build_pyramid, from_level, to_level
 
 MIN_CORNERS = 20            # fewer FAST corners than this in the whole pyramid: nothing to track (covered lens)
@@ -269,14 +268,18 @@ class Tracker:
         if len(slots) == 0:
             z = np.zeros(0, np.int64)
             return _Projection(z, np.zeros((0, 2)), z, np.zeros((0, 2, 2)))
-        X = rp.xyz[slots]
-        Xc = X @ T_cam_from_map[:3, :3].T + T_cam_from_map[:3, 3]
+        R = T_cam_from_map[:3, :3]
+        Xc = rp.xyz[slots] @ R.T + T_cam_from_map[:3, 3]
         front = Xc[:, 2] > 1e-3
-        slots, X, Xc = slots[front], X[front], Xc[front]
-        uv = self.camera.project(Xc)
+        slots, Xc = slots[front], Xc[front]
+        # pixels and d(pixel)/d(X_cam) in one pass; the affine patch warp is that
+        # Jacobian applied to the patch plane's per-source-pixel steps (first order
+        # of `vision.patch.affine_warps`)
+        uv, Jp = projection_jacobian(self.camera, Xc)
         ok = self.camera.in_image(np.nan_to_num(uv, nan=-1e9), 4.0)
-        slots, X, uv = slots[ok], X[ok], uv[ok]
-        A = affine_warps(self.camera, T_cam_from_map, X, rp.dX_du[slots], rp.dX_dv[slots])
+        slots, uv, Jp = slots[ok], uv[ok], Jp[ok]
+        steps = np.stack([rp.dX_du[slots], rp.dX_dv[slots]], axis=-1)      # (N, 3, 2) map frame
+        A = Jp @ (R @ steps)                                                # (N, 2, 2)
         det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
         good = np.isfinite(det) & (det > 1e-3) & (det < 1e3)
         slots, uv, A, det = slots[good], uv[good], A[good], det[good]
