@@ -39,6 +39,7 @@ from dronehold.errors import DroneholdError
 from dronehold.geometry import se3_exp
 
 TUKEY_C = 4.6851
+PAIR_CHUNK = 100_000        # observation pairs per Schur-complement accumulation step
 SIGMA_FROM_MEDIAN = 1.4826
 
 
@@ -251,12 +252,13 @@ class BundleAdjuster:
         Hcc_d = Hcc + (lam + 1e-9) * Hcc * eye6 + 1e-12 * eye6
         for k in range(nf):
             S[6 * k:6 * k + 6, 6 * k:6 * k + 6] += Hcc_d[k]
-        a, b = self.pair_a, self.pair_b
-        if len(a):
+        # in chunks: a point seen by many keyframes makes many pairs (memory ~ pairs x 36)
+        r6 = np.arange(6)
+        for k0 in range(0, len(self.pair_a), PAIR_CHUNK):
+            a, b = self.pair_a[k0:k0 + PAIR_CHUNK], self.pair_b[k0:k0 + PAIR_CHUNK]
             blocks = np.einsum("nij,nkj->nik", Y[a], Wm[b], optimize=True)  # (pairs,6,6)
-            ca, cb = fi[a], fi[b]
-            rows = (6 * ca)[:, None, None] + np.arange(6)[None, :, None]
-            cols = (6 * cb)[:, None, None] + np.arange(6)[None, None, :]
+            rows = (6 * fi[a])[:, None, None] + r6[None, :, None]
+            cols = (6 * fi[b])[:, None, None] + r6[None, None, :]
             flat = (rows * (6 * nf) + cols).ravel()
             S -= np.bincount(flat, blocks.ravel(), minlength=S.size).reshape(S.shape)
         rhs = -bc.reshape(-1)

@@ -17,6 +17,7 @@ since the last keyframe and a distance to the nearest keyframe of at least
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -69,6 +70,20 @@ class KeyframeReport:
     n_new: int              # new points by epipolar search
     n_culled: int
     ba: BAResult | None
+    timings_ms: dict = field(default_factory=dict)    # pyramid, refind, epipolar, local_ba, cull
+
+
+class _Stopwatch:
+    """Per-step CPU-time figures for reports (not stage time: the stage's clock is `now`)."""
+
+    def __init__(self) -> None:
+        self.t = time.perf_counter()
+        self.laps: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.laps[name] = round((now - self.t) * 1e3, 1)
+        self.t = now
 
 
 def spread_corners(kf: MapKeyframe, max_corners: int, cell_px: int = 8) -> np.ndarray:
@@ -186,8 +201,10 @@ class MapMaker:
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise DroneholdError("a keyframe pose must be a finite 4x4 matrix")
         self.abort_global_ba()
+        clock = _Stopwatch()
         neighbours = m.nearest_keyframes(T, max(self.ms.local_ba_keyframes, 5))
         kf = m.add_keyframe(image, T, t, frame_number)
+        clock.lap("pyramid")
         # re-find the points the neighbouring keyframes see
         candidates = sorted(set().union(*(m.keyframes[i].points for i in neighbours)))
         found = find_points(self.camera, m, kf, candidates, self.assoc_params)
@@ -197,6 +214,7 @@ class MapMaker:
             m.points[int(pid)].n_found += 1
         for pid in found.missed_ids:
             m.points[int(pid)].n_missed += 1
+        clock.lap("refind")
         # new points along epipolar segments in the nearest keyframe
         n_new = 0
         if neighbours:
@@ -207,16 +225,19 @@ class MapMaker:
             levels = np.array([m.points[i].level for i in seen], np.int64)
             new = search_new_points(self.camera, kf, ref, *depth_range(d_med, spread), existing, self.epipolar_params, levels)
             n_new = self._add_new_points(m, kf, ref, new)
+        clock.lap("epipolar")
         self.delta.new_keyframes.append(kf.id)
         ba = None
         n_before = len(m.points)
         if run_local_ba:
             free = [kf.id] + neighbours[: self.ms.local_ba_keyframes - 1]
             ba = self._run_ba(free_kfs=free)
+        clock.lap("local_ba")
         touched = set(kf.points).union(*(m.keyframes[i].points for i in neighbours))
         self._cull(sorted(touched))
+        clock.lap("cull")
         self.global_dirty = True
-        return KeyframeReport(kf.id, len(found.point_ids), n_new, n_before - len(m.points), ba)
+        return KeyframeReport(kf.id, len(found.point_ids), n_new, n_before - len(m.points), ba, clock.laps)
 
     def _add_new_points(self, m: Map, kf_src: MapKeyframe, kf_other: MapKeyframe, new) -> int:
         if len(new) == 0:

@@ -79,6 +79,7 @@ class MapperStage(Stage):
         self.seq = 0
         self.counts = {"keyframes_in": 0, "init_failures": 0, "keyframes_rejected": 0, "global_ba_runs": 0}
         self.last_ba_rms_px = 0.0
+        self.last_keyframe_ms: dict = {}     # CPU ms by step of the last keyframe insertion
         self._send_reset = False
         self.map_path: Path | None = None
         if settings.mapper.map_file:
@@ -182,6 +183,7 @@ class MapperStage(Stage):
                 return []
             return [self._event(kf.t, "info", "keyframe_rejected", f"keyframe not added: {why}", "warning")]
         rep = self.maker.add_keyframe(img, T, kf.t, kf.frame_number)
+        self.last_keyframe_ms = rep.timings_ms
         if rep.ba is not None:
             self.last_ba_rms_px = rep.ba.final_rms_px
         m = self.maker.map
@@ -225,7 +227,7 @@ class MapperStage(Stage):
         m = self.maker.map
         return {"map_id": self.maker.map_id, "keyframes": len(m.keyframes) if m else 0, "points": len(m.points) if m else 0,
                 "waiting_for_init": self.pending_init is not None, "global_ba": self.maker.global_ba_running,
-                "ba_rms_px": round(self.last_ba_rms_px, 3), **self.counts}
+                "ba_rms_px": round(self.last_ba_rms_px, 3), "last_keyframe_ms": self.last_keyframe_ms, **self.counts}
 
     def close(self) -> None:
         if self.map_path is not None and self.maker.map is not None:
