@@ -249,3 +249,31 @@ def test_codec_fps_config_sets_the_frame_rate():
     ts = np.array([pave.parse_header(o.data).timestamp_ms / 1000.0 for o in p.video])
     assert 27 <= np.sum(ts < 1.0) <= 30                   # 30 fps (1 % random drops)
     assert 28 <= np.sum((ts >= 1.2) & (ts < 3.2)) <= 30   # then 15 fps
+
+
+_NAMES = ["REF", "PCMD", "PCMD_MAG", "FTRIM", "CALIB", "CONFIG", "CONFIG_IDS", "CTRL", "COMWDG", "LED", "ANIM", "X"]
+
+
+def test_fuzzed_at_datagrams_never_raise():
+    from hypothesis import HealthCheck, given, settings as hsettings
+    from hypothesis import strategies as st
+
+    arg = st.one_of(st.integers(-(1 << 33), 1 << 33).map(str), st.text(max_size=12).map(lambda s: f'"{s}"'),
+                    st.sampled_from(["", "nan", "-", "1.5", '"']))
+    command = st.builds(lambda n, seq, args, term: f"AT*{n}={seq}" + "".join("," + a for a in args) + term,
+                        st.sampled_from(_NAMES), st.integers(-2, 1 << 32), st.lists(arg, max_size=6),
+                        st.sampled_from(["\r", "\n", "", "\r\n"]))
+    datagram = st.one_of(st.lists(command, max_size=8).map(lambda cs: "".join(cs).encode("utf-8", "replace")),
+                         st.binary(max_size=1500))
+    d = _drone()
+    t = [0.0]
+
+    @hsettings(max_examples=200, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(datagram)
+    def feed(data):
+        t[0] += 0.01
+        d.receive_at(data, t[0])
+
+    feed()
+    d.advance(t[0] + 1.0)
+    assert d.counters.datagrams >= 200
