@@ -53,8 +53,8 @@ class TwoViewParams:
     ransac_threshold_px: float = 1.0
     min_inliers: int = 30
     min_inlier_ratio: float = 0.4
-    min_parallax_deg: float = 1.0       # median triangulation angle of the kept points
-    min_point_parallax_deg: float = 0.3
+    min_parallax_deg: float = 0.6       # median triangulation angle of the kept points (10 cm at ~10 m)
+    min_point_parallax_deg: float = 0.2
     max_reprojection_px: float = 2.0
 
 
