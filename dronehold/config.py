@@ -134,7 +134,7 @@ class EkfSettings:
     command_timeout_s: float = setting(0.2, min=0.01, max=2.0, doc="a command older than this has no effect in the model")
     predict_ahead_dt_s: float = setting(0.025, min=0.001, max=0.1, doc="step of the prediction to now + control delay")
     scale_sigma_visual: float = setting(0.05, min=0.001, doc="noise of a visual displacement pair (map units)")
-    scale_sigma_metric_m: float = setting(0.1, min=0.001, doc="noise of a navdata displacement pair (m)")
+    scale_sigma_metric_m: float = setting(0.15, min=0.001, doc="noise of a navdata displacement pair (m)")
     scale_z_weight: float = setting(3.0, min=0.1, max=100.0, doc="weight of vertical motion in the scale estimate")
     scale_min_motion_m: float = setting(0.1, min=0.0, doc="pairs with less motion are ignored")
     scale_prior_sigma: float = setting(0.3, min=0.01, max=10.0, doc="relative uncertainty of the initial scale 1.0 (the mapper's assumed baseline)")

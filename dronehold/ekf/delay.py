@@ -79,16 +79,17 @@ class VisionEntry:
 
 @dataclass
 class _Context:
-    """What the increment measurements need from the previous navdata."""
+    """What the relative navdata measurements need: the previous packet and the
+    offsets that turn ultrasonic altitude and navdata yaw into world z and yaw."""
     t: float | None = None
-    altitude_m: float = 0.0
-    yaw_nav_deg: float = 0.0
-    z_m: float = 0.0           # filter z after that navdata
-    yaw_deg: float = 0.0       # filter yaw after that navdata
+    altitude_m: float = 0.0    # previous packet's ultrasonic altitude
+    z_m: float = 0.0           # filter z after the previous packet
+    altitude_offset_m: float = 0.0   # world z = altitude + offset (moves at floor steps and with vision)
+    yaw_offset_deg: float = 0.0      # world yaw = navdata yaw + offset (moves with vision)
     flying: bool = False
 
     def copy(self) -> "_Context":
-        return _Context(self.t, self.altitude_m, self.yaw_nav_deg, self.z_m, self.yaw_deg, self.flying)
+        return _Context(self.t, self.altitude_m, self.z_m, self.altitude_offset_m, self.yaw_offset_deg, self.flying)
 
 
 @dataclass
@@ -163,13 +164,22 @@ class DelayedFusion:
             self.ekf.predict(h, self.control_at(t0 + i * h), self.ctx.flying)
         self.t_filter = t
 
+    def now_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(x, P) at now = the newest navdata time (the filter itself, unless a visual
+        pose captured later has moved it ahead: then the snapshot at now)."""
+        if self.t_filter is not None and self.t_now is not None and self.t_filter > self.t_now and self._snap_t:
+            i = bisect.bisect_right(self._snap_t, self.t_now) - 1
+            if i >= 0:
+                return self._snaps[i][0].ravel().copy(), self._snaps[i][1].copy()
+        return self.ekf.x.copy(), self.ekf.P.copy()
+
     def predict_ahead(self, horizon_s: float, max_dt: float = 0.025) -> tuple[np.ndarray, np.ndarray]:
-        """(x, P) predicted from now to now + horizon_s with the queued commands;
-        the filter itself is left unchanged."""
+        """(x, P) predicted from the filter to now + horizon_s with the queued
+        commands; the filter itself is left unchanged."""
         snap, t_keep = self.ekf.snapshot(), self.t_filter
         try:
-            if self.t_filter is not None:
-                self._predict_to(self.t_filter + horizon_s, max_dt)
+            if self.t_filter is not None and self.t_now is not None:
+                self._predict_to(self.t_now + horizon_s, max_dt)
             return self.ekf.x.copy(), self.ekf.P.copy()
         finally:
             self.ekf.restore(snap)
@@ -198,8 +208,12 @@ class DelayedFusion:
         if self.t_now is None or e.t <= self.t_now - self.history_s or not self._snap_t or e.t <= self._snap_t[0]:
             self.counters.too_old += 1
             return "too_old"
-        # a pose captured after the newest navdata is applied at "now" (<= one navdata period off)
-        e.t = min(e.t, self.t_now)
+        if e.t > self.t_now + self.history_s:
+            # captured far after the newest navdata: clocks disagree; never fuse into the future
+            self.counters.too_old += 1
+            return "too_old"
+        # a pose captured after the newest navdata (navdata late or missing) moves the
+        # filter ahead of "now"; the next navdata then re-propagates from its snapshot
         self._insert(e)
         return e.action
 
@@ -260,14 +274,17 @@ class DelayedFusion:
             self._initialise(e)
         else:
             x = self.ekf.x
-            yaw_obs = c.yaw_deg + wrap_deg(e.yaw_deg - c.yaw_nav_deg)
+            yaw_obs = wrap_deg(e.yaw_deg + c.yaw_offset_deg)
             d_alt = e.altitude_m - c.altitude_m
             d_pred = x[Z] - c.z_m
             step = abs(d_alt - d_pred) > n.floor_step_m
-            if step and not e.floor_step:
-                e.floor_step = True
-                self.counters.floor_steps += 1
-            z_obs = None if step else c.z_m + d_alt
+            if step:
+                # the floor moved, not the drone: re-base the ultrasonic on the predicted height
+                c.altitude_offset_m = float(x[Z]) - e.altitude_m
+                if not e.floor_step:
+                    e.floor_step = True
+                    self.counters.floor_steps += 1
+            z_obs = None if step else e.altitude_m + c.altitude_offset_m
             sigma_v = n.nav_velocity_good_m_s if e.vision_good else n.nav_velocity_lost_m_s
             psi = math.radians(x[YAW])
             vx_pred = x[DX] * math.sin(psi) + x[DY] * math.cos(psi)
@@ -280,7 +297,11 @@ class DelayedFusion:
                                             use_velocity=use_v)
             self.ekf.update(m)
         x = self.ekf.x
-        self.ctx = _Context(e.t, e.altitude_m, e.yaw_deg, float(x[Z]), float(x[YAW]), e.flying)
+        c = self.ctx
+        if c.t is None:
+            c.altitude_offset_m = float(x[Z]) - e.altitude_m
+            c.yaw_offset_deg = wrap_deg(float(x[YAW]) - e.yaw_deg)
+        c.t, c.altitude_m, c.z_m, c.flying = e.t, e.altitude_m, float(x[Z]), e.flying
 
     def _apply_vision(self, e: VisionEntry) -> None:
         m = sensors.visual_measurement(self.ekf.x, e.position_m, e.yaw_deg, e.R_position, self.noise.vision_yaw_deg)
@@ -313,11 +334,13 @@ class DelayedFusion:
                                            self.noise.vision_yaw_deg)
         z_before, yaw_before = float(self.ekf.x[Z]), float(self.ekf.x[YAW])
         self.ekf.update(m)
-        # the increments are relative to the filter at the previous navdata: move that
-        # reference with the visual correction, or the next navdata would undo it
+        # ultrasonic and navdata yaw are relative sensors: move their offsets with the
+        # visual correction, or the next navdata would pull the filter back
         x = self.ekf.x
-        self.ctx.z_m += float(x[Z]) - z_before
-        self.ctx.yaw_deg += wrap_deg(float(x[YAW]) - yaw_before)
+        dz = float(x[Z]) - z_before
+        self.ctx.z_m += dz
+        self.ctx.altitude_offset_m += dz
+        self.ctx.yaw_offset_deg = wrap_deg(self.ctx.yaw_offset_deg + wrap_deg(float(x[YAW]) - yaw_before))
 
     # ------------------------------------------------------------- odometry
     def _odometry(self, e: NavEntry) -> None:

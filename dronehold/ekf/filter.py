@@ -18,11 +18,23 @@ wraps the yaw row:
 from __future__ import annotations
 
 import numpy as np
+import filterpy.kalman.EKF as _filterpy_ekf
 from filterpy.kalman import ExtendedKalmanFilter
 
 from dronehold.ekf.model import N_STATE, YAW, FlightModel
 from dronehold.ekf.sensors import Measurement
 from dronehold.geometry import wrap_deg
+
+
+class _NumpyInverse:
+    """filterpy's EKF inverts S with scipy.linalg.inv. scipy's own threaded OpenBLAS
+    stalls on a busy 2-core machine (6x6 inverse: median 8 us, p90 36 ms measured
+    at load 15), numpy's does not (4 us, p90 4.5 us). S is at most 6x6; its
+    inverse goes through numpy instead (filterpy uses linalg only for this)."""
+    inv = staticmethod(np.linalg.inv)
+
+
+_filterpy_ekf.linalg = _NumpyInverse
 
 
 class _FlightEkf(ExtendedKalmanFilter):
@@ -82,21 +94,11 @@ class Ekf:
         self._kf.predict(u=xn.reshape(N_STATE, 1))
 
     # ----------------------------------------------------------------- update
-    @staticmethod
-    def _residual(H: np.ndarray):
-        yaw_rows = np.flatnonzero(H[:, YAW] == 1.0)
-
-        def residual(z: np.ndarray, hx: np.ndarray) -> np.ndarray:
-            y = z - hx
-            for r in yaw_rows:
-                y[r, 0] = wrap_deg(y[r, 0])
-            return y
-        return residual
-
     def mahalanobis2(self, m: Measurement) -> float:
         """Squared Mahalanobis distance y^T S^-1 y of a measurement before fusing it."""
         y = m.z - m.hx
-        y[m.H[:, YAW] == 1.0] = [wrap_deg(v) for v in y[m.H[:, YAW] == 1.0]]
+        if m.yaw_row >= 0:
+            y[m.yaw_row] = wrap_deg(y[m.yaw_row])
         S = m.H @ self._kf.P @ m.H.T + m.R
         return float(y @ np.linalg.solve(S, y))
 
@@ -105,9 +107,15 @@ class Ekf:
         if k == 0:
             return
         self._kf.dim_z = k
-        H = m.H
-        self._kf.update(m.z.reshape(k, 1), lambda _x: H, lambda _x: m.hx.reshape(k, 1), R=m.R,
-                        residual=self._residual(H))
+        H, hx, yaw_row = m.H, m.hx.reshape(k, 1), m.yaw_row
+
+        def residual(z: np.ndarray, h: np.ndarray) -> np.ndarray:
+            y = z - h
+            if yaw_row >= 0:
+                y[yaw_row, 0] = wrap_deg(y[yaw_row, 0])
+            return y
+
+        self._kf.update(m.z.reshape(k, 1), lambda _x: H, lambda _x: hx, R=m.R, residual=residual)
         x = self._kf.x
         x[YAW, 0] = wrap_deg(x[YAW, 0])
         # keep P exactly symmetric: round-off would otherwise accumulate over replays

@@ -54,7 +54,8 @@ class Scenario:
     pilot_gain: float = 0.35
     pilot_damping: float = 0.4
     # navdata
-    demo: bool = False                  # 15 Hz instead of 200 Hz
+    demo: bool = False                  # demo-mode packets at 15 Hz
+    navdata_hz: float = 200.0           # full-mode rate (a divisor of 200)
     nav_delay_s: float = 0.03           # capture -> arrival (the link subtracts settings.delays.navdata_s)
     nav_velocity_sigma: float = 0.05
     nav_velocity_bias: tuple[float, float] = (0.03, -0.02)
@@ -76,6 +77,8 @@ class Scenario:
     blackouts: list[tuple[float, float]] = field(default_factory=list)   # quality "lost" in [t0, t1)
     vision_outlier_every: int = 0       # every n-th pose is displaced by vision_outlier_m
     vision_outlier_m: float = 1.5
+    relocalise_at_s: float | None = None   # from then on the map is displaced (a relocalisation into a shifted map)
+    relocalise_shift_m: tuple[float, float, float] = (0.6, -0.4, 0.0)
     true_scale: float = 1.0             # metres per map unit of the generated map
     anchor_yaw_deg: float = 25.0        # rotation of the map frame against the world frame
     camera_offset_m: float = 0.2
@@ -180,7 +183,7 @@ def generate(s: Scenario) -> Flight:
     truth = Truth(T, P, V, R_, Pi, Y)
 
     # ---- navdata
-    nav_every = 13 if s.demo else 1
+    nav_every = 13 if s.demo else max(1, int(round(1.0 / (s.navdata_hz * s.dt_s))))
     nav_items: list[tuple[float, Navdata]] = []
     bias_v = np.array(s.nav_velocity_bias)
     seq = 0
@@ -236,6 +239,8 @@ def generate(s: Scenario) -> Flight:
             T_wc[:3, 3] += s.vision_sigma_m * rng.standard_normal(3)
             if s.vision_outlier_every and frame % s.vision_outlier_every == 0:
                 T_wc[:3, 3] += np.array([s.vision_outlier_m, -s.vision_outlier_m, 0.3])
+            if s.relocalise_at_s is not None and tv >= s.relocalise_at_s:
+                T_wc[:3, 3] += np.array(s.relocalise_shift_m)
             T_mc = anchor.map_from_world_pose(T_wc, s.true_scale)
             p_body = body_from_camera_pose(anchor.world_from_map_pose(T_mc, s.true_scale), s.camera_offset_m)[0]
             visual_positions.append((float(T[i]), arrival, p_body))

@@ -11,12 +11,14 @@ Navdata (body frame: vx forward, vy right; yaw psi clockwise, heading (sin psi, 
     vx_body = dx sin(psi) + dy cos(psi)
     vy_body = dx cos(psi) - dy sin(psi)
     roll = phi,  pitch = theta
-    yaw increment:      z_yaw = psi(at previous navdata) + wrap(yaw_nav - yaw_nav_prev)   h = psi
-    altitude increment: z_z   = z(at previous navdata)   + (alt - alt_prev)               h = z
+    yaw:      z_yaw = yaw_nav + yaw_offset            h = psi
+    altitude: z_z   = alt + altitude_offset           h = z
 
-(the increments make the navdata yaw drift and the ultrasonic's floor height
-irrelevant; an altitude jump the state does not explain is a floor step and is
-not fused). Visual pose: the camera pose in the world frame
+Both are fused as increments: the offsets move with every visual correction
+(so navdata yaw drift and the floor height under the drone never fight the
+map), and an altitude jump the state does not explain is a floor step: it is
+not fused, the altitude offset is re-based instead (dronehold.ekf.delay).
+Visual pose: the camera pose in the world frame
 (`WorldFromMap.world_from_map_pose` with the current metric scale), moved to the
 body centre by `geometry.body_from_camera_pose`:
 
@@ -40,6 +42,7 @@ class Measurement:
     hx: np.ndarray         # (k,) predicted values h(x)
     H: np.ndarray          # (k, 10) Jacobian dh/dx
     R: np.ndarray          # (k, k) noise covariance
+    yaw_row: int = -1      # index of the yaw row (its residual is wrapped), -1 if none
 
 
 def unwrap_near(angle_deg: float, reference_deg: float) -> float:
@@ -79,7 +82,8 @@ def navdata_measurement(x: np.ndarray, vx_body: float, vy_body: float, roll_deg:
         rows_h.append(x[idx])
         rows_H.append(row)
         var.append(sigma ** 2)
-    return Measurement(np.array(rows_z), np.array(rows_h), np.array(rows_H), np.diag(var))
+    yaw_row = len(rows_z) - (2 if z_obs_m is not None else 1) if yaw_obs_deg is not None else -1
+    return Measurement(np.array(rows_z), np.array(rows_h), np.array(rows_H), np.diag(var), yaw_row)
 
 
 def visual_measurement(x: np.ndarray, position_m: np.ndarray, yaw_deg: float,
@@ -91,4 +95,4 @@ def visual_measurement(x: np.ndarray, position_m: np.ndarray, yaw_deg: float,
     R = np.zeros((4, 4))
     R[:3, :3] = R_position
     R[3, 3] = sigma_yaw_deg ** 2
-    return Measurement(z, H @ x, H, R)
+    return Measurement(z, H @ x, H, R, 3)

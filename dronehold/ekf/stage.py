@@ -259,8 +259,8 @@ class EkfStage(Stage):
 
     def _publish(self, nav: Navdata) -> list[Message]:
         now = nav.t
-        ekf = self.fusion.ekf
-        state = State(**self._state_fields(ekf.x, ekf.P, nav, now))
+        x, P = self.fusion.now_state()
+        state = State(**self._state_fields(x, P, nav, now))
         horizon = self.settings.delays.control_s
         xp, Pp = self.fusion.predict_ahead(horizon, self.cfg.predict_ahead_dt_s)
         predicted = PredictedState(**self._state_fields(xp, Pp, nav, now + horizon), horizon_s=horizon)
@@ -270,7 +270,8 @@ class EkfStage(Stage):
         """The filter at now as a State (None before the first navdata)."""
         if self._last_nav is None:
             return None
-        return State(**self._state_fields(self.fusion.ekf.x, self.fusion.ekf.P, self._last_nav, self.fusion.t_now))
+        x, P = self.fusion.now_state()
+        return State(**self._state_fields(x, P, self._last_nav, self.fusion.t_now))
 
     def _event(self, t: float, name: str, text: str, force: bool = False) -> None:
         """Events sparingly: one per name per 2 s unless forced (re-anchor, new map)."""
