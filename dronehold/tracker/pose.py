@@ -146,7 +146,7 @@ def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs:
                 accepted = True
                 break
             lam = max(lam * 10.0, 1e-3)
-        if not accepted or np.abs(delta).max() < 1e-6:
+        if not accepted or np.abs(delta).max() < 1e-5:     # 10 um / 10 urad: far below the noise
             break
     # covariance: inverse information, scaled by the weighted residual variance (>= 0.5 px)
     r = np.where(np.abs(r) < 1e5, r, 0.0)

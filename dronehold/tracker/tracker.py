@@ -367,8 +367,9 @@ class Tracker:
             if len(bp) == 0:
                 continue
             sel = pts[bp]
+            raw = self._corner_patches(pyr, int(L), raw=True)[bc]
             pos, ok, fin = refine_subpixel(lvl.image_f32, tpl[sel], lvl.corners[bc].astype(np.float32),
-                                           SUBPIXEL_ITERATIONS, max_shift_px=2.0)
+                                           SUBPIXEL_ITERATIONS, max_shift_px=2.0, start_patches=raw)
             ok &= fin < max_ssd
             out_slots.append(slots[sel[ok]])
             out_uv.append(from_level(pos[ok].astype(float), int(L)))
@@ -378,15 +379,17 @@ class Tracker:
             return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0)
         return np.concatenate(out_slots), np.concatenate(out_uv), np.concatenate(out_lv), np.concatenate(out_ssd)
 
-    def _corner_patches(self, pyr: Pyramid, L: int) -> np.ndarray:
-        """Zero-mean 8x8 patches at every FAST corner of level L, computed once per pyramid."""
-        cache = getattr(pyr, "_zm_patches", None)
+    def _corner_patches(self, pyr: Pyramid, L: int, raw: bool = False) -> np.ndarray:
+        """8x8 patches at every FAST corner of level L (zero-mean, or raw), computed
+        once per pyramid."""
+        cache = getattr(pyr, "_patches", None)
         if cache is None:
             cache = {}
-            pyr._zm_patches = cache  # type: ignore[attr-defined]
+            pyr._patches = cache  # type: ignore[attr-defined]
         if L not in cache:
-            cache[L] = zero_mean(extract_patches(pyr.levels[L].image, pyr.levels[L].corners))
-        return cache[L]
+            p = extract_patches(pyr.levels[L].image, pyr.levels[L].corners)
+            cache[L] = (p, zero_mean(p))
+        return cache[L][0 if raw else 1]
 
 
 def _pairs_within(pred: np.ndarray, corners: np.ndarray, radius: float, shape: tuple[int, int]):

@@ -121,15 +121,19 @@ def _offsets_flat(size: int) -> np.ndarray:
 
 
 def refine_subpixel(image: np.ndarray, templates: np.ndarray, start: np.ndarray, iterations: int = 6,
-                    max_shift_px: float = 3.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    max_shift_px: float = 3.0, start_patches: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sub-pixel positions of templates near `start` (N, 2), by Gauss-Newton on a
     translation and a brightness offset (inverse-compositional style: the template's
     own gradients, so the 3x3 normal matrix is fixed per template). Patches that
     have converged (step < 0.05 px) stop iterating.
 
     templates: (N, S+2, S+2) patches with a one-pixel border (`warp_patches(...,
-    border=1)`). Returns (positions (N, 2), ok (N,) bool — converged and moved less
-    than max_shift_px, zmssd (N,) at the final position)."""
+    border=1)`). start_patches: the image patches (N, S*S) already extracted at
+    `start` (e.g. at FAST corners), which saves the first sampling. Returns
+    (positions (N, 2), ok (N,) bool — converged and moved less than max_shift_px,
+    zmssd (N,) at the last evaluated position, within the final < 0.05 px step of
+    the returned one)."""
     T = np.asarray(templates, np.float32)
     n = len(T)
     start = np.asarray(start, np.float32).reshape(-1, 2)
@@ -156,27 +160,36 @@ def refine_subpixel(image: np.ndarray, templates: np.ndarray, start: np.ndarray,
     bias = np.zeros(n, np.float32)
     active = np.arange(n)
     last_step = np.full(n, np.inf, np.float32)
-    for _ in range(iterations):
+    ssd = np.full(n, np.inf, np.float32)
+    for it in range(iterations):
         if len(active) == 0:
             break
         if len(active) == n:       # no fancy indexing while everything still iterates
-            r = sample_patches(image, pos, size) - inner - bias[:, None]
+            if it == 0 and start_patches is not None:
+                sp = np.asarray(start_patches, np.float32).reshape(n, -1)
+                bias = sp.mean(axis=1) - inner.mean(axis=1)
+                r = sp - inner - bias[:, None]
+            else:
+                r = sample_patches(image, pos, size) - inner - bias[:, None]
+            rz = r - r.mean(axis=1, keepdims=True)
+            ssd = (rz * rz).sum(axis=1)
             step = -np.einsum("nij,nj->ni", Hinv, np.einsum("nkp,np->nk", G, r))
             pos += step[:, :2]
             bias += step[:, 2]
         else:
             r = sample_patches(image, pos[active], size) - inner[active] - bias[active, None]
+            rz = r - r.mean(axis=1, keepdims=True)
+            ssd[active] = (rz * rz).sum(axis=1)
             step = -np.einsum("nij,nj->ni", Hinv[active], np.einsum("nkp,np->nk", G[active], r))
             pos[active] += step[:, :2]
             bias[active] += step[:, 2]
         mag = np.abs(step[:, :2]).max(axis=1)
         last_step[active] = mag
         active = active[(mag >= 0.05) & (np.abs(pos[active] - start[active]).max(axis=1) <= max_shift_px + 1.0)]
-    final = zmssd(sample_patches(image, pos, size), inner)
     h, w = image.shape
     inside = (pos[:, 0] >= size / 2) & (pos[:, 1] >= size / 2) & (pos[:, 0] <= w - 2 - size / 2) & (pos[:, 1] <= h - 2 - size / 2)
     ok = (last_step < 0.1) & (np.abs(pos - start).max(axis=1) <= max_shift_px) & inside
-    return pos, ok, final
+    return pos, ok, ssd
 
 
 def patch_plane_steps(camera, uv_src: np.ndarray, T_map_from_src: np.ndarray, X_map: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
