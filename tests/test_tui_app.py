@@ -305,3 +305,14 @@ def test_start_options():
         choice_from_options("a", "b", "x")
     with pytest.raises(DroneholdError):
         StartChoice("fly", "x")
+
+
+async def test_quit_while_moving_sends_a_zero_teleop():
+    app, client, _ = make_app()
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("d")
+        await settle(pilot, client)
+        await pilot.press("escape")
+        await pilot.pause()
+    assert client.requests[-1] == ("teleop", {"roll": 0.0, "pitch": 0.0, "gaz": 0.0, "yaw": 0.0})
+    assert client.actions() == ["teleop", "teleop"] and client.closed

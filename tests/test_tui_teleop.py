@@ -167,3 +167,94 @@ def test_cli_errors_are_clear(capsys, monkeypatch):
     assert "teleop needs a terminal" in capsys.readouterr().err
     assert cli.main(["tui", "--replay", "a.mcap", "--record", "b", "--no-interactive"]) == 1
     assert "exclude each other" in capsys.readouterr().err
+
+
+class ThreadedStandInDaemon:
+    """ROUTER + PUB per the API contract, served from a thread (the teleop is blocking)."""
+
+    def __init__(self, api: str, telemetry: str) -> None:
+        import zmq
+        from dronehold import messages
+        from dronehold.tui.fake import sample_telemetry
+        self.requests: list = []
+        self._stop = threading.Event()
+        self._ctx = zmq.Context()
+
+        def serve():
+            router = self._ctx.socket(zmq.ROUTER)
+            router.setsockopt(zmq.LINGER, 0)
+            router.bind(api)
+            pub = self._ctx.socket(zmq.PUB)
+            pub.setsockopt(zmq.LINGER, 0)
+            pub.bind(telemetry)
+            step, next_pub = 0, time.monotonic()
+            while not self._stop.is_set():
+                if router.poll(20):
+                    ident, frame = router.recv_multipart()
+                    req = messages.decode(frame)
+                    self.requests.append(req)
+                    router.send_multipart([ident, messages.encode(OperatorReply(request_id=req.request_id))])
+                if time.monotonic() >= next_pub:
+                    pub.send(messages.encode(sample_telemetry(step)))
+                    step, next_pub = step + 1, next_pub + 0.1
+            router.close(0)
+            pub.close(0)
+
+        self._thread = threading.Thread(target=serve, daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self._ctx.term()
+
+
+def test_teleop_command_over_real_sockets(tmp_path):
+    import subprocess
+    import sys
+    api, tel = f"ipc://{tmp_path}/api", f"ipc://{tmp_path}/tel"
+    daemon = ThreadedStandInDaemon(api, tel)
+    master, slave = pty.openpty()
+    before = termios.tcgetattr(slave)
+    proc = subprocess.Popen([sys.executable, "-m", "dronehold", "teleop", "--connect", api, "--telemetry", tel],
+                            stdin=slave, stdout=slave, stderr=subprocess.PIPE, close_fds=True)
+    screen = b""
+
+    def read_until(pattern: bytes, timeout_s: float = 20.0) -> bool:
+        nonlocal screen
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            r, _, _ = __import__("select").select([master], [], [], 0.1)
+            if r:
+                screen += os.read(master, 4096)
+            if pattern in screen:
+                return True
+        return False
+
+    try:
+        assert read_until(b"track good"), screen          # telemetry reached the status line
+        os.write(master, b"Q")
+        assert read_until(b"takeoff: ok"), screen
+        os.write(master, b"w")
+        os.write(master, b"\x1b")
+        assert proc.wait(20) == 0, proc.stderr.read()
+        actions = [r.action for r in daemon.requests]
+        assert actions[:2] == ["takeoff", "teleop"] and daemon.requests[1].args["pitch"] < 0
+        assert actions[2:] == ["teleop"] and daemon.requests[2].args == ZERO   # released at the latest on quit
+        assert termios.tcgetattr(slave) == before          # terminal restored
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stderr.close()
+        daemon.stop()
+        os.close(master)
+        os.close(slave)
+
+
+def test_quit_while_moving_sends_a_zero_teleop():
+    s, client, clock = session()
+    s.feed_bytes(b"a")
+    s.stop_motion()
+    s.stop_motion()
+    assert client.requests == [("teleop", {**ZERO, "roll": -S.control.teleop_tilt}), ("teleop", ZERO)]

@@ -95,6 +95,7 @@ class OperatorApp(App[None]):
         self._shown_logged = -1
         self._shown_connected: bool | None = None
         self.teleops_dropped = 0
+        self._closing = False
 
     # ------------------------------------------------------------------ layout
 
@@ -143,7 +144,11 @@ class OperatorApp(App[None]):
         self.screen.set_class(event.size.width >= WIDE_COLUMNS, "wide")
 
     async def on_unmount(self) -> None:
+        self._closing = True                 # the panes are gone: log, do not draw
         if self.client is not None:
+            if self._motion_active:          # quitting with a key held: stop now, not at the expiry
+                self._motion_active = False
+                await self._send("teleop", keys.zero_teleop(), self.settings.tui.release_s)
             result = self.client.close()
             if inspect.isawaitable(result):
                 await result
@@ -177,7 +182,7 @@ class OperatorApp(App[None]):
 
     def refresh_view(self, telemetry: bool = False) -> None:
         """Push the view into the panes. Panes redraw only when their input changed."""
-        if not self.is_mounted:
+        if not self.is_mounted or self._closing:
             return
         now = self.clock()
         connected = self.view.connected(now)

@@ -145,6 +145,12 @@ class TeleopSession:
             self.view.on_message(msg, self.clock())
         self.view.check(self.clock())
 
+    def stop_motion(self) -> None:
+        """On exit: a held key must not keep the drone moving until the daemon's expiry."""
+        if self._motion_active:
+            self._motion_active = False
+            self._send("teleop", keys.zero_teleop(), self.settings.tui.release_s)
+
     def _send(self, action: str, args: dict, timeout_s: float) -> None:
         try:
             reply = self.client.request(action, timeout_s=timeout_s, **args)
@@ -232,6 +238,7 @@ def run(session: TeleopSession, fd_in: int, out: Any, period_s: float = 0.05) ->
             if line != last_line:
                 show(line)
                 last_line = line
+        session.stop_motion()
     out.write("\r\n")
     out.flush()
     return 0
