@@ -72,6 +72,8 @@ class TrackerStage(Stage):
         # KLT running), "waiting" (second sent, waiting for the map)
         self.init_phase = "idle"
         self.init_t = 0.0
+        self.init_parallax_px = 0.0           # median KLT motion since the first init keyframe
+        self.init_tracks = 0
         self.init_start_requested = False
         self.init_second_requested = False
         self._klt_prev: np.ndarray | None = None
@@ -255,6 +257,7 @@ class TrackerStage(Stage):
             if len(self._klt_pts):
                 parallax = float(np.median(np.linalg.norm(self._klt_pts - self._klt_ref, axis=1)))
         n_tracks = 0 if self._klt_pts is None else len(self._klt_pts)
+        self.init_parallax_px, self.init_tracks = parallax, n_tracks
         auto = (self.settings.mapper.auto_init and n_tracks >= INIT_MIN_TRACKS and parallax >= AUTO_INIT_PARALLAX_PX)
         if self.init_second_requested or auto:
             self.init_second_requested = False
@@ -300,4 +303,5 @@ class TrackerStage(Stage):
     def info(self) -> dict:
         ms = sorted(self._ms)
         return {**self.counts, **self.replica.info(), "init_phase": self.init_phase, "quality": self.last_quality,
+                "init_parallax_px": round(self.init_parallax_px, 1), "init_tracks": self.init_tracks,
                 "track_ms_median": round(ms[len(ms) // 2], 2) if ms else 0.0}
