@@ -46,6 +46,7 @@ class NoiseModel:
     nav_yaw_deg: float = 2.0
     nav_altitude_m: float = 0.03
     floor_step_m: float = 0.12
+    ultrasonic_min_m: float = 0.22
     vision_yaw_deg: float = 3.0
     vision_gate_sigma: float = 6.0
     reanchor_after: int = 15
@@ -277,14 +278,19 @@ class DelayedFusion:
             yaw_obs = wrap_deg(e.yaw_deg + c.yaw_offset_deg)
             d_alt = e.altitude_m - c.altitude_m
             d_pred = x[Z] - c.z_m
-            step = abs(d_alt - d_pred) > n.floor_step_m
+            # below its minimum range (on the ground, the first 20 cm of a take-off) the
+            # ultrasonic says nothing; a jump counts as a floor step only in flight and
+            # between two readings in range
+            in_range = e.altitude_m >= n.ultrasonic_min_m
+            step = (in_range and c.altitude_m >= n.ultrasonic_min_m and e.flying and c.flying
+                    and abs(d_alt - d_pred) > n.floor_step_m)
             if step:
                 # the floor moved, not the drone: re-base the ultrasonic on the predicted height
                 c.altitude_offset_m = float(x[Z]) - e.altitude_m
                 if not e.floor_step:
                     e.floor_step = True
                     self.counters.floor_steps += 1
-            z_obs = None if step else e.altitude_m + c.altitude_offset_m
+            z_obs = None if step or not in_range else e.altitude_m + c.altitude_offset_m
             sigma_v = n.nav_velocity_good_m_s if e.vision_good else n.nav_velocity_lost_m_s
             psi = math.radians(x[YAW])
             vx_pred = x[DX] * math.sin(psi) + x[DY] * math.cos(psi)

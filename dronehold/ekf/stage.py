@@ -55,6 +55,7 @@ class EkfStage(Stage):
                             e.yaw_rate_sigma_deg_s2)
         noise = NoiseModel(e.nav_velocity_sigma_m_s, e.nav_velocity_lost_sigma_m_s, e.nav_velocity_gate_m_s,
                            e.nav_attitude_sigma_deg, e.nav_yaw_sigma_deg, e.nav_altitude_sigma_m, e.floor_step_m,
+                           e.ultrasonic_min_m,
                            e.vision_yaw_sigma_deg, e.vision_gate_sigma, e.vision_reanchor_after,
                            e.vision_reanchor_spread_m, e.command_timeout_s)
         self.fusion = DelayedFusion(model, noise, e.predict_dt_s, e.history_s)
