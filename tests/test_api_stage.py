@@ -94,7 +94,7 @@ def test_failsafe_events_and_telemetry(api):
     api.handle(Event(t=1.1, source="controller", kind="failsafe", name="stale_state", active=True))
     api.handle(Event(t=1.1, source="link", kind="failsafe", name="link_lost", active=True))
     api.handle(Event(t=1.2, source="link", kind="failsafe", name="link_lost", active=False))
-    api.handle(Heartbeat(t=1.2, stage="controller", pid=9, info={"mode": "HOLD", "hold_point": [0.4, -0.1, 1.0, 0.0]}))
+    api.handle(Heartbeat(t=1.2, stage="controller", pid=9, info={"mode": "HOLD", "target": [0.4, -0.1, 1.0, 0.0]}))
     api.handle(Heartbeat(t=1.2, stage="link", pid=8, info={"latency_ms": {"frame_to_command_p50": 150.0}}))
     (tel,) = api.tick(1.25)
     assert isinstance(tel, Telemetry)

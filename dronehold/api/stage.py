@@ -177,7 +177,7 @@ class ApiStage(Stage):
         elif prev is None or hb.pid != prev.pid:
             self.rates[hb.stage] = {"cpu_pct": 0.0, "rate_in_hz": 0.0, "rate_out_hz": 0.0}
         self.heartbeats[hb.stage] = hb
-        hold = hb.info.get("hold_point") if hb.stage == "controller" else None
+        hold = self._hold_point(hb.info) if hb.stage == "controller" else None
         if isinstance(hold, list) and len(hold) >= 2 and all(isinstance(v, (int, float)) for v in hold[:2]):
             xy = [float(hold[0]), float(hold[1])]
             if self.hold_history[-2:] != xy:
@@ -236,6 +236,22 @@ class ApiStage(Stage):
     def link_ok(self, now: float) -> bool:
         return (now - self.navdata_t) < self.settings.failsafe.link_lost_s and "link_lost" not in self.failsafes
 
+    @staticmethod
+    def _hold_point(info: dict) -> list:
+        """The controller's heartbeat says its mode and the setpoint it steers to
+        ("target": x, y, z, yaw_deg): in HOLD that is the hold point."""
+        target = info.get("target")
+        if info.get("mode") == "HOLD" and isinstance(target, list) and all(isinstance(v, (int, float)) for v in target):
+            return [float(v) for v in target]
+        return []
+
+    @staticmethod
+    def _waypoint(info: dict) -> list:
+        target = info.get("target")
+        if info.get("mode") == "GOTO" and isinstance(target, list) and all(isinstance(v, (int, float)) for v in target):
+            return [float(v) for v in target]
+        return []
+
     def _controller_info(self) -> dict:
         hb = self.heartbeats.get("controller")
         return hb.info if hb is not None else {}
@@ -265,16 +281,16 @@ class ApiStage(Stage):
         state = {k: v for k, v in st.to_dict().items() if k not in ("covariance", "type", "v")} if st else {}
         thumb, size = self._thumbnail()
         pose = self.pose
-        hold = ctrl.get("hold_point", [])
-        wp = ctrl.get("waypoint", [])
+        hold = self._hold_point(ctrl)
+        wp = self._waypoint(ctrl)
         active = set(self.failsafes)
         if isinstance(ctrl.get("failsafes"), list):
             active |= {str(n) for n in ctrl["failsafes"]}
         return Telemetry(
             t=now, seq=self._next(), mode=str(ctrl.get("mode", self.mode)), flight_state=self.flight_state(),
-            state=state, hold_point=[float(v) for v in hold] if isinstance(hold, list) else [],
+            state=state, hold_point=hold,
             hold_history=list(self.hold_history[-200:]),
-            waypoint=[float(v) for v in wp] if isinstance(wp, list) else [],
+            waypoint=wp,
             trajectory=[c for xy in self.trajectory for c in xy],
             quality=pose.quality if pose else "lost",
             map_points=pose.map_points if pose else 0, keyframes=pose.keyframes if pose else 0,

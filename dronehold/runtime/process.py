@@ -46,7 +46,7 @@ import zmq
 
 from dronehold.config import Settings
 from dronehold.errors import DroneholdError, MessageError
-from dronehold.messages import (Command, Frame, Heartbeat, Keyframe, LinkBytes, MapUpdate, Message, Navdata,
+from dronehold.messages import (Command, Event, Frame, Heartbeat, Keyframe, LinkBytes, MapUpdate, Message, Navdata,
                                 OperatorRequest, PredictedState, State, VisualPose)
 from dronehold.runtime import bus as busmod
 
@@ -179,6 +179,10 @@ class StageRunner:
         except DroneholdError as exc:
             self.handle_errors += 1
             self._error(f"handle({msg.TYPE}) refused: {exc}")
+            if isinstance(msg, OperatorRequest):
+                # the api already acknowledged the request: tell the operator it was refused here
+                self.send_bus(Event(t=time.monotonic(), source=self.name, kind="error", name="request_refused",
+                                    text=f"{msg.action} ({msg.request_id}): {exc}", severity="warning"))
             return
         self.publish(out or [])
 
@@ -199,8 +203,9 @@ class StageRunner:
 
     def heartbeat_info(self) -> dict:
         info = {}
+        stage_info = getattr(self.stage, "info", None)     # LinkCore is not a Stage: no info()
         try:
-            info = dict(self.stage.info() or {})
+            info = dict(stage_info() or {}) if stage_info else {}
         except DroneholdError as exc:
             info = {"info_error": str(exc)}
         info.update({"malformed": self.malformed, "handle_errors": self.handle_errors, "bus_gaps": self.gaps,
@@ -243,7 +248,9 @@ class StageRunner:
 
     def close(self) -> None:
         try:
-            self.stage.close()
+            close = getattr(self.stage, "close", None)
+            if close:
+                close()
         finally:
             self.bus.close()
             self.ctx.destroy(linger=0)

@@ -1,0 +1,372 @@
+"""`dronehold demo`: the simulated drone, the daemon and the TUI together — the
+first thing a new user runs.
+
+    dronehold demo [--headless] [--script] [--scene FILE] [--seconds S] [--seed N] [--config FILE]
+
+`DemoStack` starts `dronehold sim` (a subprocess on 127.0.0.1: the configured
+drone ports when free, else free ones) and `dronehold daemon` pointed at it
+(a subprocess in its own session, so a Ctrl-C reaches only this program,
+which then stops things in order: the daemon lands the drone and stops its
+stages, then the simulator goes). In the foreground runs the TUI
+(`dronehold.tui.app`), or with `--headless` a status line every second;
+`--script` flies `fly_mission` (take off, initialise the map, HOLD, land).
+Logs of the sim and the daemon go to files in the runtime directory.
+
+Also used by the end-to-end tests (`tests/test_daemon_flight.py`) and
+`tools/hold_script.py` (`fly_mission` against any running daemon).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import msgpack
+import zmq
+
+from dronehold import config
+from dronehold.client import Client
+from dronehold.errors import DroneholdError
+from dronehold.messages import Event, Telemetry
+from dronehold.runtime import paths
+
+FLYING = ("flying", "hovering", "goto_fix")
+
+
+def port_free(port: int, udp: bool = False) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM if udp else socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+            return True
+        except OSError:
+            return False
+
+
+def free_port() -> int:
+    """An ephemeral port free for both TCP and UDP right now."""
+    for _ in range(50):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port_free(port, udp=True):
+            return port
+    raise DroneholdError("no free local port found")
+
+
+def choose_ports(settings: config.Settings, ephemeral: bool = False) -> dict[str, int]:
+    d = settings.drone
+    ports = {"at": d.at_port, "navdata": d.navdata_port, "video": d.video_port, "control": d.control_port}
+    taken = not (port_free(ports["at"], True) and port_free(ports["navdata"], True)
+                 and port_free(ports["video"]) and port_free(ports["control"]))
+    if ephemeral or taken:
+        ports = {k: free_port() for k in ports}
+    ports["truth"] = free_port()
+    return ports
+
+
+class Truth:
+    """The simulator's ground truth (benchmarks and tests only): newest sample."""
+
+    def __init__(self, endpoint: str) -> None:
+        self.ctx = zmq.Context()
+        self.sub = self.ctx.socket(zmq.SUB)
+        self.sub.setsockopt(zmq.LINGER, 0)
+        self.sub.setsockopt(zmq.SUBSCRIBE, b"")
+        self.sub.connect(endpoint)
+        self.latest: dict | None = None
+
+    def poll(self) -> dict | None:
+        while True:
+            try:
+                self.latest = msgpack.unpackb(self.sub.recv(zmq.NOBLOCK), raw=False)
+            except zmq.Again:
+                return self.latest
+            except (ValueError, msgpack.UnpackException):
+                continue
+
+    def close(self) -> None:
+        self.ctx.destroy(linger=0)
+
+
+class DemoStack:
+    """sim + daemon as subprocesses; `stop()` lands (through the daemon) and stops both."""
+
+    def __init__(self, settings: config.Settings, config_path: str | None = None, scene: str | None = None,
+                 seed: int = 1, ephemeral_ports: bool = False, runtime_dir: str | None = None,
+                 extra_sets: list[str] | None = None, sim_args: list[str] | None = None) -> None:
+        self.ports = choose_ports(settings, ephemeral_ports)
+        sets = [f"drone.host=\"127.0.0.1\"", f"drone.at_port={self.ports['at']}",
+                f"drone.navdata_port={self.ports['navdata']}", f"drone.video_port={self.ports['video']}",
+                f"drone.control_port={self.ports['control']}"]
+        overrides: dict = {}
+        if runtime_dir:
+            sets.append(f"runtime.runtime_dir=\"{runtime_dir}\"")
+            overrides["runtime"] = {"runtime_dir": runtime_dir}
+        sets += extra_sets or []
+        self.settings = settings.replace(**overrides) if overrides else settings
+        self.endpoints = paths.endpoints(self.settings)
+        self.log_dir = paths.runtime_dir(self.settings)
+        self.truth_endpoint = f"tcp://127.0.0.1:{self.ports['truth']}"
+        cfg = ["--config", config_path] if config_path else []
+        self.sim_cmd = [sys.executable, "-m", "dronehold", "sim", *cfg, "--seed", str(seed),
+                        "--at-port", str(self.ports["at"]), "--navdata-port", str(self.ports["navdata"]),
+                        "--video-port", str(self.ports["video"]), "--control-port", str(self.ports["control"]),
+                        "--truth-endpoint", self.truth_endpoint, *(["--scene", scene] if scene else []), *(sim_args or [])]
+        self.daemon_cmd = [sys.executable, "-m", "dronehold", "daemon", *cfg, *sum((["--set", s] for s in sets), [])]
+        self.sim: subprocess.Popen | None = None
+        self.daemon: subprocess.Popen | None = None
+        self.sim_log = self.log_dir / "demo-sim.log"
+        self.daemon_log = self.log_dir / "demo-daemon.log"
+
+    def start(self, wait_s: float = 90.0) -> None:
+        """Daemon first, sim once the stages are up: the stages' start-up (numpy,
+        OpenCV, SciPy imports in seven processes) would otherwise starve the
+        simulator's first real-time seconds on a small machine."""
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        with open(self.daemon_log, "wb") as log:
+            self.daemon = subprocess.Popen(self.daemon_cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                           start_new_session=True)
+        with Client(settings=self.settings, telemetry=False, name="demo-start") as probe:
+            self.wait_ready(probe, wait_s, need_link=False)
+        with open(self.sim_log, "wb") as log:
+            self.sim = subprocess.Popen(self.sim_cmd, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        self._wait_port(self.ports["video"], wait_s)
+
+    def _wait_port(self, port: int, wait_s: float) -> None:
+        """Until the sim says it listens (its first log line). No probe
+        connection: a client that connects and leaves costs the sim a video
+        session set-up."""
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            if self.sim is not None and self.sim.poll() is not None:
+                raise DroneholdError(f"dronehold sim exited with code {self.sim.returncode}; see {self.sim_log}:\n"
+                                     + self._tail(self.sim_log))
+            if "listening on" in self._tail(self.sim_log, 50) and not port_free(port):
+                return
+            time.sleep(0.1)
+        raise DroneholdError(f"dronehold sim did not open its video port {port} within {wait_s:.0f} s; see {self.sim_log}")
+
+    @staticmethod
+    def _tail(path: Path, lines: int = 8) -> str:
+        try:
+            return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+    def check(self) -> None:
+        """A DroneholdError with the log's tail if the sim or the daemon died."""
+        for name, proc, log in (("sim", self.sim, self.sim_log), ("daemon", self.daemon, self.daemon_log)):
+            if proc is not None and proc.poll() is not None:
+                raise DroneholdError(f"dronehold {name} exited with code {proc.returncode}; see {log}:\n" + self._tail(log))
+
+    def wait_ready(self, client: Client, timeout_s: float = 60.0, need_link: bool = True) -> dict:
+        """Until the daemon answers status with every stage alive (and navdata flowing)."""
+        deadline = time.monotonic() + timeout_s
+        last: dict = {}
+        while time.monotonic() < deadline:
+            self.check()
+            try:
+                last = client.call("status", timeout_s=1.0)
+            except DroneholdError:
+                time.sleep(0.2)
+                continue
+            stages = last.get("stages", {})
+            if stages and all(s.get("alive") for s in stages.values()) and (last.get("link_ok") or not need_link):
+                return last
+            time.sleep(0.2)
+        raise DroneholdError(f"the daemon was not ready within {timeout_s:.0f} s (last status: {last}); see {self.daemon_log}")
+
+    def stop(self, timeout_s: float | None = None) -> None:
+        land_s = self.settings.runtime.land_timeout_s
+        if self.daemon is not None and self.daemon.poll() is None:
+            self.daemon.send_signal(signal.SIGTERM)        # lands first when flying
+            try:
+                self.daemon.wait(timeout_s if timeout_s is not None else land_s + 10.0)
+            except subprocess.TimeoutExpired:
+                self.daemon.kill()
+                self.daemon.wait(5)
+        if self.sim is not None and self.sim.poll() is None:
+            self.sim.send_signal(signal.SIGTERM)
+            try:
+                self.sim.wait(10)
+            except subprocess.TimeoutExpired:
+                self.sim.kill()
+                self.sim.wait(5)
+
+    def __enter__(self) -> "DemoStack":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+# ------------------------------------------------------------------- mission
+
+def latest_telemetry(client: Client, wait_s: float = 0.3) -> Telemetry | None:
+    """The newest Telemetry among what is queued (waits up to wait_s for one)."""
+    newest = None
+    deadline = time.monotonic() + wait_s
+    while True:
+        msg = client.next_telemetry(0.0 if newest else max(0.0, deadline - time.monotonic()))
+        if msg is None:
+            return newest
+        if isinstance(msg, Telemetry):
+            newest = msg
+
+
+def wait_for(client: Client, pred: Callable[[Telemetry], bool], timeout_s: float,
+             on_event: Callable[[Event], None] | None = None) -> Telemetry | None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        msg = client.next_telemetry(0.2)
+        if isinstance(msg, Event) and on_event:
+            on_event(msg)
+        elif isinstance(msg, Telemetry) and pred(msg):
+            return msg
+    return None
+
+
+def status_line(tel: Telemetry, truth: dict | None = None) -> str:
+    st = tel.state
+    pos = f"x {st.get('x', 0.0):+5.2f} y {st.get('y', 0.0):+5.2f} z {st.get('z', 0.0):4.2f} m yaw {st.get('yaw_deg', 0.0):+6.1f}" if st else "no state yet"
+    line = (f"{tel.mode:<9} {tel.flight_state:<10} {pos}  vision {tel.quality:<4} map {tel.map_points:4d} pts "
+            f"battery {tel.battery_pct:3d}%  link {'ok' if tel.link_ok else 'DOWN'}")
+    lat = tel.latency_ms.get("frame_to_command_p50")
+    if lat:
+        line += f"  frame->cmd {lat:.0f} ms"
+    if tel.failsafes:
+        line += "  FAILSAFE " + ",".join(tel.failsafes)
+    if truth and truth.get("position_m"):
+        x, y, z = truth["position_m"][:3]
+        line += f"  [truth {x:+.2f} {y:+.2f} {z:.2f}]"
+    return line
+
+
+def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] = print,
+                truth: Truth | None = None) -> dict:
+    """Take off, initialise the map, HOLD for hold_s, land. Returns figures:
+    the hold point, the largest and final distance from it (EKF), and the
+    ground-truth drift over the hold when `truth` is given."""
+    def event(ev: Event) -> None:
+        if ev.kind in ("failsafe", "error") or ev.name in ("map_ready", "map_initialised", "request_refused"):
+            say(f"  event {ev.source}/{ev.name}: {ev.text}")
+
+    out: dict = {}
+    say("take off")
+    client.call("takeoff", timeout_s=2.0)
+    if wait_for(client, lambda t: t.flight_state in FLYING, 20.0, event) is None:
+        raise DroneholdError("the drone did not take off within 20 s")
+    time.sleep(2.0)                           # let the climb settle
+    say("initialise the map (first keyframe; the tracker picks the second by parallax)")
+    client.call("init_map", timeout_s=2.0)
+    for i in range(6):                        # drift sideways a little: parallax for the second keyframe
+        client.call("teleop", timeout_s=1.0, roll=0.15 if (i // 3) % 2 == 0 else -0.15)
+        time.sleep(0.15)
+    tel = wait_for(client, lambda t: t.map_points > 0, 8.0, event)
+    say(f"map: {tel.map_points} points, {tel.keyframes} keyframes" if tel else "no map yet: holding on navdata + EKF only")
+    time.sleep(0.5)
+    say("HOLD")
+    client.call("hold", timeout_s=2.0, on=True)
+    tel = wait_for(client, lambda t: len(t.hold_point) >= 3, 3.0, event)
+    if tel is None:
+        raise DroneholdError("the controller did not enter HOLD")
+    hold = tel.hold_point
+    out["hold_point"] = hold
+    t0 = time.monotonic()
+    truth0 = truth.poll() if truth else None
+    worst = 0.0
+    last = tel
+    next_say = 0.0
+    while time.monotonic() - t0 < hold_s:
+        tel = wait_for(client, lambda t: True, 1.0, event)
+        if tel is None:
+            continue
+        last = tel
+        if tel.state:
+            worst = max(worst, math.dist(hold[:2], (tel.state["x"], tel.state["y"])))
+        if time.monotonic() >= next_say:
+            next_say = time.monotonic() + 1.0
+            say("  " + status_line(tel, truth.poll() if truth else None))
+    out["max_dist_m"] = worst
+    out["final_dist_m"] = math.dist(hold[:2], (last.state["x"], last.state["y"])) if last.state else float("nan")
+    out["mode_at_end"] = last.mode
+    truth1 = truth.poll() if truth else None
+    if truth0 and truth1:
+        out["truth_drift_m"] = math.dist(truth0["position_m"][:3], truth1["position_m"][:3])
+    say("land")
+    client.call("land", timeout_s=2.0)
+    landed = wait_for(client, lambda t: t.flight_state == "landed", 20.0, event)
+    out["landed"] = landed is not None
+    say("landed" if landed else "not landed after 20 s")
+    return out
+
+
+# ---------------------------------------------------------------------- main
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="dronehold demo", description="Start the simulated drone, the daemon and the TUI together.")
+    ap.add_argument("--config", default=None, help="configuration file (default etc/dronehold.toml)")
+    ap.add_argument("--scene", default=None, help="scene file for the simulator (default etc/scenes/room.toml)")
+    ap.add_argument("--seed", type=int, default=1, help="simulator seed")
+    ap.add_argument("--seconds", type=float, default=0.0, help="stop by itself after this many seconds (landing first)")
+    ap.add_argument("--headless", action="store_true", help="no TUI: print a status line every second")
+    ap.add_argument("--script", action="store_true", help="headless: fly a short mission (take off, map, HOLD, land)")
+    ap.add_argument("--hold", type=float, default=8.0, help="seconds of HOLD in --script")
+    ap.add_argument("--runtime-dir", default=None, help="runtime directory for this demo's sockets and logs (default [runtime] runtime_dir)")
+    args = ap.parse_args(argv)
+    settings = config.load(args.config)
+    stack = DemoStack(settings, args.config, args.scene, args.seed, runtime_dir=args.runtime_dir)
+    stop = {"now": False}
+    if args.headless or args.script:
+        signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
+        signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+    print(f"dronehold demo: sim on 127.0.0.1 (AT {stack.ports['at']}, navdata {stack.ports['navdata']}, "
+          f"video {stack.ports['video']}); logs in {stack.log_dir}", flush=True)
+    client = None
+    truth = None
+    try:
+        stack.start()
+        client = Client(settings=stack.settings, name="demo")
+        truth = Truth(stack.truth_endpoint)
+        print("waiting for the daemon's stages ...", flush=True)
+        stack.wait_ready(client, 90.0)
+        print(f"daemon up: api {stack.endpoints['api']}  (try `dronehold status` in another terminal)", flush=True)
+        t_end = time.monotonic() + args.seconds if args.seconds else float("inf")
+        if args.script:
+            res = fly_mission(client, args.hold, lambda s: print(s, flush=True), truth)
+            print("mission: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in res.items()))
+        elif args.headless:
+            while not stop["now"] and time.monotonic() < t_end:
+                stack.check()
+                tel = latest_telemetry(client, 1.0)
+                if tel is not None:
+                    print(status_line(tel, truth.poll()), flush=True)
+                time.sleep(max(0.0, 1.0 - 0.05))
+        else:
+            # the TUI in the foreground on this terminal; Ctrl-C there is its own key (quit)
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            tui_cmd = [sys.executable, "-m", "dronehold", "tui", *(["--config", args.config] if args.config else []),
+                       "--connect", stack.endpoints["api"], "--telemetry", stack.endpoints["telemetry"]]
+            tui = subprocess.Popen(tui_cmd)
+            try:
+                tui.wait(args.seconds or None)
+            except subprocess.TimeoutExpired:
+                tui.terminate()
+                tui.wait(5)
+    finally:
+        print("stopping: the daemon lands the drone first ...", flush=True)
+        if client is not None:
+            client.close()
+        if truth is not None:
+            truth.close()
+        stack.stop()
+        print("demo stopped", flush=True)
+    return 0
