@@ -112,6 +112,10 @@ class BundleAdjuster:
         free = np.flatnonzero(~self.fixed)
         self.free_index[free] = np.arange(len(free))
         self.n_free = len(free)
+        # observations of free cameras: only these carry camera Jacobians
+        self.fo = np.flatnonzero(self.free_index[self.cam] >= 0)
+        self.fo_cam = self.free_index[self.cam[self.fo]]
+        self.fo_pt = self.pt[self.fo]
         self.lam = 1e-3
         self.result = BAResult()
         self.done = len(self.cam) == 0
@@ -124,7 +128,7 @@ class BundleAdjuster:
         order = k[np.argsort(self.pt[k], kind="stable")]
         pts = self.pt[order]
         if len(order) == 0:
-            self.pair_a = self.pair_b = np.zeros(0, np.int64)
+            self.pair_a = self.pair_b = self.pair_block = np.zeros(0, np.int64)
             return
         starts = np.r_[0, np.flatnonzero(np.diff(pts)) + 1]
         counts = np.diff(np.r_[starts, len(order)])
@@ -133,7 +137,17 @@ class BundleAdjuster:
         a = np.repeat(np.arange(len(order)), group_count)
         offs = np.arange(len(a)) - np.repeat(np.cumsum(group_count) - group_count, group_count)
         b = np.repeat(group_start, group_count) + offs
-        self.pair_a, self.pair_b = order[a], order[b]
+        pa, pb = order[a], order[b]
+        # S is symmetric: keep the upper block triangle (a point has one observation per
+        # camera, so equal cameras means the same observation), sorted by block
+        fa, fb = self.free_index[self.cam[pa]], self.free_index[self.cam[pb]]
+        upper = fa <= fb
+        pa, pb, fa, fb = pa[upper], pb[upper], fa[upper], fb[upper]
+        blk = fa * self.n_free + fb
+        srt = np.argsort(blk, kind="stable")
+        to_free = np.full(len(self.cam), -1, np.int64)
+        to_free[self.fo] = np.arange(len(self.fo))
+        self.pair_a, self.pair_b, self.pair_block = to_free[pa[srt]], to_free[pb[srt]], blk[srt]
 
     def _residuals(self, T: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Camera-frame points P (M,3), residuals r (M,2) in pixels, valid (in front) mask."""
@@ -180,34 +194,27 @@ class BundleAdjuster:
         Jproj[:, 0, 2] = -g * x
         Jproj[:, 1, 1] = g
         Jproj[:, 1, 2] = -g * y
-        Pskew = np.zeros((M, 3, 3))
-        Pskew[:, 0, 1], Pskew[:, 0, 2] = -P[:, 2], P[:, 1]
-        Pskew[:, 1, 0], Pskew[:, 1, 2] = P[:, 2], -P[:, 0]
-        Pskew[:, 2, 0], Pskew[:, 2, 1] = -P[:, 1], P[:, 0]
-        Jc = np.concatenate([Jproj, -Jproj @ Pskew], axis=2)            # (M,2,6)
         Jp = Jproj @ self.T[self.cam, :3, :3]                           # (M,2,3)
-
-        wJc = Jc * w[:, None, None]
         wJp = Jp * w[:, None, None]
-        fi = self.free_index[self.cam]
-        free_obs = fi >= 0
-        nf = self.n_free
-        # camera blocks and gradient
-        Hcc_obs = np.einsum("mai,maj->mij", wJc, Jc, optimize=True)
-        bc_obs = np.einsum("mai,ma->mi", wJc, r, optimize=True)
-        Hcc = np.zeros((nf, 6, 6))
-        bc = np.zeros((nf, 6))
-        if nf:
-            fo = fi[free_obs]
-            Hcc = _bincount_blocks(fo, Hcc_obs[free_obs], nf)
-            bc = _bincount_blocks(fo, bc_obs[free_obs], nf)
         Hpp = _bincount_blocks(self.pt, np.einsum("mai,maj->mij", wJp, Jp, optimize=True), Np)
         bp = _bincount_blocks(self.pt, np.einsum("mai,ma->mi", wJp, r, optimize=True), Np)
-        Wm = np.einsum("mai,maj->mij", wJc, Jp, optimize=True)          # (M,6,3)
+        # camera parts, free observations only: dP/dxi = [I, -[P]x]
+        fo = self.fo
+        Pf = P[fo]
+        Pskew = np.zeros((len(fo), 3, 3))
+        Pskew[:, 0, 1], Pskew[:, 0, 2] = -Pf[:, 2], Pf[:, 1]
+        Pskew[:, 1, 0], Pskew[:, 1, 2] = Pf[:, 2], -Pf[:, 0]
+        Pskew[:, 2, 0], Pskew[:, 2, 1] = -Pf[:, 1], Pf[:, 0]
+        Jc = np.concatenate([Jproj[fo], -Jproj[fo] @ Pskew], axis=2)    # (Mf,2,6)
+        wJc = Jc * w[fo, None, None]
+        nf = self.n_free
+        Hcc = _bincount_blocks(self.fo_cam, np.einsum("mai,maj->mij", wJc, Jc, optimize=True), nf)
+        bc = _bincount_blocks(self.fo_cam, np.einsum("mai,ma->mi", wJc, r[fo], optimize=True), nf)
+        Wm = np.einsum("mai,maj->mij", wJc, Jp[fo], optimize=True)      # (Mf,6,3)
 
         accepted = False
         for _ in range(8):
-            dc, dp = self._solve(Hcc, bc, Hpp, bp, Wm, free_obs, fi)
+            dc, dp = self._solve(Hcc, bc, Hpp, bp, Wm)
             if dc is None:
                 self.lam *= 10.0
                 continue
@@ -222,7 +229,7 @@ class BundleAdjuster:
                 self.T, self.X = T_new, X_new
                 self.lam = max(self.lam * 0.1, 1e-9)
                 accepted = True
-                if step_norm < self.min_step or (cost0 - cost_new) < 1e-5 * max(cost0, 1e-12):
+                if step_norm < self.min_step or (cost0 - cost_new) < 1e-7 * max(cost0, 1e-12):
                     self.result.converged = True
                 break
             self.lam *= 10.0
@@ -233,7 +240,7 @@ class BundleAdjuster:
             self._finish()
         return not self.done
 
-    def _solve(self, Hcc, bc, Hpp, bp, Wm, free_obs, fi):
+    def _solve(self, Hcc, bc, Hpp, bp, Wm):
         # Marquardt damping: lam scales each diagonal entry (the blocks mix metres and radians)
         lam = self.lam
         eye3 = np.eye(3)
@@ -246,25 +253,25 @@ class BundleAdjuster:
         dp_rhs = -bp
         if nf == 0:
             return np.zeros((0, 6)), np.einsum("pij,pj->pi", Hpp_inv, dp_rhs, optimize=True)
-        Y = np.einsum("mij,mjk->mik", Wm, Hpp_inv[self.pt], optimize=True)  # (M,6,3) W Hpp^-1
-        S = np.zeros((nf * 6, nf * 6))
+        Y = np.einsum("mij,mjk->mik", Wm, Hpp_inv[self.fo_pt], optimize=True)  # (Mf,6,3) W Hpp^-1
         eye6 = np.eye(6)
-        Hcc_d = Hcc + (lam + 1e-9) * Hcc * eye6 + 1e-12 * eye6
-        for k in range(nf):
-            S[6 * k:6 * k + 6, 6 * k:6 * k + 6] += Hcc_d[k]
-        # in chunks: a point seen by many keyframes makes many pairs (memory ~ pairs x 36)
-        r6 = np.arange(6)
+        S4 = np.zeros((nf * nf, 6, 6))        # block (i, j) at i * nf + j, upper triangle
+        # in chunks: a point seen by many keyframes makes many pairs (memory ~ pairs x 36);
+        # the pairs are sorted by block, so each chunk sums its runs with reduceat
         for k0 in range(0, len(self.pair_a), PAIR_CHUNK):
             a, b = self.pair_a[k0:k0 + PAIR_CHUNK], self.pair_b[k0:k0 + PAIR_CHUNK]
+            blk = self.pair_block[k0:k0 + PAIR_CHUNK]
             blocks = np.einsum("nij,nkj->nik", Y[a], Wm[b], optimize=True)  # (pairs,6,6)
-            rows = (6 * fi[a])[:, None, None] + r6[None, :, None]
-            cols = (6 * fi[b])[:, None, None] + r6[None, None, :]
-            flat = (rows * (6 * nf) + cols).ravel()
-            S -= np.bincount(flat, blocks.ravel(), minlength=S.size).reshape(S.shape)
+            runs = np.r_[0, np.flatnonzero(np.diff(blk)) + 1]
+            S4[blk[runs]] -= np.add.reduceat(blocks, runs, axis=0)
+        S4 = S4.reshape(nf, nf, 6, 6)
+        S4[np.arange(nf), np.arange(nf)] += Hcc + (lam + 1e-9) * Hcc * eye6 + 1e-12 * eye6
+        iu, ju = np.triu_indices(nf, 1)
+        S4[ju, iu] = S4[iu, ju].transpose(0, 2, 1)
+        S = S4.transpose(0, 2, 1, 3).reshape(6 * nf, 6 * nf)
         rhs = -bc.reshape(-1)
-        fo = np.flatnonzero(free_obs)
-        corr = np.einsum("mij,mj->mi", Y[fo], bp[self.pt[fo]], optimize=True)  # W Hpp^-1 bp
-        rhs += _bincount_blocks(fi[fo], corr, nf).reshape(-1)
+        corr = np.einsum("mij,mj->mi", Y, bp[self.fo_pt], optimize=True)  # W Hpp^-1 bp
+        rhs += _bincount_blocks(self.fo_cam, corr, nf).reshape(-1)
         try:
             dc = np.linalg.solve(S, rhs).reshape(nf, 6)
         except np.linalg.LinAlgError:
@@ -272,9 +279,8 @@ class BundleAdjuster:
         if not np.all(np.isfinite(dc)):
             return None, None
         # back-substitute the points: Hpp dp = -bp - W^T dc
-        wt_dc = np.zeros((len(self.cam), 3))
-        wt_dc[fo] = np.einsum("mij,mi->mj", Wm[fo], dc[fi[fo]], optimize=True)
-        rhs_p = dp_rhs - _bincount_blocks(self.pt, wt_dc, len(self.X))
+        wt_dc = np.einsum("mij,mi->mj", Wm, dc[self.fo_cam], optimize=True)
+        rhs_p = dp_rhs - _bincount_blocks(self.fo_pt, wt_dc, len(self.X))
         dp = np.einsum("pij,pj->pi", Hpp_inv, rhs_p, optimize=True)
         return dc, dp
 

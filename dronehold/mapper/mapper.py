@@ -12,7 +12,8 @@ Keyframe rules (`[mapper]`): "user" keyframes are always accepted while the map
 holds fewer than `max_keyframes`; "auto" ones also need `keyframe_min_interval_s`
 since the last keyframe and a distance to the nearest keyframe of at least
 `keyframe_distance_ratio` x that keyframe's median scene depth
-(`keyframe_wanted`, which the tracker may call too).
+(`keyframe_wanted`; the tracker applies the same rule before sending, so the
+mapper's check has a margin and only drops clear duplicates).
 """
 
 from __future__ import annotations
@@ -37,6 +38,8 @@ from dronehold.vision.pyramid import shi_tomasi_scores
 MIN_OBSERVATIONS = 2
 # a point missed this often (and found less than half as often) is dropped
 MAX_MISSES = 3
+# an "auto" keyframe is refused when closer than this fraction of the distance rule
+AUTO_DISTANCE_MARGIN = 0.8
 
 
 @dataclass
@@ -188,7 +191,9 @@ class MapMaker:
         kf = m.keyframes[nearest[0]]
         depth, _ = m.scene_depth(kf.id)
         dist = float(np.linalg.norm(kf.centre - np.asarray(T_map_from_cam)[:3, 3]))
-        if dist < self.ms.keyframe_distance_ratio * depth:
+        # the tracker applies the same rule with its replica's depth estimate; the mapper
+        # only refuses clear duplicates, so a margin keeps the two from disagreeing
+        if dist < AUTO_DISTANCE_MARGIN * self.ms.keyframe_distance_ratio * depth:
             return False, "too close to an existing keyframe"
         return True, ""
 
@@ -261,9 +266,11 @@ class MapMaker:
             point_ids = sorted(set().union(*(m.keyframes[i].points for i in free)))
         kf_ids = sorted(free.union(*(m.points[p].obs.keys() for p in point_ids)).union(fixed_extra))
         kf_index = {k: i for i, k in enumerate(kf_ids)}
-        fixed = np.array([k not in free or k in fixed_extra for k in kf_ids], bool)
+        # the first keyframe never moves: it is the gauge, and the world anchor is defined by it
+        first = min(m.keyframes)
+        fixed = np.array([k not in free or k in fixed_extra or k == first for k in kf_ids], bool)
         if not fixed.any():
-            fixed[0] = True     # gauge: hold the oldest keyframe
+            fixed[0] = True
         cams, pts, xy, scale = [], [], [], []
         for j, pid in enumerate(point_ids):
             for kid, ob in m.points[pid].obs.items():
