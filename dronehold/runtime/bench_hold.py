@@ -374,18 +374,23 @@ def plot(traces: list[Trace], path: Path, push_dir_deg: float) -> None:
     x0, y0, w, h = 600, 60, 560, 440
     cv2.rectangle(img, (x0, y0), (x0 + w, y0 + h), (0, 0, 0), 1)
     dmax = max([0.1] + [max(math.hypot(x - tr.ref_xy[0], y - tr.ref_xy[1]) for x, y in tr.xy) for tr in traces if tr.xy])
-    t_min = min(tr.t[0] for tr in traces if tr.t)
-    t_max = max(tr.t[-1] for tr in traces if tr.t)
-    cv2.putText(img, f"deviation from hold point (m, top = {dmax:.2f}) vs time; push at the red line", (x0, 40),
+    # time axis relative to each flight's push, so the variants line up
+    t_min = min(tr.t[0] - tr.t_push for tr in traces if tr.t)
+    t_max = max(tr.t[-1] - tr.t_push for tr in traces if tr.t)
+    span = max(1e-6, t_max - t_min)
+    cv2.putText(img, f"deviation from hold point (m, top = {dmax:.2f}) vs time, push at the red line", (x0, 40),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
     for tr in traces:
-        pts = np.array([[x0 + (ti - t_min) / max(1e-6, t_max - t_min) * w,
+        pts = np.array([[x0 + (ti - tr.t_push - t_min) / span * w,
                          y0 + h - math.hypot(x - tr.ref_xy[0], y - tr.ref_xy[1]) / dmax * h]
                         for ti, (x, y) in zip(tr.t, tr.xy)], np.int32)
         if len(pts) > 1:
             cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, colours.get(tr.variant, (0, 0, 0)), 1, cv2.LINE_AA)
-        xp = int(x0 + (tr.t_push - t_min) / max(1e-6, t_max - t_min) * w)
-        cv2.line(img, (xp, y0), (xp, y0 + h), (0, 0, 255), 1)
+    xp = int(x0 + (0.0 - t_min) / span * w)
+    cv2.line(img, (xp, y0), (xp, y0 + h), (0, 0, 255), 1)
+    x20 = int(x0 + (20.0 - t_min) / span * w)
+    cv2.line(img, (x20, y0), (x20, y0 + h), (150, 150, 150), 1)
+    cv2.putText(img, "+20 s", (x20 - 20, y0 - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (100, 100, 100), 1)
     y_band = int(y0 + h - RETURN_BAND_M / dmax * h)
     cv2.line(img, (x0, y_band), (x0 + w, y_band), (180, 180, 180), 1)
     for i, tr in enumerate(traces):
