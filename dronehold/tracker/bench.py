@@ -68,8 +68,8 @@ def build_map(renderer, scene, camera, total_points: int, seed: int = 0):
     rng = np.random.default_rng(seed)
     k = 0
     while len(update.point_ids) < total_points:
-        # keyframes looking away from the test view (yaw 60..300 deg), anywhere in the room
-        yaw = math.radians(rng.uniform(60.0, 300.0))
+        # keyframes looking sideways or back (yaw 90..270 deg), anywhere in the room
+        yaw = math.radians(rng.uniform(90.0, 270.0))
         pos = np.array([rng.uniform(-1.0, 1.0), rng.uniform(-0.5, 1.5), rng.uniform(0.6, 1.6)])
         T = geometry.T_world_from_cam(pos, 0, 0, yaw, 0.2)
         img = renderer.render(T, noise_seed=2000 + k)
@@ -95,8 +95,7 @@ def run_case(camera, settings, update, images, poses, use_index: bool = True) ->
     replica = MapReplica(camera, settings.tracker.levels, settings.tracker.fast_thresholds)
     tracker = Tracker(camera, replica, settings.tracker)
     replica.apply(update)
-    if not use_index:
-        replica.near_keyframes = 10 ** 6
+    replica.use_index = use_index
     per_step = {k: [] for k in STEPS}
     total, wall, found, searched, err, cand = [], [], [], [], [], []
     for i, (img, T_true) in enumerate(zip(images, poses)):

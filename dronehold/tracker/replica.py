@@ -30,6 +30,7 @@ from dronehold.vision.patch import patch_plane_steps
 from dronehold.vision.pyramid import Pyramid, build_pyramid
 
 _GROW = 1024
+MIN_VIEW_COS = 0.34         # cos 70 deg: keyframes looking further away are not candidates
 
 
 @dataclass
@@ -71,6 +72,7 @@ class MapReplica:
         self.fast_thresholds = tuple(fast_thresholds)
         self.thumbnail_fn = thumbnail_fn      # image -> thumbnail (the relocaliser's), or None
         self.near_keyframes = near_keyframes  # keyframes whose visible sets make up the candidates
+        self.use_index = True                 # False: every point is a candidate (for the benchmark's contrast)
         self.map_id = 0
         self.version = 0
         self.world_from_map: WorldFromMap | None = None
@@ -266,13 +268,17 @@ class MapReplica:
         Z = np.array([kf.axis for kf in kfs])
         d = np.linalg.norm(C - T_map_from_cam[:3, 3], axis=1)
         depth = self.scene_depth()
-        ang = 1.0 - Z @ T_map_from_cam[:3, 2]                     # 0 same direction .. 2 opposite
-        score = d + depth * ang
+        cos = Z @ T_map_from_cam[:3, 2]
+        score = d + depth * (1.0 - cos)                           # angle term: 0 same direction .. 2 opposite
+        # keyframes looking more than ~70 degrees away share (almost) no points with this view
+        score = np.where(cos >= MIN_VIEW_COS, score, score + 1e6)
         order = np.argsort(score, kind="stable")[:k]
-        return [kfs[i] for i in order]
+        return [kfs[i] for i in order if score[i] < 1e6] or [kfs[order[0]]]
 
     def candidates(self, T_map_from_cam: np.ndarray) -> np.ndarray:
         """Point slots worth projecting for a camera at T_map_from_cam (visible-set union)."""
+        if not self.use_index:
+            return np.flatnonzero(self.alive[:self.n_slots])
         near = self.nearest_keyframes(T_map_from_cam)
         key = (self.generation, self.version, tuple(kf.id for kf in near))
         if key != self._cand_key:
