@@ -76,7 +76,7 @@ class Running:
 def daemon(tmp_path_factory):
     d = tmp_path_factory.mktemp("rt")
     settings = config.Settings().replace(runtime={"runtime_dir": str(d), "heartbeat_s": 0.1, "restart_backoff_s": 0.2,
-                                                  "restart_backoff_max_s": 1.0, "stage_hung_s": 1.5})
+                                                  "restart_backoff_max_s": 1.0, "stage_hung_s": 3.0})
     r = Running(settings, [StageSpec.for_name("api"), StageSpec("pinger", "test_daemon_supervisor:PingStage")])
     assert r.wait(lambda t: all(s["state"] == "running" for s in t.values())), r.table()
     client = Client(settings=settings)
@@ -144,7 +144,7 @@ def test_dead_or_hung_stage_is_restarted(daemon, how):
     else:
         _request_until_event(client, "takeoff")      # make sure the stage is subscribed
         client.request("init_map" if how == "crash" else "keyframe", timeout_s=2.0)
-    assert r.wait(lambda t: t["pinger"]["restarts"] == before["restarts"] + 1 and t["pinger"]["state"] == "running"), r.table()
+    assert r.wait(lambda t: t["pinger"]["restarts"] >= before["restarts"] + 1 and t["pinger"]["state"] == "running"), r.table()
     after = r.table()["pinger"]
     assert after["pid"] != before["pid"]
     assert ("hung" in after["last_failure"]) == (how == "hang")

@@ -41,7 +41,7 @@ import zmq
 from dronehold.api.server import bind, secure_server, stop_authenticator
 from dronehold.config import Settings
 from dronehold.errors import ConfigError, DroneholdError, MessageError
-from dronehold.messages import Heartbeat, Navdata, OperatorRequest
+from dronehold.messages import Event, Heartbeat, Navdata, OperatorRequest
 from dronehold.runtime import bus as busmod
 from dronehold.runtime import paths
 from dronehold.runtime.notify import Notifier
@@ -232,6 +232,8 @@ class Supervisor:
             child.last_heartbeat = now
             if child.state == "starting":
                 child.state = "running"
+                if child.restarts:
+                    self._stage_event(child.spec.name, True, f"running again (restart {child.restarts})")
                 log.info("%s is up (first heartbeat %.1f s after start)", child.spec.name, now - child.started_at)
         try:
             msg = busmod.unpack(self.nav_sub.recv(zmq.NOBLOCK))
@@ -240,8 +242,20 @@ class Supervisor:
         except (zmq.Again, MessageError):
             pass
 
+    def _stage_event(self, name: str, up: bool, text: str) -> None:
+        """Event(kind="stage"): the controller hovers at once when a stage it
+        needs goes down, without waiting for the heartbeat timeout."""
+        self._hb_seq += 1
+        ev = Event(t=time.monotonic(), seq=self._hb_seq, source="supervisor", kind="stage", name=name, active=up,
+                   text=f"{name} {text}", severity="info" if up else "warning")
+        try:
+            self.pub.send(busmod.pack(ev), zmq.NOBLOCK)
+        except zmq.ZMQError:
+            pass
+
     def _fail(self, child: Child, why: str, now: float) -> None:
         child.reasons = (child.reasons + [why])[-5:]
+        self._stage_event(child.spec.name, False, why)
         if self.stop_requested:
             child.state = "stopped"
             return
