@@ -76,7 +76,7 @@ class Ekf:
 
     # ---------------------------------------------------------------- predict
     def _Q(self, dt: float) -> np.ndarray:
-        key = round(dt, 6)
+        key = int(dt * 1e7 + 0.5)     # dt to 0.1 us: steps of one length share one Q
         Q = self._q_cache.get(key)
         if Q is None:
             if len(self._q_cache) > 256:

@@ -45,6 +45,8 @@ DEG = math.pi / 180.0
 # state indices, named so the sensor models and the stage read like the maths
 X, Y, Z, DX, DY, DZ, ROLL, PITCH, YAW, DYAW = range(10)
 N_STATE = 10
+_EYE = np.eye(N_STATE)
+_EYE3 = np.eye(3)
 
 
 @dataclass(frozen=True)
@@ -59,32 +61,32 @@ class FlightModel:
              flying: bool) -> tuple[np.ndarray, np.ndarray]:
         """One prediction step: returns (x+, F = df/dx), x a flat (10,) array."""
         c1, c2, c3, c4, c5, c6, c7, c8 = self.c
-        phi, theta, psi, dpsi = x[ROLL], x[PITCH], x[YAW], x[DYAW]
-        sp, cp = math.sin(phi * DEG), math.cos(phi * DEG)
-        st, ct = math.sin(theta * DEG), math.cos(theta * DEG)
-        ss, cs = math.sin(psi * DEG), math.cos(psi * DEG)
-        F = np.eye(N_STATE)
-        xn = x.copy()
-
+        px, py, pz, vx, vy, vz, phi, theta, psi, dpsi = x.tolist()   # python floats: cheaper maths
+        F = _EYE.copy()
+        nphi, ntheta, ndpsi, nvz = phi, theta, dpsi, vz
         if u is not None:
             ur = min(0.5, max(-0.5, u[0]))
             up = min(0.5, max(-0.5, u[1]))
-            xn[ROLL] = phi + dt * c3 * (c4 * ur - phi)
-            xn[PITCH] = theta + dt * c3 * (c4 * up - theta)
+            nphi = phi + dt * c3 * (c4 * ur - phi)
+            ntheta = theta + dt * c3 * (c4 * up - theta)
             F[ROLL, ROLL] = F[PITCH, PITCH] = 1.0 - dt * c3
-            xn[DYAW] = dpsi + dt * c5 * (c6 * u[2] - dpsi)
+            ndpsi = dpsi + dt * c5 * (c6 * u[2] - dpsi)
             F[DYAW, DYAW] = 1.0 - dt * c5
             gaz = u[3] * 2.0 if u[3] < 0.0 else u[3]
-            xn[DZ] = x[DZ] + dt * c7 * (c8 * gaz - x[DZ])
+            nvz = vz + dt * c7 * (c8 * gaz - vz)
             F[DZ, DZ] = 1.0 - dt * c7
-        xn[YAW] = wrap_deg(psi + dt * dpsi)
+        npsi = wrap_deg(psi + dt * dpsi)
         F[YAW, DYAW] = dt
 
+        nvx, nvy = vx, vy
         if flying:
+            sp, cp = math.sin(phi * DEG), math.cos(phi * DEG)
+            st, ct = math.sin(theta * DEG), math.cos(theta * DEG)
+            ss, cs = math.sin(psi * DEG), math.cos(psi * DEG)
             fx = cs * sp * ct - ss * st
             fy = -ss * sp * ct - cs * st
-            xn[DX] = x[DX] + dt * c1 * (c2 * fx - x[DX])
-            xn[DY] = x[DY] + dt * c1 * (c2 * fy - x[DY])
+            nvx = vx + dt * c1 * (c2 * fx - vx)
+            nvy = vy + dt * c1 * (c2 * fy - vy)
             k = dt * c1 * c2 * DEG     # d(dx+)/d(angle in deg) = k * dF/d(angle in rad)
             F[DX, DX] = F[DY, DY] = 1.0 - dt * c1
             F[DX, ROLL] = k * (cs * cp * ct)
@@ -95,11 +97,12 @@ class FlightModel:
             F[DY, YAW] = k * (-cs * sp * ct + ss * st)
 
         # p+ = p + dt*(v + v+)/2, so dp+/dx = dt/2 * (dv/dx + dv+/dx)
-        for p, v in ((X, DX), (Y, DY), (Z, DZ)):
-            xn[p] = x[p] + 0.5 * dt * (x[v] + xn[v])
-            F[p] = 0.5 * dt * F[v]
-            F[p, p] = 1.0
-            F[p, v] += 0.5 * dt
+        half = 0.5 * dt
+        F[X:Z + 1] = half * F[DX:DZ + 1]
+        F[X:Z + 1, DX:DZ + 1] += half * _EYE3
+        F[X, X] = F[Y, Y] = F[Z, Z] = 1.0
+        xn = np.array([px + half * (vx + nvx), py + half * (vy + nvy), pz + half * (vz + nvz),
+                       nvx, nvy, nvz, nphi, ntheta, npsi, ndpsi])
         return xn, F
 
     def process_noise(self, dt: float) -> np.ndarray:

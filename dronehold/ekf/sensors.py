@@ -55,35 +55,34 @@ def navdata_measurement(x: np.ndarray, vx_body: float, vy_body: float, roll_deg:
                         sigma_v: float, sigma_att: float, sigma_yaw: float, sigma_alt: float,
                         use_velocity: bool = True) -> Measurement:
     """Rows: [vx_body, vy_body] (if use_velocity), roll, pitch, [yaw], [z]."""
-    psi = x[YAW] * DEG
+    dx, dy, psi_deg = float(x[DX]), float(x[DY]), float(x[YAW])
+    psi = psi_deg * DEG
     s, c = math.sin(psi), math.cos(psi)
-    rows_z: list[float] = []
-    rows_h: list[float] = []
-    rows_H: list[np.ndarray] = []
-    var: list[float] = []
+    k = (2 if use_velocity else 0) + 2 + (yaw_obs_deg is not None) + (z_obs_m is not None)
+    H = np.zeros((k, N_STATE))
+    z = np.empty(k)
+    hx = np.empty(k)
+    var = np.empty(k)
+    r = 0
     if use_velocity:
-        h1 = np.zeros(N_STATE)
-        h1[DX], h1[DY], h1[YAW] = s, c, (x[DX] * c - x[DY] * s) * DEG
-        h2 = np.zeros(N_STATE)
-        h2[DX], h2[DY], h2[YAW] = c, -s, (-x[DX] * s - x[DY] * c) * DEG
-        rows_z += [vx_body, vy_body]
-        rows_h += [x[DX] * s + x[DY] * c, x[DX] * c - x[DY] * s]
-        rows_H += [h1, h2]
-        var += [sigma_v ** 2] * 2
+        H[0, DX], H[0, DY], H[0, YAW] = s, c, (dx * c - dy * s) * DEG
+        H[1, DX], H[1, DY], H[1, YAW] = c, -s, (-dx * s - dy * c) * DEG
+        z[0], z[1] = vx_body, vy_body
+        hx[0], hx[1] = dx * s + dy * c, dx * c - dy * s
+        var[0] = var[1] = sigma_v * sigma_v
+        r = 2
+    yaw_row = -1
     for idx, value, sigma in ((ROLL, roll_deg, sigma_att), (PITCH, pitch_deg, sigma_att),
                               (YAW, yaw_obs_deg, sigma_yaw), (Z, z_obs_m, sigma_alt)):
         if value is None:
             continue
-        row = np.zeros(N_STATE)
-        row[idx] = 1.0
         if idx == YAW:
-            value = unwrap_near(value, x[YAW])
-        rows_z.append(value)
-        rows_h.append(x[idx])
-        rows_H.append(row)
-        var.append(sigma ** 2)
-    yaw_row = len(rows_z) - (2 if z_obs_m is not None else 1) if yaw_obs_deg is not None else -1
-    return Measurement(np.array(rows_z), np.array(rows_h), np.array(rows_H), np.diag(var), yaw_row)
+            value = unwrap_near(value, psi_deg)
+            yaw_row = r
+        H[r, idx] = 1.0
+        z[r], hx[r], var[r] = value, x[idx], sigma * sigma
+        r += 1
+    return Measurement(z, hx, H, np.diag(var), yaw_row)
 
 
 def visual_measurement(x: np.ndarray, position_m: np.ndarray, yaw_deg: float,
