@@ -42,11 +42,21 @@ def _roundtrip(msg):
 
 
 def test_initialise_add_keyframes_and_global_ba(renderer, tmp_path):
+    from dronehold.tracker.replica import MapReplica
+
     st = MapperStage(SETTINGS.replace(mapper={"map_file": str(tmp_path / "map.npz")}), CAM)
+    replica = MapReplica(CAM, SETTINGS.tracker.levels, SETTINGS.tracker.fast_thresholds)
+
+    def feed(out):
+        for msg in out:
+            if isinstance(msg, MapUpdate):
+                replica.apply(_roundtrip(msg))
+        return out
+
     T_w_c1 = hover_pose(0.0)
-    out = st.handle(_kf(renderer.render(T_w_c1, noise_seed=1), 1.0, "init", n=30))
+    out = feed(st.handle(_kf(renderer.render(T_w_c1, noise_seed=1), 1.0, "init", n=30)))
     assert _of(out, Event) and not _of(out, MapUpdate)
-    out = st.handle(_kf(renderer.render(hover_pose(0.1), noise_seed=2), 2.0, "init", n=60))
+    out = feed(st.handle(_kf(renderer.render(hover_pose(0.1), noise_seed=2), 2.0, "init", n=60)))
     (upd,) = _of(out, MapUpdate)
     upd = _roundtrip(upd)
     assert upd.reset and upd.map_id == 1 and len(upd.keyframes) == 2
@@ -62,7 +72,7 @@ def test_initialise_add_keyframes_and_global_ba(renderer, tmp_path):
     # keyframes along the true path (the tracker's poses; map units = metres here)
     for i, x in enumerate([0.2, 0.3]):
         T_map = invert(T_w_c1) @ hover_pose(x)
-        out = st.handle(_kf(renderer.render(hover_pose(x), noise_seed=3 + i), 3.0 + i, "user", T_map, 90 + 30 * i))
+        out = feed(st.handle(_kf(renderer.render(hover_pose(x), noise_seed=3 + i), 3.0 + i, "user", T_map, 90 + 30 * i)))
         (upd,) = _of(out, MapUpdate)
         upd = _roundtrip(upd)
         assert not upd.reset and len(upd.keyframes) == 1 and upd.keyframes[0]["id"] == 3 + i
@@ -76,7 +86,7 @@ def test_initialise_add_keyframes_and_global_ba(renderer, tmp_path):
     # idle: global BA in slices, then one delta with the moved keyframes
     updates = []
     for k in range(200):
-        updates += _of(st.tick(10.0 + k * 0.05), MapUpdate)
+        updates += _of(feed(st.tick(10.0 + k * 0.05)), MapUpdate)
         if updates:
             break
     assert len(updates) == 1 and not st.maker.global_ba_running
@@ -86,11 +96,27 @@ def test_initialise_add_keyframes_and_global_ba(renderer, tmp_path):
         assert np.linalg.norm(m.keyframes[kid].centre - [x, 0, 0]) < 0.02
     n_points = len(m.points)
 
+    # the tracker's replica, fed every update in order, holds exactly the mapper's map
+    assert set(replica.slot_of) == set(m.points)
+    for pid in list(m.points)[:50]:
+        np.testing.assert_allclose(replica.xyz[replica.slot_of[pid]], m.points[pid].xyz)
+    for kid, kf in m.keyframes.items():
+        np.testing.assert_allclose(replica.keyframes[kid].T_map_from_cam, kf.T_map_from_cam)
+
+    # a keyframe arriving during global BA abandons it (and a new one starts later)
+    T_map = invert(T_w_c1) @ hover_pose(0.0, z_m=1.25)
+    st.maker.global_dirty = True
+    st.tick(20.0)                                       # starts it; the slices run on the next ticks
+    assert st.maker.global_ba_running
+    feed(st.handle(_kf(renderer.render(hover_pose(0.0, z_m=1.25), noise_seed=9), 21.0, "user", T_map, 400)))
+    assert not st.maker.global_ba_running and st.maker.global_dirty
+    n_points = len(m.points)
+
     # the map survives a restart through map_file
     st.close()
     st2 = MapperStage(SETTINGS.replace(mapper={"map_file": str(tmp_path / "map.npz")}), CAM)
     (upd,) = _of(st2.tick(0.0), MapUpdate)
-    assert upd.reset and len(upd.keyframes) == 4 and len(upd.point_ids) == n_points
+    assert upd.reset and len(upd.keyframes) == 5 and len(upd.point_ids) == n_points
 
 
 def test_init_failure_reports_the_reason(renderer):

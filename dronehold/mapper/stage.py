@@ -153,11 +153,15 @@ class MapperStage(Stage):
         img = self._image(kf)
         if kf.reason == "init":
             if self.pending_init is None or self.maker.initialised:
+                out: list[Message] = []
                 if self.maker.initialised:
+                    # the tracker started a new initialisation: the old map goes
                     self.maker.reset()
+                    out.append(self._event(kf.t, "info", "map_reset", "map dropped for re-initialisation"))
                 self.pending_init = kf
-                return [self._event(kf.t, "info", "init_keyframe", "first init keyframe taken: move the camera "
-                                    f"~{self.settings.mapper.init_baseline_m * 100:.0f} cm sideways and take the second")]
+                out.append(self._event(kf.t, "info", "init_keyframe", "first init keyframe taken: move the camera "
+                                       f"~{self.settings.mapper.init_baseline_m * 100:.0f} cm sideways and take the second"))
+                return out
             first, self.pending_init = self.pending_init, None
             try:
                 rep = self.maker.initialise(self._image(first), img, first.t, kf.t, first.frame_number, kf.frame_number)
@@ -167,7 +171,7 @@ class MapperStage(Stage):
             self.world_from_map = self._anchor(first.t)
             self.map_created_t = kf.t
             self.last_ba_rms_px = rep.ba.final_rms_px
-            out: list[Message] = [self._update(kf.t, self.maker.take_delta())]
+            out = [self._update(kf.t, self.maker.take_delta())]
             out.append(self._event(kf.t, "info", "map_initialised",
                                    f"map initialised with {rep.n_points} points (median parallax {rep.median_parallax_deg:.1f} deg, "
                                    f"{rep.n_inliers}/{rep.n_matches} matches fit)"))
