@@ -67,7 +67,10 @@ def test_tracks_a_rendered_flight_with_small_pose_error(room):
     assert np.median(rot_err) < 0.3 and max(rot_err) < 1.0
 
 
-def test_occlusion_is_lost_then_relocalised_within_a_second(room):
+@pytest.mark.parametrize("cover", ["hand", "black"])
+def test_occlusion_is_lost_then_relocalised_within_a_second(room, cover):
+    """2 s with the lens covered (the renderer's dark blurred "hand", or constant black
+    frames), the drone drifting meanwhile; the view returns at t = 3 s."""
     settings, cam, scene, renderer, update = room
     stage = TrackerStage(settings, cam)
     stage.handle(update)
@@ -78,7 +81,10 @@ def test_occlusion_is_lost_then_relocalised_within_a_second(room):
         # while the lens is covered the drone drifts 12 cm right, 5 cm up and turns 6 degrees
         a = min(max((t - 1.0) / 2.0, 0.0), 1.0)
         T = pose(0.12 * a, 0.0, 1.0 + 0.05 * a, 6.0 * a)
-        img = renderer.render(T, noise_seed=i, occluded=occluded)
+        if occluded and cover == "black":
+            img = np.zeros((cam.height, cam.width), np.uint8)
+        else:
+            img = renderer.render(T, noise_seed=i, occluded=occluded)
         out = stage.handle(Frame(t=t, frame_number=i, width=cam.width, height=cam.height, image=img.tobytes()))
         vp = next(m for m in out if isinstance(m, VisualPose))
         events += [m.name for m in out if isinstance(m, Event)]
