@@ -180,3 +180,11 @@ def test_no_state_yet_draws_no_drone_and_blanks_the_attitude():
     assert not _find(plain, ARROWS) and "no position estimate" in plain and _find(plain, "□")
     ind = render_indicators(42, tel).plain
     assert "no state estimate" in ind and "80 %" in ind and "0.00 m" not in ind and "+0.0°" not in ind
+
+
+def test_link_line_shows_round_trip_and_dead_stages():
+    tel = _tel(link_ok=True, stages={"tracker": {"alive": False}, "ekf": {"alive": True}, "mapper": {"alive": False}})
+    text = render_indicators(60, tel, rate_hz=9.8, rtt_ms=3.4).plain
+    assert "tlm 9.8 Hz" in text and "rtt 3 ms" in text
+    assert "stage down: mapper tracker" in text and "ekf" not in text
+    assert "rtt --" in render_indicators(60, _tel(), rate_hz=10.0).plain

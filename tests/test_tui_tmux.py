@@ -32,7 +32,7 @@ def test_tui_flies_the_demo_in_tmux():
         pytest.skip("tmux is not installed")
     if not _demo_has_headless():
         pytest.skip("`dronehold demo --headless` is not available yet")
-    proc = subprocess.run(["bash", str(SCRIPT), "60"], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(["bash", str(SCRIPT), "40"], capture_output=True, text=True, timeout=300)
     print(proc.stdout[-6000:])
     if proc.returncode == 77:
         pytest.skip(proc.stdout.strip().splitlines()[-1])

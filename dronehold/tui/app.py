@@ -96,6 +96,7 @@ class OperatorApp(App[None]):
         self._shown_connected: bool | None = None
         self.teleops_dropped = 0
         self._closing = False
+        self.rtt_ms: float | None = None     # round trip of the last answered request
 
     # ------------------------------------------------------------------ layout
 
@@ -190,7 +191,7 @@ class OperatorApp(App[None]):
         if telemetry or connected != self._shown_connected:
             status = "" if connected else self._disconnected_text(now)
             self.query_one(TrajectoryView).show(live, status)
-            self.query_one(Indicators).show(live, self.view.rate_hz())
+            self.query_one(Indicators).show(live, self.view.rate_hz(), self.rtt_ms)
             self.query_one(CameraView).show(live, "DISCONNECTED" if self.view.t_received is not None
                                             else "WAITING FOR TELEMETRY")
             self._shown_connected = connected
@@ -299,8 +300,10 @@ class OperatorApp(App[None]):
 
     async def _send(self, action: str, args: dict, timeout_s: float) -> None:
         now = self.clock
+        t_sent = time.monotonic()        # wall clock on purpose: the round trip is a real duration
         try:
             reply = await self.client.request(action, timeout_s=timeout_s, **args)
+            self.rtt_ms = (time.monotonic() - t_sent) * 1e3
         except DroneholdError as exc:
             if action != "teleop" or not self._teleop_failing:
                 self.view.add_log(now(), "error", "tui", f"{action}: {exc}")

@@ -6,8 +6,9 @@ velocity along the same axis (the seed's red velocity bars). As in the seed,
 tilting forward moves the pitch indicator to the left (F on the left, B on the
 right). Between them in the seed, here below them, a compass tape centred on the
 yaw (N = yaw 0, clockwise). Then altitude, battery, flight state and mode,
-tracking quality, map size, scale estimate, link health and latency, and the
-active failsafes. With no live telemetry every value is blanked to "--": a
+tracking quality, map size, scale estimate, link health (drone link, the
+telemetry rate here, the API round trip) and latency, the active failsafes
+and any stage the daemon reports down. With no live telemetry every value is blanked to "--": a
 stale picture must never look alive.
 """
 
@@ -91,8 +92,10 @@ def _field(out: Text, label: str, value: str, style: Style | None = None) -> Non
     out.append(value, style)
 
 
-def render_indicators(width: int, tel: Telemetry | None, rate_hz: float = 0.0) -> Text:
-    """Indicator lines for a pane `width` cells wide; tel None = everything blanked."""
+def render_indicators(width: int, tel: Telemetry | None, rate_hz: float = 0.0,
+                      rtt_ms: float | None = None) -> Text:
+    """Indicator lines for a pane `width` cells wide; tel None = everything blanked.
+    rate_hz: telemetry rate seen here; rtt_ms: round trip of the last API request."""
     width = max(width, 24)
     bar_w = min(max(width - 22, 7), 31)
     lines: list[Text] = []
@@ -169,6 +172,7 @@ def render_indicators(width: int, tel: Telemetry | None, rate_hz: float = 0.0) -
     _field(t, "link  ", "drone ok" if tel.link_ok else "DRONE LINK LOST",
            Style(color="green") if tel.link_ok else WARN)
     _field(t, "  tlm ", f"{rate_hz:.1f} Hz")
+    _field(t, "  rtt ", "--" if rtt_ms is None else f"{rtt_ms:.0f} ms")
     lines.append(t)
 
     if tel.latency_ms:
@@ -185,6 +189,10 @@ def render_indicators(width: int, tel: Telemetry | None, rate_hz: float = 0.0) -
         t.append(" ".join(tel.failsafes), WARN)
     else:
         t.append("none", Style(color="green"))
+    down = sorted(name for name, st in tel.stages.items() if isinstance(st, dict) and st.get("alive") is False)
+    if down:
+        t.append("  stage down: ", LABEL)
+        t.append(" ".join(down), WARN)
     lines.append(t)
 
     for line in lines:
@@ -201,10 +209,11 @@ class Indicators(Widget):
         super().__init__(**kw)
         self.telemetry: Telemetry | None = None
         self.rate_hz = 0.0
+        self.rtt_ms: float | None = None
 
-    def show(self, tel: Telemetry | None, rate_hz: float) -> None:
-        self.telemetry, self.rate_hz = tel, rate_hz
+    def show(self, tel: Telemetry | None, rate_hz: float, rtt_ms: float | None = None) -> None:
+        self.telemetry, self.rate_hz, self.rtt_ms = tel, rate_hz, rtt_ms
         self.refresh(layout=True)
 
     def render(self) -> Text:
-        return render_indicators(self.size.width or 40, self.telemetry, self.rate_hz)
+        return render_indicators(self.size.width or 40, self.telemetry, self.rate_hz, self.rtt_ms)
