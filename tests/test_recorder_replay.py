@@ -60,3 +60,35 @@ def test_link_core_alone_decodes_every_record(ardrone_data, tmp_path):
         out = core.on_video(p.data, p.t_deliver) if p.channel == "video" else core.on_navdata(p.data, p.t_deliver)
         frames += sum(isinstance(x, m.Frame) for x in out)
     assert frames == 17
+
+
+def _commands(result) -> list[tuple]:
+    return [(c.t, c.kind, c.roll, c.pitch, c.gaz, c.yaw, c.mode) for c in result["_computed"].get("command", [])]
+
+
+def _poses(result) -> list[tuple]:
+    return [(p.t, p.quality, tuple(p.T_map_from_cam)) for p in result["_computed"].get("visual_pose", [])]
+
+
+import pytest  # noqa: E402
+
+
+@pytest.mark.slow
+def test_simulated_flight_recorded_and_replayed_twice_is_deterministic(tmp_path):
+    from dronehold.recorder.bench import record_flight
+    from dronehold.recorder.replay import replay_lockstep
+    from dronehold.recorder.logtool import summarise
+
+    settings = config.Settings()
+    path = tmp_path / "flight.mcap"
+    rec = record_flight(settings, path, hold_s=3.0)
+    info = summarise(path)
+    assert info["complete"] and info["link_channels"]["navdata"] > 100 * rec["sim_s"]
+    assert info["messages"]["operator_request"] >= 3          # takeoff, init_map, hold
+    first = replay_lockstep(path, settings, show_progress=False)
+    second = replay_lockstep(path, settings, show_progress=False)
+    assert first["computed"]["command"] > 10 * rec["sim_s"]
+    assert _commands(first) == _commands(second)
+    assert _poses(first) == _poses(second)
+    # the replayed pipeline sees the same flight: it initialises a map and tracks
+    assert any(q == "good" for _, q, _ in _poses(first))

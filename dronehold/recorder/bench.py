@@ -1,0 +1,69 @@
+"""`dronehold bench recorder [--seconds S] [--json]`: what recording costs and how
+fast a recording replays.
+
+Flies the simulated drone in lockstep (take off, the seed's map initialisation,
+HOLD) with the recorder stage in the pipeline, then replays the file in lockstep
+as fast as possible. Prints: the recorder's CPU per simulated second and per
+message, MB per minute of flight, and the replay speed as a multiple of real time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from dronehold import config
+from dronehold.recorder.replay import replay_lockstep
+from dronehold.recorder.stage import RecorderStage
+
+
+def record_flight(settings: config.Settings, path: Path, hold_s: float, seed: int = 1) -> dict:
+    from dronehold.runtime import bench_hold
+    from dronehold.runtime.lockstep import DEFAULT_STAGES
+
+    recorder = RecorderStage(settings, path=path)
+    trace = bench_hold.fly(settings, config.SCENES_DIR / "room.toml", bench_hold.PROFILES["calm"], "dronehold",
+                           seed, push_m=0.0, push_dir_deg=90.0, duration_s=hold_s,
+                           stages=[*DEFAULT_STAGES, recorder])
+    info = recorder.info()
+    recorder.close()
+    rec_cpu = trace.compute.get("recorder", {})
+    return {"sim_s": trace.sim_s, "messages": info["messages"], "recorder_compute": rec_cpu,
+            "file_mb": path.stat().st_size / 1e6}
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="dronehold bench recorder", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=10.0, help="seconds of HOLD after the initialisation")
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--keep", type=Path, default=None, help="keep the recording at this path")
+    args = ap.parse_args(argv)
+    settings = config.load()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = args.keep or Path(tmp) / "bench.mcap"
+        rec = record_flight(settings, path, args.seconds)
+        wall0 = time.perf_counter()
+        rep = replay_lockstep(path, settings, show_progress=not args.json)
+        rep.pop("_computed")
+        replay_wall = time.perf_counter() - wall0
+    total_ms = rec["recorder_compute"].get("total_ms", float("nan"))
+    out = {
+        "flight_s": round(rec["sim_s"], 2),
+        "messages_recorded": rec["messages"],
+        "file_mb": round(rec["file_mb"], 2),
+        "mb_per_minute": round(rec["file_mb"] / rec["sim_s"] * 60.0, 2),
+        "recorder_cpu_ms_per_s": round(total_ms / rec["sim_s"], 2),
+        "recorder_cpu_us_per_message": round(1000.0 * total_ms / max(1, rec["messages"]), 1),
+        "replay_wall_s": round(replay_wall, 2),
+        "replay_speed_x_realtime": round(rep["duration_s"] / replay_wall, 2),
+        "replay_commands_computed": rep["computed"].get("command", 0),
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        for k, v in out.items():
+            print(f"{k:>30}: {v}")
+    return 0
