@@ -5,8 +5,9 @@ times of states, navdata, heartbeats and the vision quality, and evaluated once
 per command period. Each failsafe is a named condition with an action:
 
   stale_state     no fresh state for failsafe.stale_state_s (steering modes) -> hover
-  vision_coast    vision lost in HOLD/GOTO: keep steering on the filter's dead
-                  reckoning (no override) for failsafe.vision_coast_s ...
+  vision_coast    vision lost in HOLD/GOTO (armed once vision was good: before
+                  the first map the filter is navdata-only by design): keep
+                  steering on the filter's dead reckoning for failsafe.vision_coast_s ...
   vision_lost     ... then hover until vision returns; HOLD then resumes
   link_lost       navdata silent for failsafe.link_lost_s -> hover
   link_lost_land  ... still silent after failsafe.link_lost_land_s -> land
@@ -86,10 +87,11 @@ class Failsafes:
         s, on = self.s, {}
         if mode in STATE_MODES and self.last_state_t is not None and now - self.last_state_t > s.stale_state_s:
             on["stale_state"] = f"no state for {now - self.last_state_t:.3f} s (> {s.stale_state_s} s)"
-        if mode in STEERING_MODES and not self.vision_ok and self.last_state_t is not None:
-            # coast from the later of: vision last usable, the steering mode entered
-            since = mode_entered_t if self.vision_good_t is None else max(self.vision_good_t, mode_entered_t)
-            lost_s = now - since
+        if mode in STEERING_MODES and not self.vision_ok and self.vision_good_t is not None:
+            # coast from the later of: vision last usable, the steering mode entered.
+            # Before vision was ever usable (no map yet) the filter is navdata-only by
+            # design — the seed's init move of ~10 cm is flown that way — so not armed.
+            lost_s = now - max(self.vision_good_t, mode_entered_t)
             if lost_s > s.vision_coast_s:
                 on["vision_lost"] = f"vision lost for {lost_s:.2f} s (> coast {s.vision_coast_s} s)"
             else:
