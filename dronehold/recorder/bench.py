@@ -10,13 +10,13 @@ message, MB per minute of flight, and the replay speed as a multiple of real tim
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
 
 from dronehold import config
 from dronehold.recorder.replay import replay_lockstep
+from dronehold.recorder.report import print_mapping
 from dronehold.recorder.stage import RecorderStage
 
 
@@ -61,9 +61,5 @@ def main(argv: list[str]) -> int:
         "replay_speed_x_realtime": round(rep["duration_s"] / replay_wall, 2),
         "replay_commands_computed": rep["computed"].get("command", 0),
     }
-    if args.json:
-        print(json.dumps(out, indent=2))
-    else:
-        for k, v in out.items():
-            print(f"{k:>30}: {v}")
+    print_mapping(out, args.json)
     return 0

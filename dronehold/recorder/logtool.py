@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import json
 import math
 import sys
 from collections import Counter
@@ -21,6 +20,7 @@ from pathlib import Path
 
 from dronehold import messages as m
 from dronehold.geometry import R_world_from_body, quat_from_R
+from dronehold.recorder.report import print_mapping
 from dronehold.recorder.mcapfile import RecordingError, read_messages, read_metadata
 
 
@@ -120,11 +120,7 @@ def main(argv: list[str]) -> int:
     args = ap.parse_args(argv)
     if args.action == "info":
         s = summarise(args.file)
-        if args.json:
-            print(json.dumps(s, indent=2))
-        else:
-            for k, v in s.items():
-                print(f"{k:>14}: {v}")
+        print_mapping(s, args.json)
         return 0
     if not (args.tum or args.truth or args.csv_out):
         print("dronehold log export: give --tum, --truth and/or --csv", file=sys.stderr)

@@ -29,6 +29,7 @@ from pathlib import Path
 
 from dronehold import config
 from dronehold import messages as m
+from dronehold.recorder.report import print_mapping
 from dronehold.recorder.mcapfile import RecordingError, read_messages
 
 log = logging.getLogger(__name__)
@@ -264,12 +265,7 @@ def main(argv: list[str]) -> int:
     if args.fast:
         result = replay_lockstep(args.file, settings, show_progress=not args.json)
         result.pop("_computed")
-        if args.json:
-            import json
-            print(json.dumps(result, indent=2))
-        else:
-            for k, v in result.items():
-                print(f"{k:>24}: {v}")
+        print_mapping(result, args.json)
         return 0
     from dronehold.runtime.daemon import main as daemon_main
     extra = ["--replay", str(args.file)] + (["--slowdown", str(args.slowdown)] if args.slowdown else [])
