@@ -188,3 +188,37 @@ def test_link_line_shows_round_trip_and_dead_stages():
     assert "tlm 9.8 Hz" in text and "rtt 3 ms" in text
     assert "stage down: mapper tracker" in text and "ekf" not in text
     assert "rtt --" in render_indicators(60, _tel(), rate_hz=10.0).plain
+
+
+def _garbage_telemetry(rng) -> Telemetry:
+    values = [0.0, -1.0, 1e-9, 3.7, -250.0, 1e12, -1e300, float("nan"), float("inf"), -float("inf")]
+
+    def num():
+        return values[int(rng.integers(len(values)))]
+
+    def pick(options):
+        return options[int(rng.integers(len(options)))]
+
+    def flat(n):
+        return [num() for _ in range(n)]
+
+    state = {k: pick([num(), "x", None, [1], True]) for k in
+             ("x", "y", "z", "vx", "vy", "vz", "roll_deg", "pitch_deg", "yaw_deg", "scale", "scale_confidence")}
+    w, h = int(rng.integers(0, 5)), int(rng.integers(0, 5))
+    return Telemetry(state=state if rng.random() < 0.8 else {}, trajectory=flat(int(rng.integers(0, 9))),
+                     hold_history=flat(int(rng.integers(0, 5))), hold_point=flat(int(rng.integers(0, 5))),
+                     waypoint=flat(int(rng.integers(0, 5))), points_2d=flat(int(rng.integers(0, 9))),
+                     thumbnail=bytes(rng.integers(0, 256, int(rng.integers(0, 30))).astype(np.uint8)),
+                     thumbnail_size=[w, h][: int(rng.integers(0, 3))], battery_pct=int(rng.integers(-5, 300)),
+                     latency_ms={"a": num(), "b": "slow"}, stages={"x": {"alive": False}, "y": "?"},
+                     mode=pick(["HOLD", "", "?" * 80]), failsafes=["f"] * int(rng.integers(0, 3)))
+
+
+def test_garbage_telemetry_never_breaks_the_renderers():
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        tel = _garbage_telemetry(rng)
+        for width, height in ((8, 3), (41, 21), (95, 42)):
+            assert len(render_trajectory(width, height, tel).plain.split("\n")) == height
+            render_indicators(width, tel, rate_hz=10.0, rtt_ms=1.0)
+            render_camera(width, height, tel, show_points=True)

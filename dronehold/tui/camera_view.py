@@ -92,6 +92,7 @@ def render_camera(cols: int, rows: int, tel: Telemetry | None, show_points: bool
     points = np.zeros((cell_rows, w), dtype=bool)
     if show_points and len(tel.points_2d) >= 2:
         uv = np.asarray(tel.points_2d[: len(tel.points_2d) // 2 * 2], dtype=float).reshape(-1, 2)
+        uv = uv[np.isfinite(uv).all(axis=1) & (np.abs(uv) < 1e6).all(axis=1)]
         c = np.floor(uv[:, 0] * w / camera_size[0]).astype(int)
         r = np.floor(uv[:, 1] * h / camera_size[1] / 2).astype(int)
         ok = (c >= 0) & (c < w) & (r >= 0) & (r < cell_rows)

@@ -23,7 +23,7 @@ from rich.text import Text
 from textual.widget import Widget
 
 from dronehold.messages import Telemetry
-from dronehold.tui.view import state_value
+from dronehold.tui.view import finite_pairs, state_value
 
 CELL_ASPECT = 2.0       # a character cell's height / width
 MIN_EXTENT_M = 1.0      # smallest half-width shown: hovering in place still has a scale
@@ -54,10 +54,6 @@ def nice_step(x: float) -> float:
         if step >= x * (1 - 1e-9):
             return step
     return 10.0 ** (k + 1)
-
-
-def _pairs(flat: list[float]) -> list[tuple[float, float]]:
-    return [(float(flat[i]), float(flat[i + 1])) for i in range(0, len(flat) - 1, 2)]
 
 
 class _Grid:
@@ -142,16 +138,15 @@ def render_trajectory(width: int, height: int, tel: Telemetry | None, status: st
         text.append("\n" + "scale --".ljust(width)[:width], STYLE_STALE)
         return text
 
-    trail = _pairs(tel.trajectory)
-    holds = _pairs(tel.hold_history)
+    trail = finite_pairs(tel.trajectory)
+    holds = finite_pairs(tel.hold_history)
+    hold_now = finite_pairs(tel.hold_point[:2])
+    waypoint = finite_pairs(tel.waypoint[:2])
     x, y = state_value(tel, "x"), state_value(tel, "y")
     yaw = state_value(tel, "yaw_deg")
     has_state = isinstance(tel.state, dict) and bool(tel.state)   # the EKF may not have published yet
     marks = trail + holds + ([(x, y)] if has_state else [])
-    if len(tel.hold_point) >= 2:
-        marks.append((tel.hold_point[0], tel.hold_point[1]))
-    if len(tel.waypoint) >= 2:
-        marks.append((tel.waypoint[0], tel.waypoint[1]))
+    marks += hold_now + waypoint
     m_per_col = choose_scale(marks, width, plot_rows)
     grid = _Grid(width, plot_rows, m_per_col)
 
@@ -159,13 +154,13 @@ def render_trajectory(width: int, height: int, tel: Telemetry | None, status: st
         grid.line(a, b, "·", STYLE_TRAIL)
     if len(trail) == 1:
         grid.plot(*trail[0], "·", STYLE_TRAIL)
-    for hx, hy in holds:
-        grid.plot(hx, hy, "■", STYLE_HOLD_HISTORY)
+    for px, py in holds:
+        grid.plot(px, py, "■", STYLE_HOLD_HISTORY)
     grid.plot(0.0, 0.0, "□", STYLE_START)
-    if len(tel.waypoint) >= 2:
-        grid.plot(tel.waypoint[0], tel.waypoint[1], "◇", STYLE_WAYPOINT)
-    if len(tel.hold_point) >= 2:
-        grid.plot(tel.hold_point[0], tel.hold_point[1], "H", STYLE_HOLD_NOW)
+    for wx, wy in waypoint:
+        grid.plot(wx, wy, "◇", STYLE_WAYPOINT)
+    for hx, hy in hold_now:
+        grid.plot(hx, hy, "H", STYLE_HOLD_NOW)
     if has_state:
         grid.plot(x, y, heading_arrow(yaw), STYLE_DRONE)
     else:

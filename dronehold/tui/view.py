@@ -11,6 +11,7 @@ clock) so tests drive time by hand.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -109,11 +110,26 @@ class OperatorView:
         return self.telemetry if self.connected(now) else None
 
 
-def _num(v: object) -> float:
-    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else 0.0
+def _num(v: object, default: float = 0.0) -> float:
+    """A finite float, or `default`: a NaN or a string must never reach the drawing code."""
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        f = float(v)
+        if math.isfinite(f):
+            return f
+    return default
 
 
 def state_value(tel: Telemetry, key: str, default: float = 0.0) -> float:
     """A number from Telemetry.state (a State's fields as a dict), tolerating gaps."""
     v = tel.state.get(key, default) if isinstance(tel.state, dict) else default
-    return _num(v) if v is not None else default
+    return _num(v, default)
+
+
+def finite_pairs(flat: list[float]) -> list[tuple[float, float]]:
+    """x0, y0, x1, y1, ... -> [(x, y)], dropping an odd tail and non-finite pairs."""
+    out = []
+    for i in range(0, len(flat) - 1, 2):
+        x, y = flat[i], flat[i + 1]
+        if math.isfinite(x) and math.isfinite(y):
+            out.append((float(x), float(y)))
+    return out
