@@ -64,3 +64,15 @@ def test_pose_optimisation_needs_enough_points():
     cam, X, _ = _scene()
     with pytest.raises(ValueError):
         optimise_pose(cam, np.eye(4), X[:3], np.zeros((3, 2)))
+
+
+def test_projection_jacobian_matches_finite_differences():
+    from dronehold.tracker.pose import projection_jacobian
+
+    cam = Camera.from_settings(Settings().camera)            # strong barrel distortion
+    Xc = np.array([[0.5, -0.3, 2.0], [-1.0, 0.4, 1.5], [0.0, 0.0, 3.0], [1.2, 0.6, 1.8]])
+    uv, J = projection_jacobian(cam, Xc)
+    assert np.allclose(uv, cam.project(Xc))
+    eps = 1e-6
+    num = np.stack([(cam.project(Xc + eps * np.eye(3)[k]) - uv) / eps for k in range(3)], axis=-1)
+    assert np.allclose(J, num, atol=1e-3 * np.abs(num).max())

@@ -70,14 +70,14 @@ def projection_jacobian(camera, X_cam: np.ndarray) -> tuple[np.ndarray, np.ndarr
     D[:, 1, 1] = rad + 2.0 * y * y * drad + 6.0 * p1 * y + 2.0 * p2 * x
     D[:, 0, :] *= camera.fx
     D[:, 1, :] *= camera.fy
+    # chain with d(x, y)/d(X_cam) = [[1/z, 0, -x/z], [0, 1/z, -y/z]], written out
     iz = 1.0 / z
-    Jn = np.zeros((len(Xc), 2, 3))                         # d(x, y)/d(X_cam)
-    Jn[:, 0, 0] = iz
-    Jn[:, 1, 1] = iz
-    Jn[:, 0, 2] = -x * iz
-    Jn[:, 1, 2] = -y * iz
+    J = np.empty((len(Xc), 2, 3))
+    J[:, :, 0] = D[:, :, 0] * iz[:, None]
+    J[:, :, 1] = D[:, :, 1] * iz[:, None]
+    J[:, :, 2] = -(D[:, :, 0] * x[:, None] + D[:, :, 1] * y[:, None]) * iz[:, None]
     uv = np.stack([camera.fx * xd + camera.cx, camera.fy * yd + camera.cy], axis=-1)
-    return uv, np.einsum("nij,njk->nik", D, Jn)
+    return uv, J
 
 
 def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs: np.ndarray,
@@ -109,7 +109,7 @@ def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs:
     Xc, r, Jp = evaluate(T)
     for it in range(1, iterations + 1):
         front = Xc[:, 2] > 1e-6
-        rn = np.linalg.norm(r, axis=1)
+        rn = np.sqrt((r * r).sum(axis=1))
         sigma = tukey_sigma(rn[front], sigma_min_px)
         w = tukey_weights(rn, sigma) * front
         if w.sum() < MIN_POINTS * 0.5:
@@ -118,8 +118,11 @@ def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs:
         # j @ -[Xc]x = cross(Xc, j) for the rotation columns
         J = np.empty((n, 2, 6))
         J[:, :, :3] = Jp
-        J[:, 0, 3:] = np.cross(Xc, Jp[:, 0, :])
-        J[:, 1, 3:] = np.cross(Xc, Jp[:, 1, :])
+        x_, y_, z_ = Xc[:, 0, None], Xc[:, 1, None], Xc[:, 2, None]
+        ja, jb, jc = Jp[:, :, 0], Jp[:, :, 1], Jp[:, :, 2]        # (N, 2) each
+        J[:, :, 3] = y_ * jc - z_ * jb
+        J[:, :, 4] = z_ * ja - x_ * jc
+        J[:, :, 5] = x_ * jb - y_ * ja
         J *= inv_scale[:, None, None]                    # (N, 2, 6)
         J2 = J.reshape(2 * n, 6)
         Jw2 = J2 * np.repeat(w, 2)[:, None]
