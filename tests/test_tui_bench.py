@@ -12,7 +12,7 @@ def test_bench_prints_frame_rate(capsys):
     assert bench.main(["--seconds", "1", "--rates", "10", "--size", "80x24"]) == 0
     out = capsys.readouterr().out
     print(out)
-    assert "feed  10.0 Hz: trajectory" in out and "fps" in out and "per frame" in out
+    assert "feed  10.0 Hz: " in out and "frames for" in out and "fps" in out and "per frame" in out
 
 
 def test_ten_hz_feed_is_fully_processed():

@@ -6,8 +6,10 @@ telemetry_hz, plus faster rates for headroom) and prints, per rate: frames
 rendered per second (renders of the trajectory and camera panes, which redraw
 once per telemetry message), how many messages were processed, the backlog
 left, the queue delay (fed -> taken by the app, p50 / max) and CPU use; then
-the cost of drawing one frame of each pane at 80x24 and 160x48 sizes. Figures
-only, no assertions (tests never time things).
+the cost of drawing one frame of each pane at 80x24 and 160x48 sizes. Frames
+are counted over the whole run (feed + draining the queue), so a feed that is
+kept up with shows one frame per message. Figures only, no assertions (tests
+never time things). Mind the machine's load when reading them.
 """
 
 from __future__ import annotations
@@ -53,9 +55,11 @@ async def measure(hz: float, seconds: float, size: tuple[int, int]) -> dict:
         elapsed = loop.time() - t0
         cpu = time.process_time() - cpu0
         delays = np.array(client.t_taken) - np.array(client.t_fed[: len(client.t_taken)])
+        frames = traj.renders - r_traj
         return {"hz": hz, "fed": step, "taken": len(client.t_taken), "backlog": client.pending(),
-                "view_updates": app.view.n_telemetry, "traj_fps": (traj.renders - r_traj) / elapsed,
-                "cam_fps": (cam.renders - r_cam) / elapsed, "delay_p50_ms": float(np.median(delays) * 1e3),
+                "view_updates": app.view.n_telemetry, "frames": frames, "elapsed_s": elapsed,
+                "traj_fps": frames / elapsed, "cam_fps": (cam.renders - r_cam) / elapsed,
+                "delay_p50_ms": float(np.median(delays) * 1e3),
                 "delay_max_ms": float(delays.max() * 1e3), "cpu_pct": 100.0 * cpu / elapsed}
 
 
@@ -85,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"TUI frame rate under a fake telemetry feed, headless {cols}x{rows}, {args.seconds:g} s per rate")
     for hz in args.rates:
         r = asyncio.run(measure(hz, args.seconds, (cols, rows)))
-        print(f"  feed {r['hz']:5.1f} Hz: trajectory {r['traj_fps']:5.1f} fps, camera {r['cam_fps']:5.1f} fps, "
+        print(f"  feed {r['hz']:5.1f} Hz: {r['frames']} frames for {r['taken']} messages in {r['elapsed_s']:.2f} s: "
+              f"trajectory {r['traj_fps']:5.1f} fps, camera {r['cam_fps']:5.1f} fps, "
               f"processed {r['taken']}/{r['fed']} (backlog {r['backlog']}), "
               f"queue delay p50 {r['delay_p50_ms']:.1f} ms max {r['delay_max_ms']:.1f} ms, CPU {r['cpu_pct']:.0f} %")
     print("pane drawing cost (pure renderers):")
