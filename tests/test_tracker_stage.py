@@ -166,7 +166,9 @@ def test_bad_input_raises_project_errors(world):
 def test_with_the_mapper_stage_init_by_parallax_then_tracking(world):
     """The handshake with the real MapperStage: init_map, slide right, auto second keyframe,
     the mapper's first map, then good tracking whose motion follows the true motion
-    (in map units: the mapper assumes the init baseline was init_baseline_m)."""
+    (in map units: the mapper assumes the init baseline was init_baseline_m), and whose
+    trajectory matches the true one after Sim(3) alignment."""
+    from dronehold.mapper.align import ate_rmse
     from dronehold.mapper.stage import MapperStage
     from dronehold.messages import decode, encode
 
@@ -186,10 +188,11 @@ def test_with_the_mapper_stage_init_by_parallax_then_tracking(world):
     tracker.handle(req)
     mapper.handle(req)
     second_init_x = None
-    track = []
+    track, est_xyz, true_xyz = [], [], []
     for i in range(100):
         x = min(0.004 * i, 0.3)
-        out = tracker.handle(frame(renderer, pose(x), i))
+        T_true = pose(x, 0.0, 1.0 + 0.03 * math.sin(i / 8))
+        out = tracker.handle(frame(renderer, T_true, i))
         if i > 0 and any(isinstance(m, Keyframe) and m.reason == "init" for m in out):
             second_init_x = x
         route(out)
@@ -197,8 +200,14 @@ def test_with_the_mapper_stage_init_by_parallax_then_tracking(world):
         vp = of(out, VisualPose)[0]
         if vp.map_points:
             assert vp.quality == "good"
-            track.append((x, np.array(vp.T_map_from_cam).reshape(4, 4)[0, 3]))
+            T_est = np.array(vp.T_map_from_cam).reshape(4, 4)
+            track.append((x, T_est[0, 3]))
+            est_xyz.append(T_est[:3, 3])
+            true_xyz.append(T_true[:3, 3])
     assert second_init_x is not None and len(track) > 40
+    ate_m = ate_rmse(np.array(est_xyz), np.array(true_xyz))
+    print(f"ATE after Sim(3) alignment: {ate_m * 100:.2f} cm over {len(est_xyz)} frames")
+    assert ate_m < 0.015, f"ATE after Sim(3) alignment {ate_m * 100:.2f} cm"
     # map units per metre from the init baseline: the tracked x follows x_true * that
     units_per_m = settings.mapper.init_baseline_m / second_init_x
     xs = np.array(track)
