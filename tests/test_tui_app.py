@@ -316,3 +316,14 @@ async def test_quit_while_moving_sends_a_zero_teleop():
         await pilot.pause()
     assert client.requests[-1] == ("teleop", {"roll": 0.0, "pitch": 0.0, "gaz": 0.0, "yaw": 0.0})
     assert client.actions() == ["teleop", "teleop"] and client.closed
+
+
+async def test_client_that_cannot_be_created_ends_the_app_with_its_error():
+    from dronehold.errors import ConfigError
+
+    def factory():
+        raise ConfigError("tcp://10.0.0.1:1 is a network endpoint: it needs CURVE keys")
+    app = OperatorApp(S, client_factory=factory, tick_s=None)
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.pause()
+    assert app.startup_error.startswith("tcp://10.0.0.1:1 is a network endpoint") and app.return_code == 1

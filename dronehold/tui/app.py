@@ -97,6 +97,7 @@ class OperatorApp(App[None]):
         self.teleops_dropped = 0
         self._closing = False
         self.rtt_ms: float | None = None     # round trip of the last answered request
+        self.startup_error = ""              # why the client could not be created (main reports it)
 
     # ------------------------------------------------------------------ layout
 
@@ -121,7 +122,12 @@ class OperatorApp(App[None]):
 
     async def on_mount(self) -> None:
         if self.client is None:
-            self.client = self.client_factory()
+            try:
+                self.client = self.client_factory()
+            except DroneholdError as exc:    # bad endpoint, keys refused, ...: leave, then report
+                self.startup_error = str(exc)
+                self.exit(return_code=1)
+                return
         self.screen.set_class(self.size.width >= WIDE_COLUMNS, "wide")
         self.run_worker(self._telemetry_loop(), group="telemetry", exit_on_error=False)
         self.run_worker(self._request_loop(), group="requests", exit_on_error=False)
@@ -357,10 +363,17 @@ def main(argv: list[str]) -> int:
                           start=choice, interactive=interactive)
     else:
         from dronehold.client import AsyncClient
+        from dronehold.runtime import paths
 
         def factory() -> Any:
             return AsyncClient(api_endpoint=args.connect, telemetry_endpoint=args.telemetry,
                                settings=settings, name="tui")
+        # endpoint mistakes are reported before the screen is taken over
+        for endpoint, key in ((args.connect, "--connect"), (args.telemetry, "--telemetry")):
+            if endpoint:
+                paths.check_endpoint(endpoint, key)
         app = OperatorApp(settings, client_factory=factory, start=choice, interactive=interactive)
     app.run()
+    if app.startup_error:
+        raise DroneholdError(app.startup_error)
     return 0
