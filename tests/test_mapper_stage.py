@@ -127,6 +127,11 @@ def test_init_failure_reports_the_reason(renderer):
     (ev,) = out
     assert ev.kind == "error" and ev.name == "init_failed" and "parallax" in ev.text
     assert not st.maker.initialised and st.pending_init is None
+    # the tracker abandoning an init (first view lost) makes the next init keyframe a first one
+    st.handle(_kf(img, 2.5, "init"))
+    assert st.pending_init is not None
+    st.handle(Event(t=2.6, source="tracker", kind="info", name="init_lost"))
+    assert st.pending_init is None
     # a non-init keyframe without a map is refused with a message
     (ev,) = st.handle(_kf(img, 3.0, "user", np.eye(4)))
     assert ev.name == "keyframe_ignored"

@@ -2,7 +2,8 @@
 
 Inputs: `Keyframe` (from the tracker), `State` (from the EKF, kept for a few
 seconds to anchor a new map to the world), `OperatorRequest` ("init_map" drops
-the current map). Outputs: `MapUpdate` (to the tracker's map replica) and
+the current map), `Event` (only the tracker's "init_lost"/"init_timeout": the held
+first init keyframe is then dropped). Outputs: `MapUpdate` (to the tracker's map replica) and
 `Event`s. All mapping logic is in `MapMaker`; this class only translates
 messages, keeps the initialisation handshake and slices global bundle
 adjustment over `tick()` calls (one Levenberg-Marquardt iteration per tick,
@@ -47,6 +48,8 @@ from dronehold.vision.pyramid import as_gray_image
 STATE_HISTORY_S = 5.0           # how much EKF history to keep for anchoring
 STATE_MATCH_S = 0.5             # a State further than this from keyframe 1 is not used
 INIT_REQUEST_GRACE_S = 1.0
+# tracker events after which a held first init keyframe is stale
+TRACKER_INIT_ABANDONED = ("init_lost", "init_timeout")
 
 
 def pose16(T: np.ndarray) -> list[float]:
@@ -64,7 +67,7 @@ def pose_from16(v: list[float]) -> np.ndarray:
 
 class MapperStage(Stage):
     name = "mapper"
-    inputs = (Keyframe, State, OperatorRequest)
+    inputs = (Keyframe, State, OperatorRequest, Event)
     tick_hz = 20.0
 
     def __init__(self, settings: Settings, camera: Camera | None = None) -> None:
@@ -139,6 +142,11 @@ class MapperStage(Stage):
             return []
         if isinstance(msg, Keyframe):
             return self._keyframe(msg)
+        if isinstance(msg, Event):
+            # the tracker abandoned an initialisation: its next init keyframe is a first one
+            if msg.source == "tracker" and msg.name in TRACKER_INIT_ABANDONED and self.pending_init is not None:
+                self.pending_init = None
+            return []
         return []
 
     def _image(self, kf: Keyframe) -> np.ndarray:

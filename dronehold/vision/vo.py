@@ -193,8 +193,11 @@ def run_vo(images: Iterable[np.ndarray], times: list[float], camera: Camera, set
                 queue.extend(tracker.handle(m))
             elif isinstance(m, Event):
                 res.events.append(m)
+                # each stage follows the other's initialisation events
                 if m.source == mapper.name:
-                    queue.extend(tracker.handle(m))     # the tracker follows the mapper's init failures
+                    queue.extend(tracker.handle(m))
+                elif m.source == tracker.name:
+                    queue.extend(mapper.handle(m))
             elif isinstance(m, VisualPose):
                 pending_poses.append(m)
 
