@@ -163,3 +163,19 @@ def test_bad_keyframes_are_clear_errors():
         st.handle(_kf(small, 1.0, "init"))
     with pytest.raises(DroneholdError):
         st.handle(Keyframe(t=1.0, reason="init", width=640, height=360, image=b"\x00" * 10))
+
+
+def test_map_file_errors(tmp_path):
+    from dronehold.mapper.mapfile import load_map
+
+    with pytest.raises(DroneholdError, match="not found"):
+        load_map(tmp_path / "none.npz", CAM)
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(DroneholdError, match="not a dronehold map"):
+        load_map(tmp_path / "bad.npz", CAM)
+    np.savez(tmp_path / "partial.npz", format_version=np.array(1), map_id=np.array(1), camera_size=np.array([640, 360]))
+    with pytest.raises(DroneholdError, match="lacks"):
+        load_map(tmp_path / "partial.npz", CAM)
+    np.savez(tmp_path / "size.npz", format_version=np.array(1), map_id=np.array(1), camera_size=np.array([320, 240]))
+    with pytest.raises(DroneholdError, match="320x240"):
+        load_map(tmp_path / "size.npz", CAM)
