@@ -327,3 +327,24 @@ async def test_client_that_cannot_be_created_ends_the_app_with_its_error():
     async with app.run_test(size=(80, 24)) as pilot:
         await pilot.pause()
     assert app.startup_error.startswith("tcp://10.0.0.1:1 is a network endpoint") and app.return_code == 1
+
+
+async def test_an_unexpected_client_error_is_logged_and_the_next_request_still_goes_out():
+    app, client, _ = make_app()
+    original = client.request
+    calls = []
+
+    async def flaky(action, timeout_s=1.0, **args):
+        calls.append(action)
+        if len(calls) == 1:
+            raise RuntimeError("socket closed under us")
+        return await original(action, timeout_s=timeout_s, **args)
+    client.request = flaky
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("Q")
+        await settle(pilot, client)
+        await pilot.press("space")
+        await settle(pilot, client)
+        log = app.query_one("#log").render().plain
+        assert "takeoff: RuntimeError: socket closed under us" in log and "emergency: ok" in log
+        assert calls == ["takeoff", "emergency"]

@@ -171,7 +171,11 @@ class OperatorApp(App[None]):
                 await asyncio.sleep(0.25)
                 continue
             if msg is not None:
-                self.handle_message(msg)
+                try:
+                    self.handle_message(msg)
+                except Exception as exc:     # a drawing bug must not stop the telemetry (logged, visible)
+                    self.view.add_log(self.clock(), "error", "tui", f"cannot show {type(msg).__name__}: "
+                                      f"{type(exc).__name__}: {exc}")
 
     def handle_message(self, msg: object) -> None:
         self.view.on_message(msg, self.clock())
@@ -302,7 +306,11 @@ class OperatorApp(App[None]):
                 await self._wake.wait()
                 continue
             action, args, timeout_s = req
-            await self._send(action, args, timeout_s)
+            try:
+                await self._send(action, args, timeout_s)
+            except Exception as exc:         # e.g. a socket error: log it and keep serving (emergency!)
+                self.view.add_log(self.clock(), "error", "tui", f"{action}: {type(exc).__name__}: {exc}")
+                self.refresh_view()
 
     async def _send(self, action: str, args: dict, timeout_s: float) -> None:
         now = self.clock
