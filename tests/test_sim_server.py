@@ -175,3 +175,25 @@ def test_truth_on_zmq_and_jsonl_and_video_reconnects(tmp_path):
     import json
     rows = [json.loads(line) for line in truth_file.read_text().splitlines()]
     assert len(rows) > 10 and rows[-1]["t"] > rows[0]["t"]
+
+
+def test_an_at_flood_does_not_hold_back_navdata(server):
+    """Regression: each AT datagram advances the drone (through video frames); what falls due
+    must go out between datagrams, not after the burst."""
+    nav, cmd = _udp(), _udp()
+    nav.settimeout(0.005)
+    nav.sendto(b"\x01\x00\x00\x00", ("127.0.0.1", server.ports["navdata"]))
+    enc = at.AtEncoder()
+    for dg in at.pack_datagrams([enc.config("general:navdata_demo", "FALSE")]):
+        cmd.sendto(dg, ("127.0.0.1", server.ports["at"]))
+    got, end = 0, time.monotonic() + 2.0
+    while time.monotonic() < end:
+        for dg in at.pack_datagrams([enc.ref(False), enc.pcmd(0, 0, 0, 0, 0)]):
+            cmd.sendto(dg, ("127.0.0.1", server.ports["at"]))
+        try:
+            while True:
+                nav.recvfrom(65535)
+                got += 1
+        except socket.timeout:
+            pass
+    assert got >= 50        # ~200 Hz full mode expected; the bug delivered none until the flood stopped

@@ -123,6 +123,17 @@ def bench_lockstep(seconds: float) -> dict:
     return out
 
 
+def _proc_cpu_s(pid: int) -> float | None:
+    """utime + stime of a live process (Linux /proc), seconds."""
+    import os
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def bench_server_cpu(seconds: float) -> dict:
     """CPU share of a real `dronehold sim` child: 30 fps video to one client, full navdata."""
     cmd = [sys.executable, "-m", "dronehold", "sim", "--fps", "30", "--seconds", str(seconds + 2.0),
@@ -136,7 +147,7 @@ def bench_server_cpu(seconds: float) -> dict:
         proc.wait()
         return {"error": f"simulator did not start: {line.strip()!r}"}
     at_port, nav_port, video_port = (int(x) for x in m.groups())
-    got = {"video_bytes": 0, "navdata": 0}
+    got = {"video_bytes": 0, "navdata": 0, "video_records": 0}
     stop = threading.Event()
 
     def video_reader():
@@ -150,6 +161,7 @@ def bench_server_cpu(seconds: float) -> dict:
                     if not data:
                         return
                     got["video_bytes"] += len(data)
+                    got["video_records"] += data.count(b"PaVE")   # a signature split by a chunk boundary is rare
         except OSError:
             return
 
@@ -163,9 +175,14 @@ def bench_server_cpu(seconds: float) -> dict:
     nav.sendto(b"\x01\x00\x00\x00", ("127.0.0.1", nav_port))
     for dg in at.pack_datagrams([enc.config("general:navdata_demo", "FALSE")]):
         cmd_sock.sendto(dg, ("127.0.0.1", at_port))
-    t_end = time.monotonic() + seconds
+    t_start = time.monotonic()
+    t_end = t_start + seconds
     acked = False
+    cpu_mark = None    # (wall, cpu) once the simulator is in its steady state
     while time.monotonic() < t_end:
+        if cpu_mark is None and time.monotonic() - t_start > 1.0:
+            c = _proc_cpu_s(proc.pid)
+            cpu_mark = None if c is None else (time.monotonic(), c)
         cmds = [enc.ctrl(at.CTRL_ACK)] if not acked else []
         acked = acked or got["navdata"] > 20
         cmds += [enc.ref(False), enc.pcmd(0, 0, 0, 0, 0)]
@@ -178,13 +195,25 @@ def bench_server_cpu(seconds: float) -> dict:
                 got["navdata"] += 1
             except BlockingIOError:
                 break
+    steady = None
+    if cpu_mark is not None:
+        c = _proc_cpu_s(proc.pid)
+        if c is not None:
+            steady = 100.0 * (c - cpu_mark[1]) / (time.monotonic() - cpu_mark[0])
     stop.set()
-    proc.wait(timeout=30)
+    try:
+        proc.wait(timeout=90)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        return {"error": "the simulator did not stop within 90 s of its --seconds (machine overloaded?)"}
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     wall = seconds + 2.0
-    return {"cpu_pct_of_one_core": 100.0 * cpu / wall, "navdata_hz": got["navdata"] / seconds,
-            "video_mbit_s": got["video_bytes"] * 8 / seconds / 1e6, "seconds": wall}
+    return {"cpu_pct_of_one_core": steady if steady is not None else 100.0 * cpu / wall,
+            "cpu_pct_including_startup": 100.0 * cpu / wall, "navdata_hz": got["navdata"] / seconds,
+            "video_mbit_s": got["video_bytes"] * 8 / seconds / 1e6, "video_fps": got["video_records"] / seconds,
+            "seconds": wall}
 
 
 def main(argv: list[str]) -> int:
@@ -215,6 +244,8 @@ def main(argv: list[str]) -> int:
         if "error" in s:
             print(f"  server           {s['error']}")
         else:
-            print(f"  server CPU       {s['cpu_pct_of_one_core']:6.1f} % of one core at 30 fps + full navdata "
-                  f"({s['navdata_hz']:.0f} Hz navdata, {s['video_mbit_s']:.2f} Mbit/s video received)")
+            print(f"  server CPU       {s['cpu_pct_of_one_core']:6.1f} % of one core at 30 fps + full navdata, steady state "
+                  f"({s['cpu_pct_including_startup']:.0f} % with start-up; {s['navdata_hz']:.0f} Hz navdata, "
+                  f"{s['video_fps']:.0f} fps / {s['video_mbit_s']:.2f} Mbit/s video received; frames the machine "
+                  f"cannot render in time are skipped)")
     return 0

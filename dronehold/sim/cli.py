@@ -70,6 +70,7 @@ def main(argv: list[str]) -> int:
         c, dc = server.counters, drone.counters
         server.close()
         log.info("stopped at t=%.1f s: %d AT datagrams (%d bad, %d bad commands), %d navdata sent, "
-                 "%d video records sent, %d dropped for slow clients", drone.time, c.at_datagrams,
-                 dc.bad_datagrams, dc.bad_commands, c.navdata_sent, c.video_records_sent, c.video_records_dropped)
+                 "%d video records sent, %d dropped for slow clients, %d frames skipped to keep real time",
+                 drone.time, c.at_datagrams, dc.bad_datagrams, dc.bad_commands, c.navdata_sent,
+                 c.video_records_sent, c.video_records_dropped, dc.video_skipped_late)
     return 0

@@ -105,6 +105,7 @@ class SimCounters:
     navdata_dropped: int = 0
     video_frames: int = 0
     video_dropped: int = 0
+    video_skipped_late: int = 0     # not rendered: the real-time server was behind the wall clock
     last_errors: list[str] = field(default_factory=list)
 
     def note(self, msg: str) -> None:
@@ -146,6 +147,11 @@ class SimDrone:
         self._gust = np.zeros(2)
         self.reading: Reading = self.sensors.sample(self.body, 0.0, False)
         self.video_enabled = video
+        # real-time servers set wall_clock (seconds on the simulated time axis): a capture that is already
+        # max_video_lag_s late is skipped, so physics and navdata keep real time on a slow machine.
+        # None (lockstep) keeps the run deterministic.
+        self.wall_clock = None
+        self.max_video_lag_s = 0.1
         self.camera = camera_from_settings_or_file(settings)
         self.video_fps = int(video_fps or settings.drone.video_fps)
         self._frame_number = 0
@@ -406,6 +412,10 @@ class SimDrone:
         return T_world_from_cam(b.position_m, b.roll, b.pitch, b.yaw, self.settings.camera.offset_m)
 
     def _capture(self, t: float) -> None:
+        if self.wall_clock is not None and self.wall_clock() - t > self.max_video_lag_s:
+            # the real-time server is behind the wall clock: drop frames rather than fall further behind
+            self.counters.video_skipped_late += 1
+            return
         dropout = self._in_window("video_dropout", t)
         if dropout or self._rng_video.random() < VIDEO_DROP_PROBABILITY:
             self.counters.video_dropped += 1

@@ -14,6 +14,8 @@ socket is logged and counted (`SimServer.counters`, `SimDrone.counters`),
 never raised. Ground truth (for benchmarks/tests only, never for the pipeline)
 goes to a ZeroMQ PUB endpoint as msgpack dicts and/or a JSONL file at
 `truth_hz`. Port 0 binds an ephemeral port (tests); `SimServer.ports` tells which.
+When the machine is too slow to keep real time, video frames are skipped (counted
+in `SimDrone.counters.video_skipped_late`) so physics and navdata stay on time.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ VIDEO_CLIENT_STALL_S = 5.0               # buffer full this long: disconnect the
 MAX_VIDEO_CLIENTS = 8
 MAX_CONTROL_CLIENTS = 8
 LOOP_PERIOD_S = 0.002
+MAX_LAG_S = 0.1                          # further behind real time than this: skip video frames
 
 
 @dataclass
@@ -79,6 +82,8 @@ class SimServer:
         self._control_clients: dict[int, _TcpClient] = {}
         self._navdata_addr: tuple | None = None
         self._t0 = time.monotonic()
+        drone.wall_clock = self.now            # late video captures are skipped (see SimDrone.wall_clock)
+        drone.max_video_lag_s = MAX_LAG_S
         self._stop = threading.Event()
         self.truth_period_s = 1.0 / truth_hz
         self._next_truth_t = 0.0
@@ -150,24 +155,32 @@ class SimServer:
                 except OSError as exc:
                     self.counters.socket_errors += 1
                     log.warning("socket error on %s: %s", key.data, exc)
-            now = self.now()
-            for out in self.drone.take_outgoing(now):
-                self._deliver(out.channel, out.data)
-            self._flush_clients(now)
+            now = self._pump()
             if now >= self._next_truth_t:
                 self._publish_truth()
                 self._next_truth_t = now + self.truth_period_s
 
+    def _pump(self) -> float:
+        """Advance the drone to now and send everything due; returns now."""
+        now = self.now()
+        for out in self.drone.take_outgoing(now):
+            self._deliver(out.channel, out.data)
+        self._flush_clients(now)
+        return now
+
     def _on_readable(self, key) -> None:
         what = key.data
         if what == "at":
-            for _ in range(64):
+            for _ in range(16):
                 try:
                     data, _addr = self._at.recvfrom(MAX_UDP_BYTES)
                 except BlockingIOError:
                     return
                 self.counters.at_datagrams += 1
                 self.drone.receive_at(data, self.now())
+                # receiving advanced the drone (maybe through a video frame): send what is due now,
+                # so a burst of datagrams never holds back navdata and video
+                self._pump()
         elif what == "nav":
             for _ in range(64):
                 try:
