@@ -118,6 +118,7 @@ class MapMaker:
         self.assoc_params = AssociationParams(max_ssd_per_pixel=settings.tracker.max_ssd_per_pixel)
         self._global: tuple[BundleAdjuster, list[int], list[int]] | None = None
         self.global_dirty = False   # keyframes were added since the last completed global BA
+        self.last_keyframe_t: float | None = None   # capture time of the last keyframe added here
 
     # ------------------------------------------------------------------ helpers
     def _new_map(self) -> Map:
@@ -132,6 +133,7 @@ class MapMaker:
     def reset(self) -> None:
         self.map = None
         self._global = None
+        self.last_keyframe_t = None
         self.delta = Delta()
 
     def take_delta(self) -> Delta:
@@ -170,6 +172,7 @@ class MapMaker:
         self._cull(list(m.points))
         self._global = None
         self.global_dirty = True
+        self.last_keyframe_t = t2
         self.delta = Delta(reset=True)
         return InitReport(len(m.points), len(res.points_xyz), len(new), res.n_matches, res.n_inliers,
                           res.median_parallax_deg, ba)
@@ -184,8 +187,9 @@ class MapMaker:
             return False, f"the map already has max_keyframes = {self.ms.max_keyframes} keyframes"
         if reason != "auto":
             return True, ""
-        last_t = max(kf.t for kf in m.keyframes.values())
-        if t - last_t < self.ms.keyframe_min_interval_s:
+        # the time of this session's last keyframe (a loaded map's times are another clock's)
+        last_t = self.last_keyframe_t
+        if last_t is not None and 0.0 <= t - last_t < self.ms.keyframe_min_interval_s:
             return False, "too soon after the last keyframe"
         nearest = m.nearest_keyframes(T_map_from_cam, 1)
         kf = m.keyframes[nearest[0]]
@@ -206,6 +210,7 @@ class MapMaker:
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise DroneholdError("a keyframe pose must be a finite 4x4 matrix")
         self.abort_global_ba()
+        self.last_keyframe_t = t
         clock = _Stopwatch()
         neighbours = m.nearest_keyframes(T, max(self.ms.local_ba_keyframes, 5))
         kf = m.add_keyframe(image, T, t, frame_number)
