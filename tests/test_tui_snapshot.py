@@ -54,3 +54,11 @@ async def test_screen_matches_snapshot(size, name):
             pytest.fail(f"{path} did not exist: written now, review and commit it")
     assert text == path.read_text(encoding="utf-8"), (
         f"screen differs from {path}; if intended, regenerate with DRONEHOLD_UPDATE_SNAPSHOTS=1")
+
+
+@pytest.mark.parametrize("size", [(40, 12), (60, 20), (120, 30), (250, 70)])
+async def test_other_terminal_sizes_draw_without_errors(size):
+    text = await _screen(size)
+    lines = text.rstrip("\n").split("\n")
+    assert len(lines) == size[1] and max(len(line) for line in lines) <= size[0]
+    assert "EMERGENCY" in lines[-1]               # the emergency key stays visible

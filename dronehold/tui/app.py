@@ -58,7 +58,7 @@ class OperatorApp(App[None]):
     #status { height: 1; background: $boost; }
     #main { height: 1fr; }
     #trajectory { width: 1fr; border-right: solid $primary-darken-2; }
-    #side { width: 42; }
+    #side { width: 42; max-width: 55%; }
     #indicators { height: auto; }
     #camera { height: 1fr; }
     #log { height: 4; border-top: solid $primary-darken-2; }
