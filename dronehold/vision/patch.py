@@ -123,10 +123,11 @@ def _offsets_flat(size: int) -> np.ndarray:
 def refine_subpixel(image: np.ndarray, templates: np.ndarray, start: np.ndarray, iterations: int = 6,
                     max_shift_px: float = 3.0, start_patches: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Sub-pixel positions of templates near `start` (N, 2), by Gauss-Newton on a
-    translation and a brightness offset (inverse-compositional style: the template's
-    own gradients, so the 3x3 normal matrix is fixed per template). Patches that
-    have converged (step < 0.05 px) stop iterating.
+    """Sub-pixel positions of templates near `start` (N, 2), by Gauss-Newton on the
+    translation that minimises the zero-mean SSD (a brightness offset drops out by
+    working with zero-mean residuals). Inverse-compositional style: the template's own
+    gradients, so the 2x2 normal matrix is fixed per template. Patches that have
+    converged (step < 0.05 px) stop iterating.
 
     templates: (N, S+2, S+2) patches with a one-pixel border (`warp_patches(...,
     border=1)`). start_patches: the image patches (N, S*S) already extracted at
@@ -142,48 +143,40 @@ def refine_subpixel(image: np.ndarray, templates: np.ndarray, start: np.ndarray,
     if T.ndim != 3 or T.shape[1] != T.shape[2] or T.shape[1] < 4:
         raise DroneholdError(f"templates must be (N, S+2, S+2), got {T.shape}")
     size = T.shape[1] - 2
-    inner = T[:, 1:-1, 1:-1].reshape(n, -1)
-    gx = (0.5 * (T[:, 1:-1, 2:] - T[:, 1:-1, :-2])).reshape(n, -1)
-    gy = (0.5 * (T[:, 2:, 1:-1] - T[:, :-2, 1:-1])).reshape(n, -1)
-    # normal matrix of J = [gx, gy, -1] per template, inverted once
-    H = np.empty((n, 3, 3), np.float32)
-    H[:, 0, 0] = (gx * gx).sum(1) + 1e-3
-    H[:, 1, 1] = (gy * gy).sum(1) + 1e-3
-    H[:, 2, 2] = float(gx.shape[1]) + 1e-3
-    H[:, 0, 1] = H[:, 1, 0] = (gx * gy).sum(1)
-    H[:, 0, 2] = H[:, 2, 0] = -gx.sum(1)
-    H[:, 1, 2] = H[:, 2, 1] = -gy.sum(1)
-    Hinv = np.linalg.inv(H)
-    G = np.stack([gx, gy, -np.ones_like(gx)], axis=1)     # (N, 3, P)
+    inner = zero_mean(T[:, 1:-1, 1:-1].reshape(n, -1))
+    # gradients of the zero-mean template = zero-mean gradients
+    gx = zero_mean((0.5 * (T[:, 1:-1, 2:] - T[:, 1:-1, :-2])).reshape(n, -1))
+    gy = zero_mean((0.5 * (T[:, 2:, 1:-1] - T[:, :-2, 1:-1])).reshape(n, -1))
+    hxx = (gx * gx).sum(1) + 1e-3
+    hyy = (gy * gy).sum(1) + 1e-3
+    hxy = (gx * gy).sum(1)
+    det = hxx * hyy - hxy * hxy
+    G = np.stack([gx, gy], axis=1)                       # (N, 2, P)
     image = image if image.dtype == np.float32 else image.astype(np.float32)
     pos = start.copy()
-    bias = np.zeros(n, np.float32)
     active = np.arange(n)
     last_step = np.full(n, np.inf, np.float32)
     ssd = np.full(n, np.inf, np.float32)
     for it in range(iterations):
         if len(active) == 0:
             break
-        if len(active) == n:       # no fancy indexing while everything still iterates
-            if it == 0 and start_patches is not None:
-                sp = np.asarray(start_patches, np.float32).reshape(n, -1)
-                bias = sp.mean(axis=1) - inner.mean(axis=1)
-                r = sp - inner - bias[:, None]
-            else:
-                r = sample_patches(image, pos, size) - inner - bias[:, None]
-            rz = r - r.mean(axis=1, keepdims=True)
-            ssd = (rz * rz).sum(axis=1)
-            step = -np.einsum("nij,nj->ni", Hinv, np.einsum("nkp,np->nk", G, r))
-            pos += step[:, :2]
-            bias += step[:, 2]
+        if it == 0 and start_patches is not None:
+            sp = np.asarray(start_patches, np.float32).reshape(n, -1)
         else:
-            r = sample_patches(image, pos[active], size) - inner[active] - bias[active, None]
-            rz = r - r.mean(axis=1, keepdims=True)
-            ssd[active] = (rz * rz).sum(axis=1)
-            step = -np.einsum("nij,nj->ni", Hinv[active], np.einsum("nkp,np->nk", G[active], r))
-            pos[active] += step[:, :2]
-            bias[active] += step[:, 2]
-        mag = np.abs(step[:, :2]).max(axis=1)
+            sp = sample_patches(image, pos if len(active) == n else pos[active], size)
+        full = len(active) == n                       # no fancy indexing while everything iterates
+        rz = zero_mean(sp) - (inner if full else inner[active])
+        ssd[active] = (rz * rz).sum(axis=1)
+        bx, by = np.einsum("nkp,np->kn", G if full else G[active], rz)
+        if full:
+            dx = -(hyy * bx - hxy * by) / det
+            dy = -(hxx * by - hxy * bx) / det
+        else:
+            dx = -(hyy[active] * bx - hxy[active] * by) / det[active]
+            dy = -(hxx[active] * by - hxy[active] * bx) / det[active]
+        pos[active, 0] += dx
+        pos[active, 1] += dy
+        mag = np.maximum(np.abs(dx), np.abs(dy))
         last_step[active] = mag
         active = active[(mag >= 0.05) & (np.abs(pos[active] - start[active]).max(axis=1) <= max_shift_px + 1.0)]
     h, w = image.shape
