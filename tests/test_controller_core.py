@@ -216,6 +216,7 @@ def test_set_gains_live_and_bad_requests_give_error_events():
     f = Flight()
     f.run(0.1)
     f.feed(req(f.t, "hold"))
+    f.feed(req(f.t, "set_gains", axis="xy", pid=[0.5, 0.0, 0.35]))
     f.run(0.1)
     before = commands(f.run(0.03, state={"x": 0.1}))[-1].roll
     f.feed(req(f.t, "set_gains", axis="xy", pid=[1.0, 0.0, 0.35]))

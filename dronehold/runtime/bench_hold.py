@@ -23,7 +23,8 @@ Variants (same scene, seed, start and disturbances):
   seed       the seed's configuration: pid = [0.5 0 0.5] on x/y, acting on the
              latest State (no delay compensation)
   firmware   no HOLD at all: hover commands (PCMD flag 0), the drone's own
-             optical-flow hover, which drifts
+             optical-flow hover, which drifts (flown without the camera
+             pipeline, which it does not use; vision figures do not apply)
 
 Profiles: calm (the scene's own air), wind (steady 0.4 m/s + gusts), occlusion
 (camera covered for 2 s while holding). A scene file's own [[disturbance]]
@@ -54,6 +55,8 @@ OCCLUSION_S = 2.0               # ... for 2 s
 TAKEOFF_TIMEOUT_S = 10.0
 INIT_STEP_M = 0.10              # the seed's initial translation, to the right
 INIT_ATTEMPTS = 3
+NAVDATA_STAGES = ("dronehold.ekf.stage:EkfStage", "dronehold.controller.stage:ControllerStage",
+                  "dronehold.api.stage:ApiStage")
 
 
 @dataclass(frozen=True)
@@ -165,7 +168,13 @@ def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: 
     from dronehold.sim.core import SimDrone
 
     vs = variant_settings(settings, variant)
-    drone = SimDrone(build_scene(scene_file, profile), vs, seed)
+    # the firmware's hover uses no camera: that flight runs without video, tracker
+    # and mapper (the physics, wind and pushes draw from their own seeded streams,
+    # so they are the same as in the other flights)
+    camera = variant != "firmware"
+    drone = SimDrone(build_scene(scene_file, profile), vs, seed, video=camera)
+    if stages is None and not camera:
+        stages = NAVDATA_STAGES
     rt = Lockstep(vs, drone, stages)
     watch = _Watch()
     rt.subscribe(watch)
@@ -184,13 +193,15 @@ def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: 
     _run_until(rt, rt.now + 2.0)
     # the seed's map initialisation: keyframe, ~10 cm sideways, keyframe (retried
     # from where the drone is, alternating right and left, if the mapper refuses)
-    for attempt in range(INIT_ATTEMPTS):
+    for attempt in range(INIT_ATTEMPTS if camera else 1):
         p = watch.predicted
         if p is None:
             raise DroneholdError(f"bench hold ({variant}): no state estimate after take-off")
         rt.request("init_map")
         step_m = INIT_STEP_M if attempt % 2 == 0 else -INIT_STEP_M
         _goto(rt, watch, p.x + step_m, p.y, p.z, p.yaw_deg)
+        if not camera:
+            break
         if not vision_ok():
             rt.request("keyframe")
         trace.init_ok = _run_until(rt, rt.now + 4.0, vision_ok)
