@@ -52,19 +52,28 @@ def test_one_state_and_prediction_per_navdata(clean):
 
 
 def test_vision_blackout_coasts_and_recovers():
-    run = sc.run_stage(sc.generate(sc.Scenario(duration_s=12, seed=3, navdata_hz=100, blackouts=[(8.0, 10.0)])))
+    # the pilot lets go (hover) and a steady wind pushes the drone during a 2 s blackout;
+    # "back" is measured against the same flight without the blackout, whose own error
+    # after a 2-3 m drift is mostly metric-scale error far from the map's anchor
+    common = dict(duration_s=12, seed=3, navdata_hz=100, hover_windows=[(7.5, 10.0)], wind_mean_m_s2=(0.4, -0.3))
+    run = sc.run_stage(sc.generate(sc.Scenario(blackouts=[(8.0, 10.0)], **common)))
+    twin = sc.run_stage(sc.generate(sc.Scenario(**common)))
     t, err = _errors(run)
+    t_twin, err_twin = _errors(twin)
+    excess = err - np.interp(t, t_twin, err_twin)
+    drift = float(np.linalg.norm(run.flight.truth.position_at(10.0) - run.flight.truth.position_at(8.0)))
     before = float(np.sqrt(np.mean(err[(t > 5) & (t < 8)] ** 2)))
     at_end = sc.error_at(run, 9.99)
     nav_only = sc.figures(run, t_from=8.0, t_to=10.0)["navdata_integrated"]
-    after = float(err[(t >= 11.0) & (t < 12.0)].max())
-    states = {s.vision for s in run.states if 8.7 < s.t < 10.0}
-    print(f"blackout: before {before:.3f} m, at the end of 2 s {at_end:.3f} m (navdata-only {nav_only:.3f} m), "
-          f"worst in 1-2 s after return {after:.3f} m")
-    assert states == {"lost"}
-    assert at_end < 0.3
-    assert after < max(0.1, 2.0 * before)
-    jumps = np.abs(np.diff(np.array([[s.x, s.y, s.z] for s in run.states]), axis=0)).max()
+    back = next((float(tt - 10.0) for tt in t[t >= 10.0] if np.all(excess[(t >= tt) & (t < tt + 0.5)] < 0.02)), None)
+    print(f"blackout: drone drifted {drift:.2f} m; error before {before:.3f} m, at the end of 2 s {at_end:.3f} m "
+          f"(navdata-only {nav_only:.3f} m RMSE); within 2 cm of the no-blackout flight {back} s after vision returns")
+    assert drift > 1.0
+    assert {x.vision for x in run.states if 8.7 < x.t < 10.0} == {"lost"}
+    assert at_end < 0.25
+    assert back is not None and back < 1.0
+    assert excess[t >= 11.0].max() < 0.03
+    jumps = np.abs(np.diff(np.array([[x.x, x.y, x.z] for x in run.states]), axis=0)).max()
     assert jumps < 0.05
 
 

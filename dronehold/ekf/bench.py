@@ -47,24 +47,36 @@ def _accuracy(args) -> dict:
 
 
 def _blackout(args) -> dict:
+    """2 s without vision while the drone drifts; "back" = the error is within 2 cm of
+    the same flight without the blackout (its own error is mostly scale error far
+    from the anchor) for 0.5 s."""
     t0 = max(4.0, args.duration / 2)
     dur = t0 + 5.0
-    run = sc.run_stage(sc.generate(sc.Scenario(duration_s=dur, seed=args.seed + 1, navdata_hz=args.navdata_hz,
-                                               blackouts=[(t0, t0 + 2.0)])))
-    t = np.array([s.t for s in run.states])
-    err = np.linalg.norm(np.array([[s.x, s.y, s.z] for s in run.states]) - run.flight.truth.position_at(t), axis=1)
+    # the pilot lets go and a steady wind pushes the drone while the camera is blind
+    common = dict(duration_s=dur, seed=args.seed + 1, navdata_hz=args.navdata_hz,
+                  hover_windows=[(t0 - 0.5, t0 + 2.0)], wind_mean_m_s2=(0.4, -0.3))
+    run = sc.run_stage(sc.generate(sc.Scenario(blackouts=[(t0, t0 + 2.0)], **common)))
+    twin = sc.run_stage(sc.generate(sc.Scenario(**common)))
+
+    def errors(r):
+        t = np.array([x.t for x in r.states])
+        return t, np.linalg.norm(np.array([[x.x, x.y, x.z] for x in r.states]) - r.flight.truth.position_at(t), axis=1)
+
+    t, err = errors(run)
+    t_twin, err_twin = errors(twin)
+    excess = err - np.interp(t, t_twin, err_twin)
     before = float(np.sqrt(np.mean(err[(t > t0 - 3.0) & (t < t0)] ** 2)))
-    limit = max(0.05, 1.5 * before)
-    after = t >= t0 + 2.0
+    drift = float(np.linalg.norm(run.flight.truth.position_at(t0 + 2.0) - run.flight.truth.position_at(t0)))
     conv = None
-    for i in np.flatnonzero(after):
-        window = err[(t >= t[i]) & (t < t[i] + 0.5)]
-        if np.all(window < limit):
+    for i in np.flatnonzero(t >= t0 + 2.0):
+        if np.all(excess[(t >= t[i]) & (t < t[i] + 0.5)] < 0.02):
             conv = float(t[i] - (t0 + 2.0))
             break
-    return {"error_before_m": before, "error_at_end_m": sc.error_at(run, t0 + 2.0 - 1e-3),
+    return {"drone_drift_m": drift, "error_before_m": before, "error_at_end_m": sc.error_at(run, t0 + 2.0 - 1e-3),
+            "error_1s_after_m": sc.error_at(run, t0 + 3.0),
+            "error_without_blackout_1s_after_m": sc.error_at(twin, t0 + 3.0),
             "navdata_only_rmse_m": sc.figures(run, t_from=t0, t_to=t0 + 2.0)["navdata_integrated"],
-            "converged_after_s": conv, "converged_limit_m": limit}
+            "converged_after_s": conv}
 
 
 def _scale(args) -> dict:
@@ -171,8 +183,10 @@ def _print(r: dict) -> None:
                      ("predicted_at_effect", "EKF PredictedState at command-effect time")):
         print(f"  {label:<44} {a[k]:.4f}")
     conv = "never" if b["converged_after_s"] is None else f"{b['converged_after_s']:.2f} s"
-    print(f"\nvision blackout 2 s: error before {b['error_before_m']:.3f} m, at the end {b['error_at_end_m']:.3f} m "
-          f"(navdata alone {b['navdata_only_rmse_m']:.3f} m RMSE), back within {b['converged_limit_m']:.3f} m after {conv}")
+    print(f"\nvision blackout 2 s, drone drifting {b['drone_drift_m']:.2f} m: error before {b['error_before_m']:.3f} m, "
+          f"at the end {b['error_at_end_m']:.3f} m (navdata alone {b['navdata_only_rmse_m']:.3f} m RMSE); "
+          f"1 s after vision returns {b['error_1s_after_m']:.3f} m (same flight without blackout "
+          f"{b['error_without_blackout_1s_after_m']:.3f} m), within 2 cm of it after {conv}")
     sconv = "never" if s["converged_after_s"] is None else f"{s['converged_after_s']:.2f} s after the climb starts"
     print(f"metric scale from {s['start']} (true {s['true']}): within 5 % {sconv}; final {s['final']:.3f} "
           f"({s['final_error_pct']:.1f} % off, confidence {s['confidence']:.2f}, {s['pairs']} pairs, "

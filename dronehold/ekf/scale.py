@@ -2,8 +2,10 @@
 
 The EKF stage feeds it, per good visual pose, the camera displacement in map
 units (rotated into world axes) and the metric displacement over the same
-interval from integrated navdata velocities and ultrasonic increments. Every
-`window_s` seconds one pair (p_i map units, m_i metres) is formed. With
+interval from integrated navdata velocities and ultrasonic increments (the
+positions themselves: every 6 consecutive poses are averaged into a window end).
+Window ends `window_s` to 3 `window_s` apart form one pair (p_i map units, m_i
+metres) — also across a short vision blackout, the odometry goes on. With
 p_i ~ N(mu_i, sigma_p^2 I) and m_i ~ N(lambda mu_i, sigma_m^2 I) the maximum
 likelihood lambda (metres per map unit) is (tum_ardrone, Engel et al. 2012):
 
@@ -63,6 +65,7 @@ class ScaleEstimator:
         self.min_motion_m = min_motion_m  # pairs with less motion say nothing about scale
         self.initial = initial
         self.prior_sigma = prior_sigma  # relative sigma of the initial value (the assumed baseline)
+        self.max_span_factor = 3.0    # a pair spans window_s .. 3 window_s
         self.average = average        # samples averaged into one window end
         self._group: list[tuple[float, np.ndarray, np.ndarray]] = []
         self._last_t = -math.inf
@@ -76,8 +79,14 @@ class ScaleEstimator:
         self.break_window()
         self.estimate = ScaleEstimate(self.initial, 0.0, 0, 0)
 
+    def break_group(self) -> None:
+        """Vision lost for a moment: the samples being averaged are not consecutive any
+        more. The window stays open: the navdata odometry goes on, so a pair across a
+        short blackout is valid (and, after a drift, a very informative one)."""
+        self._group = []
+
     def break_window(self) -> None:
-        """Vision lost or jumped: the current window cannot become a pair."""
+        """The map frame jumped (new map, re-anchoring): no pair across this point."""
         self._start = None
         self._group = []
         self._last_t = -math.inf
@@ -93,15 +102,18 @@ class ScaleEstimator:
         if t <= self._last_t:
             return False          # an older pose than one already used: nothing new
         self._last_t = t
+        if self._group and t - self._group[0][0] > 0.5:
+            self._group = []
         self._group.append((t, v, m))
         if len(self._group) < self.average:
             return False
         node = (float(np.mean([g[0] for g in self._group])), np.mean([g[1] for g in self._group], axis=0),
                 np.mean([g[2] for g in self._group], axis=0))
         self._group = []
-        if self._start is None or node[0] - self._start[0] < self.window_s:
-            if self._start is None:
-                self._start = node
+        if self._start is None or node[0] - self._start[0] > self.max_span_factor * self.window_s:
+            self._start = node     # too long: the odometry's drift would dominate the pair
+            return False
+        if node[0] - self._start[0] < self.window_s:
             return False
         dp, dm = node[1] - self._start[1], node[2] - self._start[2]
         self._start = node

@@ -44,6 +44,8 @@ class Scenario:
     vz_per_unit: float = 0.7
     vz_rate: float = 1.2
     wind_sigma_m_s2: float = 0.3
+    wind_mean_m_s2: tuple[float, float] = (0.0, 0.0)   # steady push (world x, y)
+    hover_windows: list[tuple[float, float]] = field(default_factory=list)   # pilot sends "hover": the drone drifts
     control_delay_s: float = 0.1
     # flight
     start_altitude_m: float = 1.0
@@ -155,11 +157,13 @@ def generate(s: Scenario) -> Flight:
             u_pitch = float(np.clip(-(s.pilot_gain * e_f - s.pilot_damping * v_f), -0.5, 0.5))
             u_gaz = float(np.clip(1.2 * err[2] - 0.3 * vel[2], -0.4, 0.8))
             u_yaw = float(np.clip(0.02 * wrap_deg(wp[3] - yaw), -0.5, 0.5))
-            u = (u_roll, u_pitch, u_yaw, u_gaz)
+            hover = any(a <= t < b for a, b in s.hover_windows)
+            u = (0.0, 0.0, 0.0, 0.0) if hover else (u_roll, u_pitch, u_yaw, u_gaz)
             cmd_times.append(t)
             cmd_values.append(u)
             if s.commands:
-                deliveries.append((t, Command(t=t, kind="move", roll=u_roll, pitch=u_pitch, yaw=u_yaw, gaz=u_gaz)))
+                deliveries.append((t, Command(t=t, kind="hover") if hover else
+                                   Command(t=t, kind="move", roll=u_roll, pitch=u_pitch, yaw=u_yaw, gaz=u_gaz)))
             next_cmd_t += period_cmd
         # the command acting now was sent control_delay_s ago
         k = np.searchsorted(cmd_times, t - s.control_delay_s, side="right") - 1
@@ -174,8 +178,8 @@ def generate(s: Scenario) -> Flight:
         fx = math.cos(ss) * math.sin(ps) * math.cos(ts) - math.sin(ss) * math.sin(ts)
         fy = -math.sin(ss) * math.sin(ps) * math.cos(ts) - math.cos(ss) * math.sin(ts)
         wind += -dt * 0.5 * wind + math.sqrt(dt) * s.wind_sigma_m_s2 * rng.standard_normal(2)
-        acc = np.array([s.drag * (s.accel_gain * fx - vel[0]) + wind[0],
-                        s.drag * (s.accel_gain * fy - vel[1]) + wind[1],
+        acc = np.array([s.drag * (s.accel_gain * fx - vel[0]) + wind[0] + s.wind_mean_m_s2[0],
+                        s.drag * (s.accel_gain * fy - vel[1]) + wind[1] + s.wind_mean_m_s2[1],
                         s.vz_rate * (s.vz_per_unit * u[3] - vel[2])])
         new_vel = vel + dt * acc
         pos = pos + dt * 0.5 * (vel + new_vel)

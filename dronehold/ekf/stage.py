@@ -169,7 +169,7 @@ class EkfStage(Stage):
         self.vision = vp.quality if vp.quality in ("good", "bad", "lost") else "lost"
         if self.vision == "lost" or not vp.T_map_from_cam:
             self.vision = "lost"
-            self.scale_estimator.break_window()
+            self.scale_estimator.break_group()
             return
         if len(vp.T_map_from_cam) != 16 or not all(math.isfinite(v) for v in vp.T_map_from_cam):
             raise MessageError("visual_pose.T_map_from_cam must be 16 finite numbers")
