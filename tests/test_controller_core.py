@@ -225,7 +225,7 @@ def test_set_gains_live_and_bad_requests_give_error_events():
     for bad in (req(f.t, "set_gains", axis="roll", pid=[1, 0, 0]), req(f.t, "set_gains", axis="xy", pid=[1, 0]),
                 req(f.t, "goto", x="far", y=0), req(f.t, "teleop", roll=3.0), req(f.t, "hold", on="yes")):
         out = f.feed(bad)
-        assert [m.kind for m in out] == ["error"], bad
+        assert [(m.kind, m.name) for m in out] == [("error", "request_refused")], bad
 
 
 # --------------------------------------------------------------------- failsafes

@@ -120,7 +120,8 @@ class Controller:
             try:
                 return self._request(msg)
             except DroneholdError as exc:
-                return [self._event("error", msg.action, f"request {msg.request_id or '?'} ({msg.action}) refused: {exc}",
+                # same shape as the process runtime's report of a stage refusing a request
+                return [self._event("error", "request_refused", f"{msg.action} ({msg.request_id or '?'}): {exc}",
                                     severity="warning")]
         return []
 
