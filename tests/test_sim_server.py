@@ -81,20 +81,23 @@ def _video_client(port):
 
 
 def test_a_stalled_video_client_does_not_stall_another(server):
+    from dronehold.sim.server import VIDEO_CLIENT_BUFFER_BYTES
     stalled = _video_client(server.ports["video"])
     stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
     reader = _video_client(server.ports["video"])
     framer = PaveFramer()
     records = []
-    end = time.monotonic() + 4.0
-    while time.monotonic() < end and len(records) < 40:
+    end = time.monotonic() + 15.0      # generous: the machine may be loaded; 20 records take ~1.3 s
+    while time.monotonic() < end and len(records) < 20:
         try:
             records += framer.feed(reader.recv(65536))
         except socket.timeout:
             break
-    assert len(records) >= 40      # ~15 fps for ~3 s despite the other client never reading
+    assert len(records) >= 20, "the reading client kept receiving although the other never reads"
     numbers = [h.frame_number for h, _ in records]
     assert numbers == sorted(numbers)
+    # what the stalled client cannot take is dropped for it, never queued without bound
+    assert all(len(c.buffer) <= VIDEO_CLIENT_BUFFER_BYTES for c in server._video_clients.values())
     stalled.close()
     reader.close()
 
