@@ -73,7 +73,8 @@ def choose_ports(settings: config.Settings, ephemeral: bool = False) -> dict[str
 
 
 class Truth:
-    """The simulator's ground truth (benchmarks and tests only): newest sample."""
+    """The simulator's ground truth (benchmarks and tests only): the newest
+    sample as the sim's dict (t, x, y, z, vx, ..., metres, world frame)."""
 
     def __init__(self, endpoint: str) -> None:
         self.ctx = zmq.Context()
@@ -244,8 +245,8 @@ def status_line(tel: Telemetry, truth: dict | None = None) -> str:
         line += f"  frame->cmd {lat:.0f} ms"
     if tel.failsafes:
         line += "  FAILSAFE " + ",".join(tel.failsafes)
-    if truth and truth.get("position_m"):
-        x, y, z = truth["position_m"][:3]
+    if truth and "x" in truth:
+        x, y, z = truth["x"], truth["y"], truth["z"]
         line += f"  [truth {x:+.2f} {y:+.2f} {z:.2f}]"
     return line
 
@@ -300,7 +301,7 @@ def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] 
     out["mode_at_end"] = last.mode
     truth1 = truth.poll() if truth else None
     if truth0 and truth1:
-        out["truth_drift_m"] = math.dist(truth0["position_m"][:3], truth1["position_m"][:3])
+        out["truth_drift_m"] = math.dist(*((d["x"], d["y"], d["z"]) for d in (truth0, truth1)))
     say("land")
     client.call("land", timeout_s=2.0)
     landed = wait_for(client, lambda t: t.flight_state == "landed", 20.0, event)
