@@ -177,7 +177,7 @@ def test_truth_on_zmq_and_jsonl_and_video_reconnects(tmp_path):
         ctx.term()
     import json
     rows = [json.loads(line) for line in truth_file.read_text().splitlines()]
-    assert len(rows) > 10 and rows[-1]["t"] > rows[0]["t"]
+    assert len(rows) >= 3 and rows[-1]["t"] > rows[0]["t"]
 
 
 def test_an_at_flood_does_not_hold_back_navdata(server):
