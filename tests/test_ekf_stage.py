@@ -116,3 +116,26 @@ def test_bench_json(capsys):
 
 def test_bench_rejects_bad_arguments():
     assert bench.main(["--duration", "nope"]) == 2
+
+
+def test_tick_bridges_demo_mode_navdata_to_30_hz_but_not_a_silent_link():
+    s = Settings()
+    stage = EkfStage(s)
+    published = []
+    navdata_period = 13 * 0.005                     # demo mode: every 13th 200 Hz sample
+    k_nav = 0
+    for i in range(int(3.0 * 60)):                  # host clock, ticks at 60 Hz
+        now = i / 60.0
+        while k_nav * navdata_period + s.delays.navdata_s <= now and k_nav * navdata_period < 2.0:
+            published += stage.handle(_nav(k_nav * navdata_period, k_nav + 1, demo=True, vx_m_s=0.5))
+            k_nav += 1
+        published += stage.tick(now)
+    states = [m for m in published if type(m) is State]
+    preds = [m for m in published if type(m) is PredictedState]
+    t = np.array([m.t for m in states])
+    in_flight = t[(t > 0.5) & (t < 1.9)]
+    assert len(in_flight) / 1.4 >= 30.0               # >= 30 Hz with 15 Hz navdata
+    assert np.all(np.diff(t) > 0) and len(preds) == len(states)
+    assert t.max() < 2.0 + 0.1                         # navdata stopped at 2 s: no states beyond 0.1 s
+    bridged = [m for m in states if m.t > m.source_t + 1e-9]
+    assert bridged and all(m.t - m.source_t <= 0.1 for m in bridged)

@@ -46,6 +46,11 @@ def is_flying(nav: Navdata) -> bool:
 class EkfStage(Stage):
     name: ClassVar[str] = "ekf"
     inputs: ClassVar[tuple[type[Message], ...]] = (Navdata, VisualPose, Command, MapUpdate)
+    # demo-mode navdata comes at 15 Hz: between packets, tick publishes the filter
+    # predicted to the current time so the controller still gets >= 30 Hz
+    tick_hz: ClassVar[float] = 60.0
+    BRIDGE_PERIOD_S: ClassVar[float] = 1.0 / 30.0   # publish from tick when navdata is older than this
+    BRIDGE_MAX_S: ClassVar[float] = 0.1             # ... but never bridge more than this (link silence must show)
 
     def __init__(self, settings: Settings) -> None:
         super().__init__(settings)
@@ -151,6 +156,22 @@ class EkfStage(Stage):
         self._navdata_us.append((time.perf_counter() - t0) * 1e6)
         del self._navdata_us[:-400]
         return out + self._take_events()
+
+    def tick(self, now: float) -> list[Message]:
+        """`now` is host time; the filter's clock is capture time = arrival - navdata delay."""
+        nav = self._last_nav
+        if nav is None or self._last_publish_t is None:
+            return []
+        t = now - self.settings.delays.navdata_s
+        since = t - self._last_publish_t
+        if since < self.BRIDGE_PERIOD_S or t - nav.t > self.BRIDGE_MAX_S:
+            return []
+        self._last_publish_t = t
+        horizon = self.settings.delays.control_s
+        x, P = self.fusion.predict_ahead(t - nav.t, self.cfg.predict_ahead_dt_s)
+        xp, Pp = self.fusion.predict_ahead(t - nav.t + horizon, self.cfg.predict_ahead_dt_s)
+        return [State(**self._state_fields(x, P, nav, t)),
+                PredictedState(**self._state_fields(xp, Pp, nav, t + horizon), horizon_s=horizon)]
 
     def _vision_state(self, t: float) -> str:
         if self._t_last_fused is None or t - self._t_last_fused > self.cfg.vision_timeout_s:
