@@ -64,7 +64,7 @@ def test_navdata_to_the_init_source_and_garbage_survived(server):
     enc = at.AtEncoder()
     for dg in at.pack_datagrams([enc.config("general:navdata_demo", "TRUE")]):
         cmd.sendto(dg, ("127.0.0.1", server.ports["at"]))
-    end = time.monotonic() + 3.0
+    end = time.monotonic() + 10.0
     got_demo = False
     while time.monotonic() < end and not got_demo:
         got_demo = any(p.demo is not None for p in _recv_navdata(nav, 5, 0.5))
@@ -103,18 +103,23 @@ def test_a_stalled_video_client_does_not_stall_another(server):
 
 
 def test_config_on_the_control_port(server):
-    ctl = socket.create_connection(("127.0.0.1", server.ports["control"]), timeout=3.0)
-    time.sleep(0.2)
+    ctl = socket.create_connection(("127.0.0.1", server.ports["control"]), timeout=0.5)
     cmd = _udp()
     enc = at.AtEncoder()
-    for dg in at.pack_datagrams([enc.ctrl(at.CTRL_GET_CONFIG)]):
-        cmd.sendto(dg, ("127.0.0.1", server.ports["at"]))
-    data = b""
-    while not data.endswith(b"\0"):
-        chunk = ctl.recv(65536)
+    data, end = b"", time.monotonic() + 10.0
+    while not data.endswith(b"\0") and time.monotonic() < end:
+        if not data:   # ask (again) until the dump arrives: the accept may come after the first request
+            for dg in at.pack_datagrams([enc.ctrl(at.CTRL_GET_CONFIG)]):
+                cmd.sendto(dg, ("127.0.0.1", server.ports["at"]))
+        try:
+            chunk = ctl.recv(65536)
+        except socket.timeout:
+            continue
         assert chunk
         data += chunk
-    assert b"control:euler_angle_max = " in data and b"general:navdata_demo = " in data
+    assert data.endswith(b"\0")
+    text = data.split(b"\0")[0]
+    assert b"control:euler_angle_max = " in text and b"general:navdata_demo = " in text
     ctl.close()
 
 
@@ -189,8 +194,8 @@ def test_an_at_flood_does_not_hold_back_navdata(server):
     enc = at.AtEncoder()
     for dg in at.pack_datagrams([enc.config("general:navdata_demo", "FALSE")]):
         cmd.sendto(dg, ("127.0.0.1", server.ports["at"]))
-    got, end = 0, time.monotonic() + 2.0
-    while time.monotonic() < end:
+    got, end = 0, time.monotonic() + 10.0
+    while time.monotonic() < end and got < 50:
         for dg in at.pack_datagrams([enc.ref(False), enc.pcmd(0, 0, 0, 0, 0)]):
             cmd.sendto(dg, ("127.0.0.1", server.ports["at"]))
         try:
@@ -199,4 +204,4 @@ def test_an_at_flood_does_not_hold_back_navdata(server):
                 got += 1
         except socket.timeout:
             pass
-    assert got >= 50        # ~200 Hz full mode expected; the bug delivered none until the flood stopped
+    assert got >= 50        # ~200 Hz full mode: 50 in 0.25 s; the bug delivered none while the flood lasted

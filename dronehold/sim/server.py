@@ -182,7 +182,7 @@ class SimServer:
                 # so a burst of datagrams never holds back navdata and video
                 self._pump()
         elif what == "nav":
-            for _ in range(64):
+            for _ in range(16):
                 try:
                     data, addr = self._nav.recvfrom(MAX_UDP_BYTES)
                 except BlockingIOError:
@@ -192,6 +192,7 @@ class SimServer:
                     log.info("navdata client %s:%d", *addr)
                 self._navdata_addr = addr
                 self.drone.receive_navdata_init(self.now())
+                self._pump()
         elif what in ("video-listen", "control-listen"):
             listener = self._video if what == "video-listen" else self._control
             clients = self._video_clients if what == "video-listen" else self._control_clients
