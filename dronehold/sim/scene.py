@@ -32,8 +32,10 @@ Scene file::
     floor = { type = "wood", scale_m = 0.3 }
     ceiling = "plain"
     walls = [{...}, {...}, {...}, {...}]   # -x, +x, -y, +y walls (or one table for all)
+    [ground]                      # optional, outdoors: a square ground plane at z = 0
+    size_m = 40.0; texture = {...}
     [[plane]]                     # a textured rectangle: origin + u (columns) + v (rows)
-    origin_m = [...]; u_m = [...]; v_m = [...]; texture = {...}
+    origin_m = [...]; u_m = [...]; v_m = [...]; texture = {...}; two_sided = true
     [[box]]                       # an axis-aligned box turned by yaw_deg about its centre
     centre_m = [x, y]; size_m = [sx, sy, sz]; yaw_deg = 0; texture = {...}; top = {...}
     [[chessboard]]
