@@ -183,3 +183,35 @@ def test_covariance_stays_symmetric_positive_definite(seq):
         assert -180.0 <= f.ekf.x[8] < 180.0
     xp, Pp = f.predict_ahead(0.1)
     assert np.linalg.eigvalsh(0.5 * (Pp + Pp.T)).min() > 0 and math.isfinite(xp[0])
+
+
+def _nav_entry(t, k):
+    return NavEntry(t, 0.2 + 0.01 * math.sin(k), 0.05, 1.0, -2.0, wrap_deg(179.0 + 2.0 * t * 10), 1.0 + 0.1 * t, True, True)
+
+
+def test_late_measurements_give_the_in_order_result():
+    """Re-propagation applies every measurement at its time: delivering a navdata packet
+    late, and a visual pose 120 ms late, ends in the same filter as delivering both in
+    time order (a pose at exactly a navdata's time included)."""
+    times = [round(0.005 * k, 6) for k in range(60)]
+    pose = VisionEntry(times[20], np.array([0.1, 0.0, 1.05]), -179.0, np.eye(3) * 0.03 ** 2)
+    in_order = _fusion()
+    for k, t in enumerate(times):
+        in_order.add_navdata(_nav_entry(t, k))
+        if k == 20:
+            in_order.add_vision(VisionEntry(pose.t, pose.position_m, pose.yaw_deg, pose.R_position))
+            in_order.add_navdata(_nav_entry(times[20] + 0.0025, 99))
+    late = _fusion()
+    for k, t in enumerate(times):
+        if k == 30:
+            continue                                   # packet 30 arrives after packet 40
+        late.add_navdata(_nav_entry(t, k))
+        if k == 40:
+            late.add_navdata(_nav_entry(times[30], 30))
+        if k == 44:                                    # the pose arrives 120 ms after its capture
+            late.add_vision(VisionEntry(pose.t, pose.position_m, pose.yaw_deg, pose.R_position))
+        if k == 50:                                    # a packet between the pose and the next one, late:
+            late.add_navdata(_nav_entry(times[20] + 0.0025, 99))   # replays from the snapshot at the pose's time
+    assert late.counters.replays == 3 and late.counters.navdata_late == 2
+    assert np.allclose(late.ekf.x, in_order.ekf.x, atol=1e-9)
+    assert np.allclose(late.ekf.P, in_order.ekf.P, atol=1e-12)

@@ -121,7 +121,7 @@ class DelayedFusion:
         self._entries: list = []               # NavEntry | VisionEntry, sorted by t
         self._entry_t: list[float] = []
         self._snap_t: list[float] = []
-        self._snaps: list[tuple[np.ndarray, np.ndarray, _Context]] = []
+        self._snaps: list[tuple[np.ndarray, np.ndarray, _Context, NavEntry]] = []
         self._cmd_t: list[float] = []          # time a command takes effect on the drone
         self._cmd_u: list = []
         self._reject_streak: list[np.ndarray] = []
@@ -234,12 +234,17 @@ class DelayedFusion:
         self._entry_t.insert(j, e.t)
         self._entries.insert(j, e)
         t_snap = self._snap_t[i]
-        x, P, ctx = self._snaps[i]
+        x, P, ctx, nav_entry = self._snaps[i]
         self.ekf.set(x, P)
         self.ctx = ctx.copy()
         self.t_filter = t_snap
         del self._snap_t[i + 1:], self._snaps[i + 1:]
-        k = bisect.bisect_right(self._entry_t, t_snap)
+        # replay everything after the snapshot's own navdata (entries at the same time
+        # that came after it included)
+        k = bisect.bisect_left(self._entry_t, t_snap)
+        while k < len(self._entries) and self._entry_t[k] == t_snap and self._entries[k] is not nav_entry:
+            k += 1
+        k = k + 1 if k < len(self._entries) and self._entries[k] is nav_entry else bisect.bisect_right(self._entry_t, t_snap)
         self.counters.replays += 1
         for entry in self._entries[k:]:
             self._predict_to(entry.t)
@@ -250,7 +255,7 @@ class DelayedFusion:
         if isinstance(e, NavEntry):
             self._apply_navdata(e)
             self._snap_t.append(e.t)
-            self._snaps.append((self.ekf.x.copy(), self.ekf.P.copy(), self.ctx.copy()))
+            self._snaps.append((self.ekf.x.copy(), self.ekf.P.copy(), self.ctx.copy(), e))
         else:
             self._apply_vision(e)
 
