@@ -61,6 +61,9 @@ def test_commands_drive_the_prediction():
     VisualPose(t=0.01, quality="good", T_map_from_cam=[float("nan")] * 16),
     MapUpdate(map_id=2, world_from_map=[1.0, 0, 0]),
     MapUpdate(map_id=2, world_from_map=[-1.0, 0, 0, 0, 1, 0, 0, 0]),
+    Command(t=float("nan"), kind="move"),
+    VisualPose(t=0.01, quality="good", T_map_from_cam=[1.0] * 16),
+    VisualPose(t=float("inf"), quality="good", T_map_from_cam=[1.0] * 16),
 ])
 def test_bad_input_is_a_message_error(msg):
     stage = EkfStage(Settings())

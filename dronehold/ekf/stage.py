@@ -102,6 +102,8 @@ class EkfStage(Stage):
         return self._take_events()
 
     def _on_command(self, cmd: Command) -> None:
+        if not math.isfinite(cmd.t):
+            raise MessageError("command with a non-finite time")
         u = control_from_command(cmd.kind, cmd.roll, cmd.pitch, cmd.yaw, cmd.gaz)
         self.fusion.add_command(cmd.t + self.settings.delays.control_s, u)
 
@@ -193,11 +195,16 @@ class EkfStage(Stage):
             self.vision = "lost"
             self.scale_estimator.break_group()
             return
+        if not math.isfinite(vp.t):
+            raise MessageError("visual_pose with a non-finite time")
         if len(vp.T_map_from_cam) != 16 or not all(math.isfinite(v) for v in vp.T_map_from_cam):
             raise MessageError("visual_pose.T_map_from_cam must be 16 finite numbers")
         if self.fusion.t_now is None:
             return
         T_map_from_cam = np.array(vp.T_map_from_cam, float).reshape(4, 4)
+        R = T_map_from_cam[:3, :3]
+        if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
+            raise MessageError("visual_pose.T_map_from_cam: the rotation part is not a rotation")
         if vp.map_id != self.map_id:
             self._new_map(vp.map_id, vp.t)
         anchor = self._anchors.get(vp.map_id)
