@@ -54,3 +54,23 @@ def test_takeoff_then_hold_in_lockstep():
     assert math.hypot(truth.velocity_m_s[0], truth.velocity_m_s[1]) < 0.3
     stats = rt.compute_stats()
     assert stats["ekf"]["calls"] > 0 and stats["controller"]["msgs_out"] > 0
+
+
+def test_emergency_goes_out_at_once_and_cuts_the_motors():
+    _, _, rt, drone = navdata_only_flight(4, hold_s=0.5)
+    t_req = rt.now
+    at_times = []
+    original = drone.receive_at
+
+    def spy(datagram, t):
+        at_times.append((t, datagram))
+        original(datagram, t)
+
+    drone.receive_at = spy
+    assert rt.request("emergency").ok
+    # the emergency REF left in the same instant, not at the next 30 ms send period
+    assert at_times and at_times[0][0] == t_req and b"REF" in at_times[0][1]
+    assert rt.stage("controller").core.mode.name == "EMERGENCY"
+    rt.run_until(rt.now + 1.0)
+    truth = drone.truth()
+    assert not truth.flying
