@@ -348,3 +348,18 @@ async def test_an_unexpected_client_error_is_logged_and_the_next_request_still_g
         log = app.query_one("#log").render().plain
         assert "takeoff: RuntimeError: socket closed under us" in log and "emergency: ok" in log
         assert calls == ["takeoff", "emergency"]
+
+
+async def test_log_file_records_the_session(tmp_path):
+    path = tmp_path / "session.log"
+    with open(path, "a", encoding="utf-8") as f:
+        client, clock = FakeClient(), Clock()
+        app = OperatorApp(S, client=client, clock=clock, tick_s=None, log_file=f)
+        async with app.run_test(size=(80, 24)) as pilot:
+            await pilot.press("Q")
+            await settle(pilot, client)
+            client.feed(Event(t=1.0, source="controller", kind="failsafe", name="link_lost", severity="error"))
+            await settle(pilot, client)
+    lines = path.read_text(encoding="utf-8").splitlines()
+    assert any(line.endswith("info     tui: takeoff: ok") for line in lines)
+    assert any(line.endswith("error    controller: failsafe link_lost ON") for line in lines)

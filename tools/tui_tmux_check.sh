@@ -70,6 +70,7 @@ trap cleanup EXIT
 
 report() {
     echo "---- last screen ----"; tmux capture-pane -p -t "$SESSION" 2>/dev/null
+    echo "---- TUI log (tail) ----"; tail -n 15 "$WORK/tui.log" 2>/dev/null
     echo "---- demo/daemon log (tail) ----"; tail -n 30 "$WORK/demo.log" 2>/dev/null
 }
 # fail: the TUI itself misbehaved (exit 1) — unless the daemon is gone by then,
@@ -92,6 +93,21 @@ wait_screen() {
         sleep 0.25
     done
     return 1
+}
+
+# ack ACTION: the TUI's session log (--log) shows the daemon's answer to ACTION
+# (the log pane on screen may already have scrolled on). "ACTION...: ok" passes;
+# a refusal or timeout means the TUI did its job and the daemon did not (exit 3);
+# no line at all is the TUI's fault (exit 1).
+ack() {
+    local deadline=$((SECONDS + 10)) line
+    while [ $SECONDS -lt $deadline ]; do
+        if grep -Eq " tui: $1( [^:]*)?: ok$" "$WORK/tui.log" 2>/dev/null; then return 0; fi
+        line=$(grep -E " (tui|daemon): $1( [^:]*)?( refused)?: " "$WORK/tui.log" 2>/dev/null | tail -n 1)
+        if [ -n "$line" ]; then fail_flight "$1 not accepted: ${line#* * }"; fi
+        sleep 0.25
+    done
+    fail "no answer to $1 in the TUI's log"
 }
 
 command -v tmux >/dev/null || { echo "SKIP: tmux not installed"; exit 77; }
@@ -136,20 +152,20 @@ done
 echo "daemon answers"
 
 tmux new-session -d -s "$SESSION" -x 100 -y 30 \
-    "RUNTIME_DIRECTORY='$RUNTIME_DIRECTORY' DRONEHOLD_CONFIG='$CONFIG' '$PY' -m dronehold tui --no-interactive; echo TUI EXITED \$?; sleep 30" \
+    "RUNTIME_DIRECTORY='$RUNTIME_DIRECTORY' DRONEHOLD_CONFIG='$CONFIG' '$PY' -m dronehold tui --no-interactive --log '$WORK/tui.log'; echo TUI EXITED \$?; sleep 30" \
     || fail "cannot start tmux"
 
 wait_screen "drone ok|DRONE LINK LOST" 20 || fail "no telemetry reached the TUI"
 echo "telemetry on screen"
 
 tmux send-keys -t "$SESSION" -l "Q"                       # Shift-Q: take off
-wait_screen "takeoff: ok" 10 || fail "takeoff request not acknowledged"
+ack takeoff
 wait_screen " (flying|hovering|taking_off) " "$WAIT" || fail_flight "the drone did not take off"
 echo "==== after Shift-Q (take off) ===="; tmux capture-pane -p -t "$SESSION"
 
 sleep 3                                                    # let it climb
 tmux send-keys -t "$SESSION" -l "x"                       # X: HOLD
-wait_screen "hold on=True: ok|hold refused" 10 || fail "hold request not answered"
+ack hold
 wait_screen " HOLD " 10 || fail_flight "the controller did not enter HOLD"
 sleep 3
 SCREEN=$(tmux capture-pane -p -t "$SESSION")
@@ -158,7 +174,7 @@ echo "$SCREEN" | grep -q "□" || fail "no start square in the trajectory"
 echo "$SCREEN" | grep -Eq "[↑↗→↘↓↙←↖]" || fail_flight "no position estimate: no drone in the trajectory"
 
 tmux send-keys -t "$SESSION" -l "Y"                       # Shift-Y: land
-wait_screen "land: ok" 10 || fail "land request not acknowledged"
+ack land
 wait_screen " landed " "$WAIT" || fail_flight "the drone did not land"
 echo "==== after Shift-Y (land) ===="; tmux capture-pane -p -t "$SESSION"
 

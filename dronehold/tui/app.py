@@ -26,7 +26,7 @@ import asyncio
 import inspect
 import time
 from collections import deque
-from typing import Any, Callable
+from typing import Any, Callable, TextIO
 
 from rich.style import Style
 from rich.text import Text
@@ -45,7 +45,7 @@ from dronehold.tui.help import HelpScreen
 from dronehold.tui.indicators import Indicators
 from dronehold.tui.start import StartChoice, StartScreen, choice_from_options
 from dronehold.tui.trajectory import TrajectoryView
-from dronehold.tui.view import OperatorView
+from dronehold.tui.view import LogEntry, OperatorView
 
 WIDE_COLUMNS = 120          # from here on the side column and the log grow
 TICK_S = 0.05               # release / disconnect checks
@@ -70,7 +70,8 @@ class OperatorApp(App[None]):
     def __init__(self, settings: config.Settings | None = None, client: Any = None,
                  client_factory: Callable[[], Any] | None = None, *, start: StartChoice | None = None,
                  interactive: bool = False, on_start: Callable[[StartChoice], None] | None = None,
-                 clock: Callable[[], float] = time.monotonic, tick_s: float | None = TICK_S) -> None:
+                 clock: Callable[[], float] = time.monotonic, tick_s: float | None = TICK_S,
+                 log_file: TextIO | None = None) -> None:
         super().__init__()
         if client is None and client_factory is None:
             raise DroneholdError("OperatorApp needs a client or a client_factory")
@@ -82,7 +83,9 @@ class OperatorApp(App[None]):
         self.on_start = on_start
         self.clock = clock
         self.tick_s = tick_s
-        self.view = OperatorView(self.settings.tui.no_telemetry_s, clock())
+        self.log_file = log_file
+        self.view = OperatorView(self.settings.tui.no_telemetry_s, clock(),
+                                 sink=self._write_log if log_file is not None else None)
         self.started = not interactive
         # request queue (see the module docstring)
         self._urgent: deque[tuple[str, dict]] = deque()
@@ -98,6 +101,15 @@ class OperatorApp(App[None]):
         self._closing = False
         self.rtt_ms: float | None = None     # round trip of the last answered request
         self.startup_error = ""              # why the client could not be created (main reports it)
+
+    def _write_log(self, entry: LogEntry) -> None:
+        """The event log, also to the --log file (a record of the session; scripts grep it)."""
+        try:
+            self.log_file.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {entry.t_s:8.1f}s {entry.severity:<8} "
+                                f"{entry.source}: {entry.text}\n")
+            self.log_file.flush()
+        except (OSError, ValueError):       # disk full, file closed: the screen still has it
+            pass
 
     # ------------------------------------------------------------------ layout
 
@@ -357,6 +369,7 @@ def build_parser(prog: str = "dronehold tui") -> argparse.ArgumentParser:
     ap.add_argument("--record", metavar="NAME", help="start choice: fly and record under NAME")
     ap.add_argument("--no-interactive", action="store_true", help="skip the start screen")
     ap.add_argument("--fake", action="store_true", help="no daemon: show a built-in simulated telemetry feed")
+    ap.add_argument("--log", metavar="FILE", help="also append the event log to FILE (a record of the session)")
     return ap
 
 
@@ -365,10 +378,23 @@ def main(argv: list[str]) -> int:
     settings = config.load(args.config)
     choice = choice_from_options(args.replay, args.record, settings.application.replay_file)
     interactive = not (args.no_interactive or settings.application.no_interactive)
+    try:
+        log_file = open(args.log, "a", encoding="utf-8") if args.log else None
+    except OSError as exc:
+        raise DroneholdError(f"--log {args.log}: cannot open: {exc.strerror}") from None
+    try:
+        return _run(args, settings, choice, interactive, log_file)
+    finally:
+        if log_file is not None:
+            log_file.close()
+
+
+def _run(args: argparse.Namespace, settings: config.Settings, choice: StartChoice, interactive: bool,
+         log_file: TextIO | None) -> int:
     if args.fake:
         from dronehold.tui.fake import FakeClient
         app = OperatorApp(settings, client=FakeClient(autofeed_hz=settings.runtime.telemetry_hz),
-                          start=choice, interactive=interactive)
+                          start=choice, interactive=interactive, log_file=log_file)
     else:
         from dronehold.client import AsyncClient
         from dronehold.runtime import paths
@@ -380,7 +406,8 @@ def main(argv: list[str]) -> int:
         for endpoint, key in ((args.connect, "--connect"), (args.telemetry, "--telemetry")):
             if endpoint:
                 paths.check_endpoint(endpoint, key)
-        app = OperatorApp(settings, client_factory=factory, start=choice, interactive=interactive)
+        app = OperatorApp(settings, client_factory=factory, start=choice, interactive=interactive,
+                          log_file=log_file)
     app.run()
     if app.startup_error:
         raise DroneholdError(app.startup_error)

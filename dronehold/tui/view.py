@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Callable
 
 from dronehold.messages import Event, Telemetry
 
@@ -36,8 +37,10 @@ def _event_text(kind: str, name: str, active: bool, text: str) -> str:
 
 
 class OperatorView:
-    def __init__(self, no_telemetry_s: float, now: float, log_lines: int = 200) -> None:
+    def __init__(self, no_telemetry_s: float, now: float, log_lines: int = 200,
+                 sink: Callable[[LogEntry], None] | None = None) -> None:
         self.no_telemetry_s = no_telemetry_s
+        self.sink = sink                              # also gets every entry (the TUI's --log file)
         self.t0 = now
         self.telemetry: Telemetry | None = None
         self.t_received: float | None = None          # operator clock at the last telemetry
@@ -80,8 +83,11 @@ class OperatorView:
         self.add_log(now, severity, source or "daemon", _event_text(kind, name, active, text))
 
     def add_log(self, now: float, severity: str, source: str, text: str) -> None:
-        self.log.append(LogEntry(now - self.t0, severity, source, text))
+        entry = LogEntry(now - self.t0, severity, source, text)
+        self.log.append(entry)
         self.n_logged += 1
+        if self.sink is not None:
+            self.sink(entry)
 
     def check(self, now: float) -> bool:
         """Call periodically; logs the moment the telemetry goes silent. Returns connected."""
