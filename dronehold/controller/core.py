@@ -147,9 +147,11 @@ class Controller:
                 raise DroneholdError(f"argument 'on' must be true or false, got {on!r}")
             if not on:
                 return self._switch(modes.Manual(), f"request {req.request_id}") if self.mode.name == "HOLD" else []
-            if self.predicted is None and self.steer is None:
+            # the hold point: the pose the controller steers on, at the moment X was pressed
+            # (the predicted pose by default; the latest State with steer_on = "state")
+            p = self.steer or self.predicted
+            if p is None:
                 raise DroneholdError("no state estimate yet to hold")
-            p = self.predicted or self.steer
             return self._switch(modes.Hold(Target(p.x, p.y, p.z, p.yaw_deg)), f"request {req.request_id}")
         if a == "goto":
             cur = self.predicted or self.steer
