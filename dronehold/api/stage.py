@@ -99,7 +99,9 @@ def _percentile(values: list[float], q: float) -> float:
 class ApiStage(Stage):
     name = "api"
     inputs = (State, PredictedState, VisualPose, Navdata, Event, Heartbeat, MapUpdate, Frame, Command)
-    latest_only = (Frame, PredictedState)
+    # only the newest of these matters for a 10 Hz picture: CONFLATE them in the
+    # process runtime (saves the api process ~400 decodes a second)
+    latest_only = (Frame, PredictedState, State, Navdata, VisualPose, Command)
     LOCAL_ACTIONS = ("status", "ping")
 
     def __init__(self, settings: Settings) -> None:
