@@ -116,17 +116,21 @@ class ScaleEstimator:
         if node[0] - self._start[0] < self.window_s:
             return False
         dp, dm = node[1] - self._start[1], node[2] - self._start[2]
+        # the odometry's drift grows with the span: a longer pair counts for less
+        weight = math.sqrt(self.window_s / (node[0] - self._start[0]))
         self._start = node
-        return self.add_pair(dp, dm)
+        return self.add_pair(dp, dm, weight)
 
-    def add_pair(self, dp: np.ndarray, dm: np.ndarray) -> bool:
+    def add_pair(self, dp: np.ndarray, dm: np.ndarray, weight: float = 1.0) -> bool:
+        """One pair (map units, metres). `weight` scales both (its noise stays in the
+        sigma_p : sigma_m ratio the estimator assumes, so it is a proper weighting)."""
         w = np.array([1.0, 1.0, self.z_weight])
         dp, dm = np.asarray(dp, float) * w, np.asarray(dm, float) * w
         if not (np.all(np.isfinite(dp)) and np.all(np.isfinite(dm))):
             return False
         if max(np.linalg.norm(dp), np.linalg.norm(dm)) < self.min_motion_m:
             return False
-        self._pairs.append((dp, dm))
+        self._pairs.append((weight * dp, weight * dm))
         return self._solve()
 
     def _solve(self) -> bool:
