@@ -330,6 +330,9 @@ def test_supervisor_stage_down_event_hovers_at_once():
     f.feed(Event(t=f.t, source="daemon", kind="stage", name="ekf", active=False, text="exit code 1"))
     out = f.run(0.03)
     assert failsafe_events(out, "stage_dead")[0].active and commands(out)[-1].kind == "hover"
+    f.feed(Event(t=f.t, source="daemon", kind="stage", name="ekf", active=True, text="restarted"))
+    out = f.run(0.03)
+    assert not failsafe_events(out, "stage_dead")[0].active and commands(out)[-1].mode == "HOLD"
 
 
 def test_steer_on_state_uses_latest_state_not_prediction():

@@ -112,9 +112,12 @@ class Controller:
             self._advance(msg.t)
             self.failsafes.on_heartbeat(msg.stage, msg.t)
         elif isinstance(msg, Event):
-            # the supervisor reports a crashed stage as kind "stage", active False
-            if msg.kind == "stage" and not msg.active and msg.name:
-                self.failsafes.on_stage_down(msg.name)
+            # the supervisor reports a stage going down / coming up as kind "stage"
+            if msg.kind == "stage" and msg.name:
+                if msg.active:
+                    self.failsafes.on_stage_up(msg.name)
+                else:
+                    self.failsafes.on_stage_down(msg.name)
         elif isinstance(msg, OperatorRequest):
             self._advance(msg.t)
             try:

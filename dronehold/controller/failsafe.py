@@ -77,6 +77,10 @@ class Failsafes:
         self.heartbeat_t[stage] = max(t, self.heartbeat_t.get(stage, t))
         self.stage_down.discard(stage)
 
+    def on_stage_up(self, stage: str) -> None:
+        """Restarted: the failsafe still waits for its first heartbeat (stage_dead_s)."""
+        self.stage_down.discard(stage)
+
     def on_stage_down(self, stage: str) -> None:
         """The supervisor reported the stage dead (before its heartbeat times out)."""
         if stage in self.needed_stages:
