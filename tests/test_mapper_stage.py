@@ -103,6 +103,13 @@ def test_initialise_add_keyframes_and_global_ba(renderer, tmp_path):
     for kid, kf in m.keyframes.items():
         np.testing.assert_allclose(replica.keyframes[kid].T_map_from_cam, kf.T_map_from_cam)
 
+    # idle refinement: older keyframes gain observations of newer points, each pair tried once
+    n_obs = m.n_observations()
+    added = sum(st.maker.refine_step() for _ in range(len(m.keyframes)))
+    assert added > 20 and m.n_observations() == n_obs + added
+    assert sum(st.maker.refine_step() for _ in range(len(m.keyframes))) == 0
+    st.maker.global_dirty = False
+
     # a keyframe arriving during global BA abandons it (and a new one starts later)
     T_map = invert(T_w_c1) @ hover_pose(0.0, z_m=1.25)
     st.maker.global_dirty = True

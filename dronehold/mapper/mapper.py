@@ -5,7 +5,8 @@ keyframes and turns what changed into `MapUpdate` deltas; `dronehold vo` and the
 tests drive it through that stage. It owns the `Map`, uses `twoview` to
 initialise, `associate` to re-find existing points in a new keyframe,
 `epipolar` to add new points, and `ba` for local bundle adjustment after each
-keyframe and sliced global bundle adjustment when idle. Everything it changes is
+keyframe, sliced global bundle adjustment and data-association refinement
+(`refine_step`) when idle. Everything it changes is
 recorded in `self.delta` until the stage takes it (`take_delta`).
 
 Keyframe rules (`[mapper]`): "user" keyframes are always accepted while the map
@@ -40,6 +41,10 @@ MIN_OBSERVATIONS = 2
 MAX_MISSES = 3
 # an "auto" keyframe is refused when closer than this fraction of the distance rule
 AUTO_DISTANCE_MARGIN = 0.8
+# idle refinement: keyframes whose points are searched in a keyframe, and the number
+# of new observations that is worth another global BA
+REFINE_NEIGHBOURS = 3
+REFINE_MIN_NEW = 20
 
 
 @dataclass
@@ -116,9 +121,13 @@ class MapMaker:
         self.twoview_params = TwoViewParams()
         self.epipolar_params = EpipolarParams(max_ssd_per_pixel=settings.tracker.max_ssd_per_pixel)
         self.assoc_params = AssociationParams(max_ssd_per_pixel=settings.tracker.max_ssd_per_pixel)
+        # idle refinement searches views further from the patch source: stricter, tighter
+        self.refine_params = AssociationParams(radius_px=2.0, max_ssd_per_pixel=0.5 * settings.tracker.max_ssd_per_pixel)
         self._global: tuple[BundleAdjuster, list[int], list[int]] | None = None
         self.global_dirty = False   # keyframes were added since the last completed global BA
         self.last_keyframe_t: float | None = None   # capture time of the last keyframe added here
+        self._refine_tried: dict[int, set[int]] = {}  # keyframe id -> points already searched in it when idle
+        self._refine_cursor = -1                        # index (in id order) of the keyframe refined last
 
     # ------------------------------------------------------------------ helpers
     def _new_map(self) -> Map:
@@ -131,6 +140,7 @@ class MapMaker:
         return self.map is not None
 
     def reset(self) -> None:
+        self._refine_tried = {}
         self.map = None
         self._global = None
         self.last_keyframe_t = None
@@ -337,6 +347,31 @@ class MapMaker:
         self._global = None
         self.global_dirty = False
         return False
+
+    def refine_step(self) -> int:
+        """Idle data association (PTAM's "refine"): re-find, in one keyframe (round
+        robin), the points its nearest keyframes see and it does not, each
+        (keyframe, point) pair tried once. More observations per point make the
+        next global BA stiffer. Returns the observations added."""
+        m = self.map
+        if m is None or len(m.keyframes) < 3:
+            return 0
+        ids = sorted(m.keyframes)
+        self._refine_cursor = (self._refine_cursor + 1) % len(ids)
+        kf = m.keyframes[ids[self._refine_cursor]]
+        tried = self._refine_tried.setdefault(kf.id, set())
+        neighbours = m.nearest_keyframes(kf.T_map_from_cam, REFINE_NEIGHBOURS, exclude=(kf.id,))
+        candidates = sorted(set().union(*(m.keyframes[i].points for i in neighbours)) - kf.points - tried)
+        if not candidates:
+            return 0
+        tried.update(candidates)
+        found = find_points(self.camera, m, kf, candidates, self.refine_params)
+        xy = self.camera.unproject(found.uv)[:, :2] if len(found.uv) else np.zeros((0, 2))
+        for pid, uv, lv, xy_k in zip(found.point_ids, found.uv, found.level, xy):
+            m.add_observation(int(pid), kf.id, uv, int(lv), xy_k)
+        if len(found.point_ids) >= REFINE_MIN_NEW:
+            self.global_dirty = True
+        return len(found.point_ids)
 
     @property
     def global_ba_running(self) -> bool:

@@ -5,9 +5,10 @@ seconds to anchor a new map to the world), `OperatorRequest` ("init_map" drops
 the current map), `Event` (only the tracker's "init_lost"/"init_timeout": the held
 first init keyframe is then dropped). Outputs: `MapUpdate` (to the tracker's map replica) and
 `Event`s. All mapping logic is in `MapMaker`; this class only translates
-messages, keeps the initialisation handshake and slices global bundle
-adjustment over `tick()` calls (one Levenberg-Marquardt iteration per tick,
-abandoned when a keyframe arrives).
+messages, keeps the initialisation handshake and slices the idle work over
+`tick()` calls: global bundle adjustment (one Levenberg-Marquardt iteration per
+tick, abandoned when a keyframe arrives), else one keyframe's data-association
+refinement per tick.
 
 Initialisation: the first "init" keyframe is held; the second one runs the
 two-view initialisation. Success: `MapUpdate(reset=True)` with the whole map and
@@ -80,7 +81,8 @@ class MapperStage(Stage):
         self.map_created_t = -math.inf
         self.version = 0
         self.seq = 0
-        self.counts = {"keyframes_in": 0, "init_failures": 0, "keyframes_rejected": 0, "global_ba_runs": 0}
+        self.counts = {"keyframes_in": 0, "init_failures": 0, "keyframes_rejected": 0, "global_ba_runs": 0,
+                       "refined_observations": 0}
         self.last_ba_rms_px = 0.0
         self.last_keyframe_ms: dict = {}     # CPU ms by step of the last keyframe insertion
         self._send_reset = False
@@ -228,6 +230,8 @@ class MapperStage(Stage):
             if self.maker.global_dirty:
                 self.maker.start_global_ba()
                 self.maker.global_dirty = self.maker.global_ba_running
+            else:
+                self.counts["refined_observations"] += self.maker.refine_step()
             return []
         if self.maker.global_ba_step():
             return []
