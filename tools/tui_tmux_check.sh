@@ -103,7 +103,7 @@ ack() {
     local deadline=$((SECONDS + 10)) line
     while [ $SECONDS -lt $deadline ]; do
         if grep -Eq " tui: $1( [^:]*)?: ok$" "$WORK/tui.log" 2>/dev/null; then return 0; fi
-        line=$(grep -E " (tui|daemon): $1( [^:]*)?( refused)?: " "$WORK/tui.log" 2>/dev/null | tail -n 1)
+        line=$(grep -E " (tui|daemon): $1( [^:]*)?( refused)?: " "$WORK/tui.log" 2>/dev/null | grep -v ": ok$" | tail -n 1)
         if [ -n "$line" ]; then fail_flight "$1 not accepted: ${line#* * }"; fi
         sleep 0.25
     done
