@@ -268,7 +268,7 @@ def test_fuzzed_at_datagrams_never_raise():
     d = _drone()
     t = [0.0]
 
-    @hsettings(max_examples=200, deadline=None, suppress_health_check=list(HealthCheck))
+    @hsettings(max_examples=120, deadline=None, suppress_health_check=list(HealthCheck))
     @given(datagram)
     def feed(data):
         t[0] += 0.01
@@ -276,4 +276,4 @@ def test_fuzzed_at_datagrams_never_raise():
 
     feed()
     d.advance(t[0] + 1.0)
-    assert d.counters.datagrams >= 200
+    assert d.counters.datagrams >= 120

@@ -223,6 +223,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--seconds", type=float, default=8.0, help="length of the server CPU measurement")
     ap.add_argument("--no-server", action="store_true", help="skip the real-time server CPU measurement")
     args = ap.parse_args(argv)
+    import cv2
+    cv2.setNumThreads(1)     # the figures are for one core
     res = {"render": bench_render(max(5, args.frames)), "fast20_corners": bench_fast_corners(),
            "lockstep_x_realtime": bench_lockstep(5.0)}
     if not args.no_server:

@@ -39,6 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
+    import cv2
+    cv2.setNumThreads(1)     # one core for the simulator: the daemon's stages need the others
     settings = config.load(args.config)
     d = settings.drone
     if args.host not in ("127.0.0.1", "localhost", "::1") and not args.host.startswith("127."):
