@@ -8,7 +8,6 @@ import pytest
 from dronehold.config import Settings
 from dronehold.protocol import at, navdata, pave
 from dronehold.protocol.navdata import StateBits
-from dronehold.sim import core
 from dronehold.sim.core import SimDrone
 from dronehold.sim.pilot import Pilot
 from dronehold.sim.scene import Scene

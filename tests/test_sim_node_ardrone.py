@@ -11,7 +11,6 @@ import subprocess
 import textwrap
 import threading
 
-import numpy as np
 import pytest
 
 from dronehold.config import Settings

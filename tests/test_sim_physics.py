@@ -10,7 +10,7 @@ from dronehold.sim import physics
 from dronehold.sim.core import SimDrone
 from dronehold.sim.physics import Actuation, Body
 from dronehold.sim.pilot import Pilot
-from dronehold.sim.scene import Scene, Wind
+from dronehold.sim.scene import Scene
 
 
 def _drone(seed=0, **kw):
