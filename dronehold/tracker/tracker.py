@@ -18,13 +18,15 @@ For every frame (`Tracker.track`):
    poses are tried as priors too; with several priors each is screened by
    the coarse stage alone and only the best goes through the fine stage.
 
-Patch search (`_search`) is vectorised per pyramid level: each point's 8x8
-template is warped from its source keyframe by the local affine change
-(cached while the warp barely changes), FAST corners are bucketed in a grid,
-all (point, corner) pairs within the search radius are scored by zero-mean
-SSD at once, the best per point is kept under `max_ssd_per_pixel`, then
-refined to sub-pixel accuracy. Called by `tracker.stage.TrackerStage` and by
-`tracker.bench`; talks to nothing else.
+Patch search (`_search`) is vectorised over all pyramid levels at once: each
+point's 8x8 template is warped from its source keyframe by the local affine
+change (cached with its sub-pixel refinement rows while the warp barely
+changes), every level's FAST corners are bucketed in one grid numbering, all
+(point, corner) pairs within the level's search radius are scored by zero-mean
+SSD in one pass, the best per point is kept under `max_ssd_per_pixel`, and all
+of those are refined to sub-pixel accuracy in one call on the pyramid's atlas
+image (per-level numpy calls used to be most of the cost). Called by
+`tracker.stage.TrackerStage` and by `tracker.bench`; talks to nothing else.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from dronehold.geometry import invert
 from dronehold.tracker.pose import MIN_POINTS, optimise_pose, orthonormalised, projection_jacobian
 from dronehold.tracker.relocaliser import Relocaliser
 from dronehold.tracker.replica import MapReplica
-from dronehold.vision.patch import PATCH_SIZE, extract_patches, refine_subpixel, warp_patches, zero_mean
+from dronehold.vision.patch import PATCH_SIZE, extract_patches, refine_subpixel, refinement_rows, warp_patches, zero_mean
 from dronehold.vision.pyramid import Pyramid, build_pyramid, from_level, to_level
 
 MIN_CORNERS = 20            # fewer FAST corners than this in the whole pyramid: nothing to track (covered lens)
@@ -97,6 +99,11 @@ class Tracker:
         self._tpl_M = np.zeros((0, 2, 2), np.float32)
         self._tpl_level = np.zeros(0, np.int64)
         self._tpl_ok = np.zeros(0, bool)
+        # per template: `vision.patch.refinement_rows` (W rows, K t, |t|^2); W[:, 2] is
+        # the zero-mean template the search scores with, |t|^2 its energy
+        self._rows_W = np.zeros((0, 4, PATCH_SIZE * PATCH_SIZE), np.float32)
+        self._rows_kt = np.zeros((0, 2), np.float32)
+        self._rows_et = np.zeros(0, np.float32)
 
     # ------------------------------------------------------------------ public
     def reset(self) -> None:
@@ -314,6 +321,11 @@ class Tracker:
             n_old = min(len(self._tpl), cap) if key == self._cache_key else 0
             tpl[:n_old], tM[:n_old], tl[:n_old] = self._tpl[:n_old], self._tpl_M[:n_old], self._tpl_level[:n_old]
             self._tpl, self._tpl_M, self._tpl_level = tpl, tM, tl
+            W = np.zeros((cap, 4, PATCH_SIZE * PATCH_SIZE), np.float32)
+            kt = np.zeros((cap, 2), np.float32)
+            et = np.zeros(cap, np.float32)
+            W[:n_old], kt[:n_old], et[:n_old] = self._rows_W[:n_old], self._rows_kt[:n_old], self._rows_et[:n_old]
+            self._rows_W, self._rows_kt, self._rows_et = W, kt, et
             self._cache_key = key
         stale = ~self._tpl_ok[slots] | (self._tpl_level[slots] != level) | \
             (np.abs(self._tpl_M[slots] - M).reshape(len(slots), -1).max(axis=1) > WARP_REUSE_TOL)
@@ -333,94 +345,135 @@ class Tracker:
             self._tpl_M[s_todo] = M[todo]
             self._tpl_level[s_todo] = level[todo]
             self._tpl_ok[s_todo] = True
+            self._rows_W[s_todo], self._rows_kt[s_todo], self._rows_et[s_todo] = refinement_rows(self._tpl[s_todo])
         return self._tpl[slots]
 
     def _search(self, pyr: Pyramid, proj: _Projection, idx: np.ndarray, radius0_px: float):
-        """Patch search for proj[idx]: returns (slots, level-0 uv, level, zmssd) of the found ones."""
+        """Patch search for proj[idx]: returns (slots, level-0 uv, level, zmssd) of the found ones.
+
+        All levels in one pass (the per-level numpy calls were most of the cost): every
+        (point, corner) pair within the point's level radius is scored, the best corner
+        per point kept, and those refined in one call on the pyramid's atlas image."""
         slots, uv0, level, M = proj.slots[idx], proj.uv0[idx], proj.level[idx], proj.M[idx]
         tpl = self._templates(slots, M, level)
-        b = TEMPLATE_BORDER
-        inner = tpl[:, b:-b, b:-b].reshape(len(idx), -1)
-        tz = zero_mean(inner)
-        energy = (tz * tz).sum(axis=1)
+        energy = self._rows_et[slots]
         max_ssd = self.s.max_ssd_per_pixel * PATCH_SIZE * PATCH_SIZE
-        out_slots, out_uv, out_lv, out_ssd = [], [], [], []
-        for L in np.unique(level):
-            pts = np.flatnonzero((level == L) & (energy >= MIN_TEMPLATE_ENERGY))
-            lvl = pyr.levels[int(L)]
-            if len(pts) == 0 or len(lvl.corners) == 0:
-                continue
-            rL = max(radius0_px / 2.0 ** L, 2.0)
-            pred = to_level(uv0[pts], int(L))
-            pi, ci = _pairs_within(pred, lvl.corners, rL, lvl.image.shape)
-            if len(pi) == 0:
-                continue
-            cz = self._corner_patches(pyr, int(L))
-            d = tz[pts[pi]] - cz[ci]
-            ssd = np.einsum("ij,ij->i", d, d)
-            order = np.lexsort((ssd, pi))
-            pi_s, ci_s, ssd_s = pi[order], ci[order], ssd[order]
-            first = np.flatnonzero(np.r_[True, pi_s[1:] != pi_s[:-1]])
-            bp, bc, bs = pi_s[first], ci_s[first], ssd_s[first]
-            keep = bs < max_ssd
-            bp, bc = bp[keep], bc[keep]
-            if len(bp) == 0:
-                continue
-            sel = pts[bp]
-            raw = self._corner_patches(pyr, int(L), raw=True)[bc]
-            pos, ok, fin = refine_subpixel(lvl.image_f32, tpl[sel], lvl.corners[bc].astype(np.float32),
-                                           SUBPIXEL_ITERATIONS, max_shift_px=2.0, start_patches=raw)
-            ok &= fin < max_ssd
-            out_slots.append(slots[sel[ok]])
-            out_uv.append(from_level(pos[ok].astype(float), int(L)))
-            out_lv.append(np.full(int(ok.sum()), int(L)))
-            out_ssd.append(fin[ok])
-        if not out_slots:
+        table = _corner_table(pyr)
+        # points grouped by level (stable), so the output keeps the per-level order
+        pts = np.flatnonzero(energy >= MIN_TEMPLATE_ENERGY)
+        pts = pts[np.argsort(level[pts], kind="stable")]
+        lv_pts = level[pts]
+        radius_L = np.maximum(radius0_px / 2.0 ** np.arange(self.levels), 2.0)
+        pred = to_level(uv0[pts], lv_pts).astype(np.float32)
+        pi, ci = _pairs_within(pred, lv_pts, table, radius_L)
+        if len(pi) == 0:
             return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0)
-        return np.concatenate(out_slots), np.concatenate(out_uv), np.concatenate(out_lv), np.concatenate(out_ssd)
+        # zero-mean SSD = |t|^2 + |c|^2 - 2 t.c (both zero-mean); gathers into reused
+        # buffers (fresh multi-MB temporaries cost page faults every frame)
+        s_p = slots[pts[pi]]
+        A, B = self._pair_buffers(len(pi))
+        np.take(self._rows_W[:, 2], s_p, axis=0, out=A)
+        np.take(table.zm, ci, axis=0, out=B)
+        ssd = self._rows_et[s_p] + table.energy[ci] - 2.0 * np.einsum("ij,ij->i", A, B)
+        # pairs come grouped by point (pi ascending): the best corner of each group is
+        # its first pair at the group's minimum
+        new_group = np.r_[True, pi[1:] != pi[:-1]]
+        first = np.flatnonzero(new_group)
+        seg = np.cumsum(new_group) - 1
+        at_min = np.flatnonzero(ssd <= np.minimum.reduceat(ssd, first)[seg])
+        best = at_min[np.r_[True, seg[at_min[1:]] != seg[at_min[:-1]]]]
+        best = best[ssd[best] < max_ssd]
+        if len(best) == 0:
+            return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0)
+        sel, bc = pts[pi[best]], ci[best]
+        lv = level[sel]
+        atlas, offsets = pyr.atlas_f32()
+        s_sel = slots[sel]
+        rows = (self._rows_W[s_sel], self._rows_kt[s_sel], self._rows_et[s_sel])
+        pos, ok, fin = refine_subpixel(atlas, tpl[sel], table.xy[bc] + offsets[lv], SUBPIXEL_ITERATIONS,
+                                       max_shift_px=2.0, start_patches=table.raw[bc], rows=rows)
+        pos = pos - offsets[lv]
+        # the atlas holds all levels: keep what stays inside its own level, as the
+        # refinement on that level's image alone would
+        half = PATCH_SIZE / 2
+        wL, hL = table.width[lv], table.height[lv]
+        ok &= (pos[:, 0] >= half) & (pos[:, 1] >= half) & (pos[:, 0] <= wL - 2 - half) & (pos[:, 1] <= hL - 2 - half)
+        ok &= fin < max_ssd
+        return s_sel[ok], from_level(pos[ok].astype(float), lv[ok]), lv[ok], fin[ok]
 
-    def _corner_patches(self, pyr: Pyramid, L: int, raw: bool = False) -> np.ndarray:
-        """8x8 patches at every FAST corner of level L (zero-mean, or raw), computed
-        once per pyramid."""
-        cache = getattr(pyr, "_patches", None)
-        if cache is None:
-            cache = {}
-            pyr._patches = cache  # type: ignore[attr-defined]
-        if L not in cache:
-            p = extract_patches(pyr.levels[L].image, pyr.levels[L].corners)
-            cache[L] = (p, zero_mean(p))
-        return cache[L][0 if raw else 1]
+    def _pair_buffers(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        buf = getattr(self, "_pair_buf", None)
+        if buf is None or len(buf[0]) < n:
+            k = PATCH_SIZE * PATCH_SIZE
+            m = max(n, 2 * (0 if buf is None else len(buf[0])), 4096)
+            buf = (np.empty((m, k), np.float32), np.empty((m, k), np.float32))
+            self._pair_buf = buf
+        return buf[0][:n], buf[1][:n]
 
 
-def _pairs_within(pred: np.ndarray, corners: np.ndarray, radius: float, shape: tuple[int, int]):
-    """All (prediction index, corner index) pairs closer than `radius`, vectorised
-    with a uniform grid of cell size >= radius (3x3 neighbour cells per prediction)."""
-    cell = max(float(radius), 1.0)
-    h, w = shape
-    ncx = int(w // cell) + 1
-    ncy = int(h // cell) + 1
-    cx = (corners[:, 0] // cell).astype(np.int64)
-    cy = (corners[:, 1] // cell).astype(np.int64)
-    cid = cy * ncx + cx
+@dataclass
+class _CornerTable:
+    """Every level's FAST corners in one table (made once per pyramid)."""
+    xy: np.ndarray          # (K, 2) float32 corner pixels in their own level
+    level: np.ndarray       # (K,) level of each corner
+    raw: np.ndarray         # (K, S*S) float32 patches at the corners
+    zm: np.ndarray          # (K, S*S) the same, zero-mean
+    energy: np.ndarray      # (K,) |zm|^2
+    width: np.ndarray       # (levels,) level image sizes
+    height: np.ndarray
+
+
+def _corner_table(pyr: Pyramid) -> _CornerTable:
+    table = pyr.__dict__.get("_corner_table")
+    if table is None:
+        raw = np.concatenate([extract_patches(lvl.image, lvl.corners) for lvl in pyr.levels])
+        zm = zero_mean(raw)
+        table = _CornerTable(
+            xy=np.concatenate([lvl.corners for lvl in pyr.levels]).astype(np.float32).reshape(-1, 2),
+            level=np.concatenate([np.full(len(lvl.corners), L, np.int64) for L, lvl in enumerate(pyr.levels)]),
+            raw=raw, zm=zm, energy=np.einsum("ij,ij->i", zm, zm),
+            width=np.array([lvl.image.shape[1] for lvl in pyr.levels]),
+            height=np.array([lvl.image.shape[0] for lvl in pyr.levels]))
+        pyr.__dict__["_corner_table"] = table
+    return table
+
+
+def _pairs_within(pred: np.ndarray, pred_level: np.ndarray, table: _CornerTable, radius_L: np.ndarray):
+    """All (prediction index, corner index) pairs on the same level closer than that
+    level's radius, vectorised with one uniform grid per level (cell size = radius,
+    3x3 neighbour cells per prediction), all levels' grids numbered in one range.
+    Pairs come sorted by prediction index."""
+    n_lv = len(table.width)
+    cell_L = np.maximum(np.asarray(radius_L, float)[:n_lv], 1.0)
+    ncx_L = (table.width // cell_L).astype(np.int64) + 1
+    ncy_L = (table.height // cell_L).astype(np.int64) + 1
+    base_L = np.concatenate([[0], np.cumsum(ncx_L * ncy_L)[:-1]])
+    n_cells = int((ncx_L * ncy_L).sum())
+    cl = table.level
+    cell_c = cell_L[cl]
+    cid = base_L[cl] + (table.xy[:, 1] // cell_c).astype(np.int64) * ncx_L[cl] + (table.xy[:, 0] // cell_c).astype(np.int64)
     order = np.argsort(cid, kind="stable")
-    per_cell = np.bincount(cid, minlength=ncx * ncy)
-    cell_start = np.concatenate([[0], np.cumsum(per_cell)[:-1]])
-    px = np.floor(pred[:, 0] / cell).astype(np.int64)
-    py = np.floor(pred[:, 1] / cell).astype(np.int64)
+    per_cell = np.bincount(cid, minlength=n_cells)
+    cell_start = np.cumsum(per_cell) - per_cell
+    n = len(pred)
+    cell_p = cell_L[pred_level]
+    px = np.floor(pred[:, 0] / cell_p).astype(np.int64)
+    py = np.floor(pred[:, 1] / cell_p).astype(np.int64)
     d = np.array([-1, 0, 1])
-    qx = np.broadcast_to(px[:, None, None] + d[None, None, :], (len(pred), 3, 3)).reshape(len(pred), 9)
-    qy = np.broadcast_to(py[:, None, None] + d[None, :, None], (len(pred), 3, 3)).reshape(len(pred), 9)
-    valid = (qx >= 0) & (qy >= 0) & (qx < ncx) & (qy < ncy)
-    q = np.where(valid, qy * ncx + qx, 0).ravel()
+    qx = (px[:, None, None] + d[None, None, :] + 0 * d[None, :, None]).reshape(n, 9)
+    qy = (py[:, None, None] + d[None, :, None] + 0 * d[None, None, :]).reshape(n, 9)
+    ncx_p, ncy_p = ncx_L[pred_level][:, None], ncy_L[pred_level][:, None]
+    valid = (qx >= 0) & (qy >= 0) & (qx < ncx_p) & (qy < ncy_p)
+    q = np.where(valid, base_L[pred_level][:, None] + qy * ncx_p + qx, 0).ravel()
     counts = np.where(valid.ravel(), per_cell[q], 0)
-    starts = cell_start[q]
-    owners = np.repeat(np.arange(len(pred)), 9)
     total = int(counts.sum())
     if total == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    owners = np.repeat(np.arange(n), 9)
     rep_owner = np.repeat(owners, counts)
-    base = np.repeat(starts - (np.cumsum(counts) - counts), counts)
+    base = np.repeat(cell_start[q] - (np.cumsum(counts) - counts), counts)
     ci = order[base + np.arange(total)]
-    d = corners[ci].astype(float) - pred[rep_owner]
-    near = (d * d).sum(axis=1) <= radius * radius
+    dd = table.xy[ci] - pred[rep_owner]
+    r = np.asarray(radius_L, np.float32)[pred_level]
+    near = np.einsum("ij,ij->i", dd, dd) <= (r * r)[rep_owner]
     return rep_owner[near], ci[near]

@@ -21,6 +21,7 @@ import numpy as np
 from dronehold.errors import DroneholdError
 
 PATCH_SIZE = 8
+REMAP_MAX_ROWS = 32000      # cv2.remap needs fewer than SHRT_MAX output rows
 
 
 def patch_offsets(size: int = PATCH_SIZE, border: int = 0) -> np.ndarray:
@@ -105,10 +106,15 @@ def sample_patches(image: np.ndarray, centres: np.ndarray, size: int = PATCH_SIZ
     if n == 0:
         return np.zeros((0, size * size), np.float32)
     o = _offsets_flat(size)
-    mx = (c[:, 0, None] + o[None, :, 0]).reshape(-1, size)
-    my = (c[:, 1, None] + o[None, :, 1]).reshape(-1, size)
+    # one map row per patch: remap's cost is mostly per output row, so (N, S*S) maps
+    # sample ~3x faster than (N*S, S); rows are limited to < 32767 per call
+    mx = c[:, 0, None] + o[None, :, 0]
+    my = c[:, 1, None] + o[None, :, 1]
     img = image if image.dtype == np.float32 else image.astype(np.float32)
-    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(n, -1)
+    if n < REMAP_MAX_ROWS:
+        return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.concatenate([cv2.remap(img, mx[i:i + REMAP_MAX_ROWS], my[i:i + REMAP_MAX_ROWS], cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_REPLICATE) for i in range(0, n, REMAP_MAX_ROWS)])
 
 
 _OFFSETS: dict[int, np.ndarray] = {}
@@ -120,8 +126,35 @@ def _offsets_flat(size: int) -> np.ndarray:
     return _OFFSETS[size]
 
 
+def refinement_rows(templates: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What `refine_subpixel` precomputes per template (N, S+2, S+2), for callers that
+    keep templates across frames and would otherwise redo it every call:
+    (W (N, 4, S*S) float32 rows [K_x, K_y, zero-mean template t, ones], K t (N, 2),
+    |t|^2 (N,)). K = H^-1 G, the Gauss-Newton step rows of the template gradients."""
+    T = np.asarray(templates, np.float32)
+    if T.ndim != 3 or T.shape[1] != T.shape[2] or T.shape[1] < 4:
+        raise DroneholdError(f"templates must be (N, S+2, S+2), got {T.shape}")
+    n = len(T)
+    size = T.shape[1] - 2
+    inner = zero_mean(T[:, 1:-1, 1:-1].reshape(n, -1))
+    # gradients of the zero-mean template = zero-mean gradients
+    gx = zero_mean((0.5 * (T[:, 1:-1, 2:] - T[:, 1:-1, :-2])).reshape(n, -1))
+    gy = zero_mean((0.5 * (T[:, 2:, 1:-1] - T[:, :-2, 1:-1])).reshape(n, -1))
+    hxx = np.einsum("np,np->n", gx, gx) + 1e-3
+    hyy = np.einsum("np,np->n", gy, gy) + 1e-3
+    hxy = np.einsum("np,np->n", gx, gy)
+    det = hxx * hyy - hxy * hxy
+    W = np.empty((n, 4, size * size), np.float32)
+    W[:, 0] = (hyy[:, None] * gx - hxy[:, None] * gy) / det[:, None]
+    W[:, 1] = (hxx[:, None] * gy - hxy[:, None] * gx) / det[:, None]
+    W[:, 2] = inner
+    W[:, 3] = 1.0
+    return W, np.einsum("nkp,np->nk", W[:, :2], inner), np.einsum("np,np->n", inner, inner)
+
+
 def refine_subpixel(image: np.ndarray, templates: np.ndarray, start: np.ndarray, iterations: int = 6,
-                    max_shift_px: float = 3.0, start_patches: np.ndarray | None = None
+                    max_shift_px: float = 3.0, start_patches: np.ndarray | None = None,
+                    rows: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sub-pixel positions of templates near `start` (N, 2), by Gauss-Newton on the
     translation that minimises the zero-mean SSD (a brightness offset drops out by
@@ -130,8 +163,9 @@ def refine_subpixel(image: np.ndarray, templates: np.ndarray, start: np.ndarray,
     converged (step < 0.05 px) stop iterating.
 
     templates: (N, S+2, S+2) patches with a one-pixel border (`warp_patches(...,
-    border=1)`). start_patches: the image patches (N, S*S) already extracted at
-    `start` (e.g. at FAST corners), which saves the first sampling. Returns
+    border=1)`); rows: their `refinement_rows`, when the caller keeps them.
+    start_patches: the image patches (N, S*S) already extracted at `start` (e.g.
+    at FAST corners), which saves the first sampling. Returns
     (positions (N, 2), ok (N,) bool — converged and moved less than max_shift_px,
     zmssd (N,) at the last evaluated position, within the final < 0.05 px step of
     the returned one)."""
@@ -143,42 +177,48 @@ def refine_subpixel(image: np.ndarray, templates: np.ndarray, start: np.ndarray,
     if T.ndim != 3 or T.shape[1] != T.shape[2] or T.shape[1] < 4:
         raise DroneholdError(f"templates must be (N, S+2, S+2), got {T.shape}")
     size = T.shape[1] - 2
-    inner = zero_mean(T[:, 1:-1, 1:-1].reshape(n, -1))
-    # gradients of the zero-mean template = zero-mean gradients
-    gx = zero_mean((0.5 * (T[:, 1:-1, 2:] - T[:, 1:-1, :-2])).reshape(n, -1))
-    gy = zero_mean((0.5 * (T[:, 2:, 1:-1] - T[:, :-2, 1:-1])).reshape(n, -1))
-    hxx = (gx * gx).sum(1) + 1e-3
-    hyy = (gy * gy).sum(1) + 1e-3
-    hxy = (gx * gy).sum(1)
-    det = hxx * hyy - hxy * hxy
-    G = np.stack([gx, gy], axis=1)                       # (N, 2, P)
+    P = size * size
+    # Everything an iteration needs is a dot product of the raw image samples s with a
+    # fixed per-template row (the rows are zero-mean, so the samples' mean drops out):
+    #   step  = -H^-1 G (zm(s) - t) = -(K s) + K t,   K = H^-1 G
+    #   zmssd = |s|^2 - (1.s)^2 / P - 2 t.s + |t|^2
+    # one batched (N, 4, P) x (N, P) product per iteration instead of a dozen passes.
+    W, k_t, e_t = rows if rows is not None else refinement_rows(T)
+    if W.shape != (n, 4, P) or k_t.shape != (n, 2) or e_t.shape != (n,):
+        raise DroneholdError(f"refinement rows do not fit {n} templates of {size}x{size}")
     image = image if image.dtype == np.float32 else image.astype(np.float32)
     pos = start.copy()
-    active = np.arange(n)
     last_step = np.full(n, np.inf, np.float32)
     ssd = np.full(n, np.inf, np.float32)
+    # working set: the still-iterating patches; arrays are compacted only when it has
+    # shrunk noticeably (fancy-indexing (N, 4, P) every iteration would cost more than
+    # iterating a few converged patches along)
+    work = np.arange(n)
+    Ww, ktw, etw = W, k_t, e_t
+    live = np.ones(n, bool)
     for it in range(iterations):
-        if len(active) == 0:
+        if not live.any():
             break
+        if live.sum() < 0.6 * len(work):
+            keep = np.flatnonzero(live)
+            work, Ww, ktw, etw = work[keep], Ww[keep], ktw[keep], etw[keep]
+            live = np.ones(len(work), bool)
         if it == 0 and start_patches is not None:
             sp = np.asarray(start_patches, np.float32).reshape(n, -1)
         else:
-            sp = sample_patches(image, pos if len(active) == n else pos[active], size)
-        full = len(active) == n                       # no fancy indexing while everything iterates
-        rz = zero_mean(sp) - (inner if full else inner[active])
-        ssd[active] = (rz * rz).sum(axis=1)
-        bx, by = np.einsum("nkp,np->kn", G if full else G[active], rz)
-        if full:
-            dx = -(hyy * bx - hxy * by) / det
-            dy = -(hxx * by - hxy * bx) / det
-        else:
-            dx = -(hyy[active] * bx - hxy[active] * by) / det[active]
-            dy = -(hxx[active] * by - hxy[active] * bx) / det[active]
-        pos[active, 0] += dx
-        pos[active, 1] += dy
-        mag = np.maximum(np.abs(dx), np.abs(dy))
-        last_step[active] = mag
-        active = active[(mag >= 0.05) & (np.abs(pos[active] - start[active]).max(axis=1) <= max_shift_px + 1.0)]
+            sp = sample_patches(image, pos[work], size)
+        d = np.matmul(Ww, sp[:, :, None])[:, :, 0]            # (M, 4): K s, t.s, 1.s
+        ss = np.einsum("np,np->n", sp, sp)
+        cur = ss - d[:, 3] * d[:, 3] / P - 2.0 * d[:, 2] + etw
+        step = ktw - d[:, :2]                                 # (M, 2)
+        idx = work[live]
+        ssd[idx] = np.maximum(cur[live], 0.0)
+        step = step[live]
+        pos[idx] += step
+        mag = np.abs(step).max(axis=1)
+        last_step[idx] = mag
+        moving = (mag >= 0.05) & (np.abs(pos[idx] - start[idx]).max(axis=1) <= max_shift_px + 1.0)
+        live[np.flatnonzero(live)[~moving]] = False
     h, w = image.shape
     inside = (pos[:, 0] >= size / 2) & (pos[:, 1] >= size / 2) & (pos[:, 0] <= w - 2 - size / 2) & (pos[:, 1] <= h - 2 - size / 2)
     ok = (last_step < 0.1) & (np.abs(pos - start).max(axis=1) <= max_shift_px) & inside

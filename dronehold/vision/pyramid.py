@@ -25,6 +25,7 @@ from dronehold.errors import DroneholdError
 
 # corners closer than this to the border cannot hold a full 8x8 patch (+1 for gradients)
 CORNER_BORDER_PX = 5
+ATLAS_PAD_PX = 8          # replicated border around each level in `Pyramid.atlas_f32`
 
 
 @dataclass
@@ -57,6 +58,33 @@ class Pyramid:
     @property
     def corners_per_level(self) -> list[int]:
         return [int(len(lv.corners)) for lv in self.levels]
+
+    def atlas_f32(self) -> tuple[np.ndarray, np.ndarray]:
+        """All levels in one float32 image, so sub-pixel sampling of every level's
+        patches takes one cv2.remap call instead of one per level: (atlas, offsets
+        (levels, 2) x, y of each level's pixel (0, 0) in the atlas). Level 0 sits at
+        the left, the others stacked beside it; each level is padded by ATLAS_PAD_PX
+        replicated border pixels, so sampling just outside a level reads what
+        cv2.BORDER_REPLICATE would on the level alone. Made once per pyramid."""
+        cached = self.__dict__.get("_atlas")
+        if cached is not None:
+            return cached
+        p = ATLAS_PAD_PX
+        padded = [cv2.copyMakeBorder(lv.image, p, p, p, p, cv2.BORDER_REPLICATE) for lv in self.levels]
+        x_right = padded[0].shape[1]
+        offsets = np.zeros((len(padded), 2), np.float32)
+        y = 0
+        for L in range(1, len(padded)):
+            offsets[L] = (x_right, y)
+            y += padded[L].shape[0]
+        h = max(padded[0].shape[0], y)
+        w = x_right + (max(pd.shape[1] for pd in padded[1:]) if len(padded) > 1 else 0)
+        atlas = np.zeros((h, w), np.float32)
+        for L, pd in enumerate(padded):
+            x0, y0 = int(offsets[L, 0]), int(offsets[L, 1])
+            atlas[y0:y0 + pd.shape[0], x0:x0 + pd.shape[1]] = pd
+        self.__dict__["_atlas"] = (atlas, offsets + p)
+        return self.__dict__["_atlas"]
 
 
 def to_level(uv0: np.ndarray, level: int | np.ndarray) -> np.ndarray:
