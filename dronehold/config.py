@@ -154,6 +154,7 @@ class TrackerSettings:
     quality_good: float = setting(0.3, min=0.0, max=1.0)
     quality_lost: float = setting(0.13, min=0.0, max=1.0)
     lost_frames_before_reloc: int = setting(3, min=1, max=100)
+    adaptive_fine_radius: bool = setting(True, doc="shrink the fine search radius to the prior's recent error (full radius again when tracking is not good)")
 
 
 @dataclass(frozen=True)

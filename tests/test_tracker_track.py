@@ -161,3 +161,44 @@ def test_real_capture_tracks_a_plane_initialisation(ardrone_data, capsys):
             print(f"  {r[0]:2d} {r[1]:<5} {r[2]:4d}/{r[3]:<4d} {r[4]}")
     # the drone barely moves in this excerpt: the plane map must hold on most frames
     assert sum(1 for r in rows if r[1] != "lost") >= 0.8 * len(rows)
+
+
+def hover(t, extra_yaw_deg=0.0):
+    return pose(0.03 * math.sin(0.9 * t), 0.02 * math.sin(0.7 * t), 1.0 + 0.02 * math.sin(1.1 * t),
+                2 * math.sin(0.5 * t) + extra_yaw_deg, 1 * math.sin(1.3 * t), 1 * math.sin(1.7 * t))
+
+
+def test_adaptive_fine_radius_shrinks_in_a_hover_and_widens_again_on_a_jump(room):
+    """In a hover the fine search radius shrinks to the prior's recent error (same
+    accuracy as the fixed 10 px radius); a sudden 6 px jump of the view, which the
+    motion model cannot predict, is searched with the full radius again and tracked."""
+    settings, cam, scene, renderer, update = room
+    runs = {}
+    for adaptive in (True, False):
+        replica = MapReplica(cam)
+        replica.apply(update)
+        tracker = Tracker(cam, replica, settings.replace(tracker={"adaptive_fine_radius": adaptive}).tracker)
+        pos_err, radii = [], []
+        for i in range(30):
+            T = hover(i / FPS)
+            res = tracker.track(renderer.render(T, noise_seed=i))
+            assert res.quality == "good"
+            pos_err.append(errors(res.T_map_from_cam, T)[0])
+            radii.append(tracker.last_fine_radius_px)
+        runs[adaptive] = (tracker, T, pos_err, radii)
+    tracker, _, pos_err, radii = runs[True]
+    full = settings.tracker.fine_radius_px
+    assert radii[1] == radii[2] == full            # no history yet: the full radius (frame 0 ran the coarse stage)
+    assert max(radii[10:]) < 0.8 * full             # hover: the prior is off by a pixel or two
+    assert tracker.adaptive_retries == 0
+    fixed_err = runs[False][2]
+    assert np.median(pos_err) < 0.01 and np.median(pos_err) < 1.5 * np.median(fixed_err) + 1e-3
+    assert max(pos_err) < 0.03
+    # a jump: the camera yaws ~6 px between two frames (a gust), the motion model predicts no such thing
+    radius_before = tracker.last_fine_radius_px
+    T_jump = hover(29 / FPS, extra_yaw_deg=0.6)
+    res = tracker.track(renderer.render(T_jump, noise_seed=99))
+    assert res.quality == "good"
+    assert tracker.adaptive_retries == 1 and tracker.last_fine_radius_px == full > radius_before
+    e_p, e_r = errors(res.T_map_from_cam, T_jump)
+    assert e_p < 0.03 and e_r < 1.0

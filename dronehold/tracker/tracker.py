@@ -32,6 +32,7 @@ image (per-level numpy calls used to be most of the cost). Called by
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -52,6 +53,18 @@ SUBPIXEL_ITERATIONS = 5
 COARSE_MOTION_PX = 4.0
 MIN_TEMPLATE_ENERGY = 64 * 9.0   # zero-mean sum of squares: flatter templates (std < 3 grey levels) are unmatchable
 TEMPLATE_BORDER = 1
+# adaptive fine radius (fine stage without a coarse stage, [tracker] adaptive_fine_radius):
+# radius = clip(GAIN * (largest level-0 inlier distance from its prediction over the last
+# FRAMES good frames) + MARGIN, MIN, fine_radius_px). In a hover the prior is off by
+# ~0.5-2 px while the full radius is 10 px: the small radius scores ~4x fewer
+# (point, corner) pairs and meets fewer repeated-texture outliers. A search whose
+# inliers reach EDGE_FRACTION of the radius, or that is not "good", is redone full.
+ADAPTIVE_FRAMES = 5
+ADAPTIVE_GAIN = 2.0
+ADAPTIVE_MARGIN_PX = 2.0
+ADAPTIVE_MIN_PX = 3.0
+ADAPTIVE_EDGE_FRACTION = 0.75
+ADAPTIVE_MIN_MATCHES = 20
 
 
 @dataclass
@@ -95,6 +108,11 @@ class Tracker:
         self.lost_frames = 0
         self.frames = 0
         self._cache_key: tuple | None = None
+        # adaptive fine radius: largest level-0 inlier distance from the prediction
+        # in the last ADAPTIVE_FRAMES good frames
+        self._disp_hist: deque[float] = deque(maxlen=ADAPTIVE_FRAMES)
+        self.adaptive_retries = 0                  # fine searches redone with the full radius
+        self.last_fine_radius_px = float(self.s.fine_radius_px)
         self._tpl: np.ndarray = np.zeros((0, PATCH_SIZE + 2, PATCH_SIZE + 2), np.float32)
         self._tpl_M = np.zeros((0, 2, 2), np.float32)
         self._tpl_level = np.zeros(0, np.int64)
@@ -111,6 +129,7 @@ class Tracker:
         self.T_last = self.T_prev = None
         self.lost_frames = 0
         self._cache_key = None
+        self._disp_hist.clear()
 
     def motion_prior(self) -> np.ndarray | None:
         """Constant-velocity extrapolation of the last two tracked poses (T_cam_from_map)."""
@@ -203,7 +222,7 @@ class Tracker:
             t0 = time.thread_time()
             proj = self._project(self.replica.candidates(invert(T)), T)
             timings["projection"] += (time.thread_time() - t0) * 1e3
-        return self._fine(pyr, T, proj, coarse_done, timings)
+        return self._fine(pyr, T, proj, coarse_done, timings, adapt=not coarse)
 
     def _coarse(self, pyr: Pyramid, T: np.ndarray, timings: dict):
         """Coarse stage from prior T: (inliers, refined T, projection with the refined T).
@@ -222,7 +241,7 @@ class Tracker:
         if len(idx) > s.coarse_points:
             idx = np.sort(self.rng.choice(idx, s.coarse_points, replace=False))
         t0 = time.thread_time()
-        m_slots, m_uv, m_lv, _ = self._search(pyr, proj, idx, s.coarse_radius_px)
+        m_slots, m_uv, m_lv, _, _ = self._search(pyr, proj, idx, s.coarse_radius_px)
         timings["search"] += (time.thread_time() - t0) * 1e3
         if len(m_slots) < MIN_POINTS * 2:
             return 0, T, proj
@@ -237,8 +256,14 @@ class Tracker:
         timings["projection"] += (time.thread_time() - t0) * 1e3
         return n_in, res.T_cam_from_map, proj
 
-    def _fine(self, pyr: Pyramid, T: np.ndarray, proj: "_Projection", coarse_done: bool, timings: dict) -> TrackResult:
-        """Fine stage: up to fine_points over all levels, final pose, quality."""
+    def _fine(self, pyr: Pyramid, T: np.ndarray, proj: "_Projection", coarse_done: bool, timings: dict,
+              adapt: bool = False) -> TrackResult:
+        """Fine stage: up to fine_points over all levels, final pose, quality.
+
+        adapt (the prior is our own recent pose, no coarse stage ran): search within
+        `_adaptive_radius` instead of the full fine radius, and search again with the
+        full radius when that does not give good tracking or the matches reach out
+        towards its edge (the prior got worse than it recently was)."""
         s = self.s
         corners = pyr.corners_per_level
         n = len(proj.slots)
@@ -247,13 +272,41 @@ class Tracker:
         idx = np.arange(n)
         if n > s.fine_points:
             idx = np.sort(self.rng.choice(idx, s.fine_points, replace=False))
-        radius = s.fine_radius_px * (0.5 if coarse_done else 1.0)
+        radius_full = s.fine_radius_px * (0.5 if coarse_done else 1.0)
+        radius = self._adaptive_radius(radius_full) if adapt else radius_full
+        res, disp = self._fine_search(pyr, T, proj, idx, radius, timings)
+        if radius < radius_full and (res.quality != "good" or disp > ADAPTIVE_EDGE_FRACTION * radius):
+            self.adaptive_retries += 1
+            radius = radius_full
+            res, disp = self._fine_search(pyr, T, proj, idx, radius, timings)
+        self.last_fine_radius_px = radius
+        if res.quality == "good" and np.isfinite(disp):
+            self._disp_hist.append(disp)
+        else:
+            self._disp_hist.clear()
+        return res
+
+    def _adaptive_radius(self, radius_full: float) -> float:
+        """The fine search radius (level-0 px) from how far the last frames' level-0
+        inlier matches were from their predictions; the full radius until enough
+        frames are known, or with [tracker] adaptive_fine_radius off."""
+        if not self.s.adaptive_fine_radius or len(self._disp_hist) < self._disp_hist.maxlen:
+            return radius_full
+        r = ADAPTIVE_GAIN * max(self._disp_hist) + ADAPTIVE_MARGIN_PX
+        return float(min(radius_full, max(ADAPTIVE_MIN_PX, r)))
+
+    def _fine_search(self, pyr: Pyramid, T: np.ndarray, proj: "_Projection", idx: np.ndarray, radius: float,
+                     timings: dict) -> tuple[TrackResult, float]:
+        """Search proj[idx] within radius, pose, quality; and the largest level-0
+        inlier distance from its prediction (inf when there are too few of those)."""
+        s = self.s
+        corners = pyr.corners_per_level
         t0 = time.thread_time()
-        m_slots, m_uv, m_lv, _ = self._search(pyr, proj, idx, radius)
+        m_slots, m_uv, m_lv, _, m_pred = self._search(pyr, proj, idx, radius)
         timings["search"] += (time.thread_time() - t0) * 1e3
         searched = len(idx)
         if len(m_slots) < MIN_POINTS:
-            return TrackResult("lost", T, np.eye(6) * 1e6, len(m_slots), searched, m_uv, corners)
+            return TrackResult("lost", T, np.eye(6) * 1e6, len(m_slots), searched, m_uv, corners), np.inf
         t0 = time.thread_time()
         res = optimise_pose(self.camera, T, self.replica.xyz[m_slots], m_uv, m_lv, iterations=10)
         timings["pose"] += (time.thread_time() - t0) * 1e3
@@ -266,7 +319,9 @@ class Tracker:
             quality = "good"
         else:
             quality = "bad"
-        return TrackResult(quality, res.T_cam_from_map, res.covariance_map, found, searched, m_uv[inl], corners)
+        lv0 = inl & (m_lv == 0)
+        disp = float(np.abs(m_uv[lv0] - m_pred[lv0]).max()) if lv0.sum() >= ADAPTIVE_MIN_MATCHES else np.inf
+        return TrackResult(quality, res.T_cam_from_map, res.covariance_map, found, searched, m_uv[inl], corners), disp
 
     # -------------------------------------------------------------- projection
     def _project(self, slots: np.ndarray, T_cam_from_map: np.ndarray) -> _Projection:
@@ -349,7 +404,8 @@ class Tracker:
         return self._tpl[slots]
 
     def _search(self, pyr: Pyramid, proj: _Projection, idx: np.ndarray, radius0_px: float):
-        """Patch search for proj[idx]: returns (slots, level-0 uv, level, zmssd) of the found ones.
+        """Patch search for proj[idx]: returns (slots, level-0 uv, level, zmssd, predicted
+        level-0 uv) of the found ones.
 
         All levels in one pass (the per-level numpy calls were most of the cost): every
         (point, corner) pair within the point's level radius is scored, the best corner
@@ -367,7 +423,7 @@ class Tracker:
         pred = to_level(uv0[pts], lv_pts).astype(np.float32)
         pi, ci = _pairs_within(pred, lv_pts, table, radius_L)
         if len(pi) == 0:
-            return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0)
+            return _no_matches()
         # zero-mean SSD = |t|^2 + |c|^2 - 2 t.c (both zero-mean); gathers into reused
         # buffers (fresh multi-MB temporaries cost page faults every frame)
         s_p = slots[pts[pi]]
@@ -384,7 +440,7 @@ class Tracker:
         best = at_min[np.r_[True, seg[at_min[1:]] != seg[at_min[:-1]]]]
         best = best[ssd[best] < max_ssd]
         if len(best) == 0:
-            return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0)
+            return _no_matches()
         sel, bc = pts[pi[best]], ci[best]
         lv = level[sel]
         atlas, offsets = pyr.atlas_f32()
@@ -399,7 +455,7 @@ class Tracker:
         wL, hL = table.width[lv], table.height[lv]
         ok &= (pos[:, 0] >= half) & (pos[:, 1] >= half) & (pos[:, 0] <= wL - 2 - half) & (pos[:, 1] <= hL - 2 - half)
         ok &= fin < max_ssd
-        return s_sel[ok], from_level(pos[ok].astype(float), lv[ok]), lv[ok], fin[ok]
+        return s_sel[ok], from_level(pos[ok].astype(float), lv[ok]), lv[ok], fin[ok], uv0[sel[ok]]
 
     def _pair_buffers(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         buf = getattr(self, "_pair_buf", None)
@@ -409,6 +465,10 @@ class Tracker:
             buf = (np.empty((m, k), np.float32), np.empty((m, k), np.float32))
             self._pair_buf = buf
         return buf[0][:n], buf[1][:n]
+
+
+def _no_matches():
+    return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 2))
 
 
 @dataclass
