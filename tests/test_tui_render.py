@@ -222,3 +222,10 @@ def test_garbage_telemetry_never_breaks_the_renderers():
             assert len(render_trajectory(width, height, tel).plain.split("\n")) == height
             render_indicators(width, tel, rate_hz=10.0, rtt_ms=1.0)
             render_camera(width, height, tel, show_points=True)
+
+
+def test_hold_at_the_start_shows_as_hold_and_latency_names_are_short():
+    plain = render_trajectory(W, H, _tel(state={"x": 0.6}, hold_history=[0.0, 0.0])).plain
+    assert _find(plain, "■") == [((H - 2) // 2, (W - 1) // 2)] and not _find(plain, "□")
+    text = render_indicators(60, _tel(latency_ms={"frame_to_command_p50": 74.2, "frame_to_command_p95": 120.0})).plain
+    assert "lat   f→c p50 74, f→c p95 120 ms" in text

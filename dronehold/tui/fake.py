@@ -110,5 +110,5 @@ def sample_telemetry(step: int, hz: float = 10.0) -> Telemetry:
                "scale": 1.02, "scale_confidence": 0.75, "vision": "good"},
         hold_point=hold_point, hold_history=holds, trajectory=traj, quality="good",
         map_points=400 + step, keyframes=5 + step // 50, points_2d=pts, battery_pct=max(100 - step // 60, 0),
-        link_ok=True, latency_ms={"frame_to_cmd": 182.0}, failsafes=[],
+        link_ok=True, latency_ms={"frame_to_command_p50": 182.0}, failsafes=[],
         thumbnail=sample_thumbnail(step), thumbnail_size=[THUMB_W, THUMB_H])

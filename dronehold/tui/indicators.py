@@ -87,6 +87,14 @@ def compass_tape(width: int, yaw_deg: float, deg_per_cell: float = 15.0) -> Text
     return out
 
 
+def _short(key: str) -> str:
+    """Latency names as the link reports them, shortened for a narrow pane."""
+    for long, short in (("frame_to_command", "f→c"), ("frame_to_cmd", "f→c"), ("navdata", "nav"),
+                        ("command", "cmd"), ("_p50", " p50"), ("_p95", " p95"), ("_max", " max")):
+        key = key.replace(long, short)
+    return key
+
+
 def _field(out: Text, label: str, value: str, style: Style | None = None) -> None:
     out.append(label, LABEL)
     out.append(value, style)
@@ -180,7 +188,7 @@ def render_indicators(width: int, tel: Telemetry | None, rate_hz: float = 0.0,
         parts = []
         for k, v in tel.latency_ms.items():
             if isinstance(v, (int, float)) and not isinstance(v, bool):
-                parts.append(f"{k} {v:.0f}")
+                parts.append(f"{_short(k)} {v:.0f}")
         t.append(", ".join(parts) + " ms" if parts else "--")
         lines.append(t)
 

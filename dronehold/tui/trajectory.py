@@ -154,9 +154,9 @@ def render_trajectory(width: int, height: int, tel: Telemetry | None, status: st
         grid.line(a, b, "·", STYLE_TRAIL)
     if len(trail) == 1:
         grid.plot(*trail[0], "·", STYLE_TRAIL)
-    for px, py in holds:
-        grid.plot(px, py, "■", STYLE_HOLD_HISTORY)
     grid.plot(0.0, 0.0, "□", STYLE_START)
+    for px, py in holds:                    # a HOLD engaged at the start shows as HOLD
+        grid.plot(px, py, "■", STYLE_HOLD_HISTORY)
     for wx, wy in waypoint:
         grid.plot(wx, wy, "◇", STYLE_WAYPOINT)
     for hx, hy in hold_now:
