@@ -120,6 +120,12 @@ def test_pid_integral_capped_and_reset_at_zero_crossing():
     assert terms.i == pytest.approx(-0.0001)
     terms = pid.update(-0.01, 0.0, 0.01)
     assert terms.i == pytest.approx(-0.0002)        # integrates again after the reset
+    for _ in range(10):
+        terms = pid.update(0.05, 0.0, 0.01)         # later crossings keep the integral (steady wind)
+    assert terms.i == pytest.approx(-0.0002 + 10 * 0.0005)
+    pid.reset()                                     # a new target: the next crossing resets again
+    pid.update(1.0, 0.0, 0.1)
+    assert pid.update(-1.0, 0.0, 0.1).i == pytest.approx(-0.1)
 
 
 def test_pid_rejects_bad_gains():

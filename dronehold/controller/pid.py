@@ -10,8 +10,10 @@ The derivative is taken from the measured rate the caller passes (for a fixed
 target, de/dt = -velocity), not by differencing the error, so a new target or a
 visual position jump gives no derivative kick. Anti-windup (tum_ardrone's): the
 integral term is capped at +-integral_limit (in output units), and the integral
-is reset at the first zero crossing of the error, so a wound-up integral never
-pushes the drone through the target.
+is reset at the first zero crossing of the error after `reset()` (a new target),
+so what was wound up on the way there never pushes the drone through the target.
+Later crossings keep it: against a steady wind the integral is what holds the
+drone, and gusts cross zero all the time.
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ class Pid:
     def reset(self) -> None:
         self.integral = 0.0                 # integral of the error, error units * s
         self._last_error: float | None = None
+        self._crossed = False               # the first zero crossing since reset() happened
 
     def _cap_integral(self) -> None:
         if self.ki > 0.0:
@@ -69,8 +72,9 @@ class Pid:
             raise ValueError(f"PID input not finite: error={error}, rate={error_rate}, dt={dt_s}")
         dt_s = max(0.0, dt_s)
         last = self._last_error
-        if last is not None and (last > 0.0 > error or last < 0.0 < error):
-            self.integral = 0.0             # first zero crossing: drop what was wound up
+        if not self._crossed and last is not None and (last > 0.0 > error or last < 0.0 < error):
+            self.integral = 0.0             # first zero crossing: drop what was wound up on the way
+            self._crossed = True
         self._last_error = error
         self.integral += error * dt_s
         self._cap_integral()
