@@ -276,7 +276,7 @@ def figures(trace: Trace, push_dir_deg: float) -> dict[str, Any]:
     # overshoot: displacement past the hold point against the push direction
     ux, uy = math.sin(math.radians(push_dir_deg)), math.cos(math.radians(push_dir_deg))
     along = [(x - rx) * ux + (y - ry) * uy for _, _, (x, y) in post]
-    out["overshoot_m"] = max(0.0, -min(along)) if along else None
+    out["overshoot_m"] = max(0.0, -min(along)) if along and ret is not None else None   # only for a return
     out["occlusion_max_m"] = max(occ) if occ else None
     # the same two figures as the controller sees them (EKF estimate vs its target):
     # the gap to the truth figures is estimation error (map drift, scale), not control
@@ -297,6 +297,7 @@ def figures(trace: Trace, push_dir_deg: float) -> dict[str, Any]:
     out["vision_lost_s"] = SAMPLE_S * sum(1 for m, lost in zip(hold_mask, trace.vision_lost) if m and lost)
     out["cpu_s_per_sim_s"] = trace.cpu_s / trace.sim_s if trace.sim_s else None
     out["compute_ms_per_frame"] = {k: round(v["ms_per_frame"], 3) for k, v in trace.compute.items()}
+    out["compute_cpu_ms_per_frame"] = {k: round(v["cpu_ms_per_frame"], 3) for k, v in trace.compute.items()}
     out["map_points"] = trace.map_points
     out["n_found"] = trace.n_found
     out["init_ok"] = trace.init_ok

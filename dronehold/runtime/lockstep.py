@@ -72,12 +72,14 @@ class _StageSlot:
         self.msgs_in = 0
         self.msgs_out = 0
         self.dropped = 0
-        self.compute_s = 0.0
+        self.compute_s = 0.0               # perf_counter (wall) inside handle/tick
+        self.cpu_s = 0.0                   # thread CPU time inside handle/tick (immune to a loaded machine)
         self.calls = 0
         self.max_call_s = 0.0
 
     def timed(self, fn: Callable, *args: Any) -> list[Message]:
         t0 = time.perf_counter()
+        c0 = time.thread_time()
         try:
             out = fn(*args)
         except DroneholdError as exc:
@@ -86,6 +88,7 @@ class _StageSlot:
             log.debug("%s dropped input: %s", self.name, exc)
             out = []
         dt = time.perf_counter() - t0
+        self.cpu_s += time.thread_time() - c0
         self.compute_s += dt
         self.calls += 1
         self.max_call_s = max(self.max_call_s, dt)
@@ -202,15 +205,19 @@ class Lockstep:
             self._drain()
 
     def compute_stats(self) -> dict[str, dict[str, float]]:
-        """Per stage: calls, total compute ms, ms per video frame, max ms per call."""
+        """Per stage: calls, total compute ms (perf_counter), ms per video frame, its
+        CPU-time counterpart (thread_time: the same figure without the time the
+        process was descheduled on a busy machine), max ms per call."""
         frames = max(1, self.frames)
         stats = {}
         for slot in [self.link_slot, *self.slots]:
             stats[slot.name] = {"calls": slot.calls, "total_ms": slot.compute_s * 1e3,
                                 "ms_per_frame": slot.compute_s * 1e3 / frames, "max_call_ms": slot.max_call_s * 1e3,
+                                "cpu_ms_per_frame": slot.cpu_s * 1e3 / frames,
                                 "msgs_in": slot.msgs_in, "msgs_out": slot.msgs_out, "dropped": slot.dropped}
         stats["pipeline"] = {"frames": self.frames,
-                             "ms_per_frame": sum(v["ms_per_frame"] for v in stats.values())}
+                             "ms_per_frame": sum(v["ms_per_frame"] for v in stats.values()),
+                             "cpu_ms_per_frame": sum(v["cpu_ms_per_frame"] for v in stats.values())}
         return stats
 
     def close(self) -> None:
