@@ -12,6 +12,8 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "hold": ("dronehold.runtime.bench_hold", "the seed's experiment: hold, push, deviation after 20 s, vs baselines"),
     "sim": ("dronehold.sim.bench", "simulator render/encode ms per frame and CPU at 30 fps"),
     "recorder": ("dronehold.recorder.bench", "recording overhead and lockstep replay speed"),
+    "tui": ("dronehold.tui.bench", "TUI frames drawn per second under a 10 Hz telemetry feed"),
+    "link": ("dronehold.link.bench", "link cost per navdata packet and per video frame at real rates"),
 }
 
 
