@@ -5,11 +5,13 @@ motion like a holding drone) and tracks it against maps built from the known
 geometry (`tracker.known_map`): ~1000 points in view, then the same view with
 5k and 20k map points in total (extra keyframes looking elsewhere in the room)
 to show the visible-set index keeps the cost flat, plus the 20k map with the
-index switched off (every point projected) for contrast, and the 1k map with
+index switched off (every point projected) for contrast, the 1k map with the
+fixed full fine radius (adaptive_fine_radius off), and the 1k map with
 fine_points = 500 (half the fine-stage search) for the cost/accuracy trade. Figures: median and
 p95 CPU ms per frame (thread CPU time, so other load on the machine does
 not inflate it; the wall-clock median is printed beside it), split into pyramid+FAST, projection, patch search and pose;
-found/searched; position error against the true poses. Single-threaded (OpenCV
+found/searched; position error against the true poses; median fine search
+radius. Single-threaded (OpenCV
 threads off). Local bundle-adjustment time for 5/10/20 keyframes comes from the
 mapper's `dronehold.mapper.bench.local_ba_timings(sizes)` when it exists.
 Prints figures; asserts nothing.
@@ -97,7 +99,7 @@ def run_case(camera, settings, update, images, poses, use_index: bool = True) ->
     replica.apply(update)
     replica.use_index = use_index
     per_step = {k: [] for k in STEPS}
-    total, wall, found, searched, err, cand = [], [], [], [], [], []
+    total, wall, found, searched, err, cand, radius = [], [], [], [], [], [], []
     for i, (img, T_true) in enumerate(zip(images, poses)):
         t0, c0 = time.perf_counter(), time.thread_time()
         res = tracker.track(img)
@@ -110,6 +112,7 @@ def run_case(camera, settings, update, images, poses, use_index: bool = True) ->
             per_step[k].append(res.timings_ms.get(k, 0.0))
         found.append(res.n_found)
         searched.append(res.n_searched)
+        radius.append(tracker.last_fine_radius_px)
         cand.append(len(replica.candidates(T_true)))
         if res.T_map_from_cam is not None:
             err.append(float(np.linalg.norm(res.T_map_from_cam[:3, 3] - T_true[:3, 3])))
@@ -122,6 +125,7 @@ def run_case(camera, settings, update, images, poses, use_index: bool = True) ->
         "steps_ms_median": {k: med(v) for k, v in per_step.items()},
         "found_median": int(med(found)), "searched_median": int(med(searched)),
         "position_error_cm_median": 100 * med(err), "position_error_cm_max": 100 * max(err) if err else float("nan"),
+        "fine_radius_px_median": med(radius), "full_radius_retries": tracker.adaptive_retries,
         "lost_frames": int(sum(1 for f, s in zip(found, searched) if s == 0 or f / max(s, 1) < settings.tracker.quality_lost)),
     }
 
@@ -160,7 +164,10 @@ def main(argv: list[str]) -> int:
         update = build_map(renderer, scene, camera, total)
         cases[f"{total // 1000}k"] = run_case(camera, settings, update, images, poses)
         if total == 1000:
-            # the cost/accuracy trade: half the fine-stage points
+            # the fixed full fine radius (before the adaptive one), and the cost/accuracy
+            # trade of half the fine-stage points
+            cases["1k_fixed_radius"] = run_case(camera, settings.replace(tracker={"adaptive_fine_radius": False}),
+                                                update, images, poses)
             cases["1k_fine500"] = run_case(camera, settings.replace(tracker={"fine_points": 500}), update, images, poses)
         if total == 20000:
             cases["20k_no_index"] = run_case(camera, settings, update, images, poses, use_index=False)
@@ -171,12 +178,13 @@ def main(argv: list[str]) -> int:
     print(f"tracker, {result['image']}, {len(images)} hover frames of the room scene, one core")
     print("CPU ms per frame (median, p95, wall-clock median), median CPU ms by step")
     print(f"{'map':<13}{'points':>7}{'kfs':>5}{'proj':>6}{'median':>8}{'p95':>7}{'wall':>7}  "
-          + "".join(f"{k:>11}" for k in STEPS) + f"{'found/srch':>12}{'err cm':>8}")
+          + "".join(f"{k:>11}" for k in STEPS) + f"{'found/srch':>12}{'err cm':>8}{'radius':>8}")
     for name, c in cases.items():
         print(f"{name:<13}{c['map_points']:>7}{c['keyframes']:>5}{c['projected_candidates']:>6}"
               f"{c['ms_median']:>8.1f}{c['ms_p95']:>7.1f}{c['wall_ms_median']:>7.1f}  "
               + "".join(f"{c['steps_ms_median'][k]:>11.2f}" for k in STEPS)
-              + f"{c['found_median']:>6}/{c['searched_median']:<5}{c['position_error_cm_median']:>8.2f}")
+              + f"{c['found_median']:>6}/{c['searched_median']:<5}{c['position_error_cm_median']:>8.2f}"
+              f"{c['fine_radius_px_median']:>8.1f}")
     ba = result["local_ba"]
     if "ms" in ba:
         print("local BA ms:", ", ".join(f"{k} kf: {v:.0f}" for k, v in ba["ms"].items()))

@@ -63,19 +63,17 @@ def projection_jacobian(camera, X_cam: np.ndarray) -> tuple[np.ndarray, np.ndarr
     drad = k1 + r2 * (2.0 * k2 + 3.0 * r2 * k3)          # d rad / d r2
     xd = x * rad + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
     yd = y * rad + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-    D = np.empty((len(Xc), 2, 2))
-    D[:, 0, 0] = rad + 2.0 * x * x * drad + 2.0 * p1 * y + 6.0 * p2 * x
-    D[:, 0, 1] = 2.0 * x * y * drad + 2.0 * p1 * x + 2.0 * p2 * y
-    D[:, 1, 0] = D[:, 0, 1]
-    D[:, 1, 1] = rad + 2.0 * y * y * drad + 6.0 * p1 * y + 2.0 * p2 * x
-    D[:, 0, :] *= camera.fx
-    D[:, 1, :] *= camera.fy
-    # chain with d(x, y)/d(X_cam) = [[1/z, 0, -x/z], [0, 1/z, -y/z]], written out
+    # d(distorted)/d(x, y), scaled by the focal lengths: [[a, b], [b', c]]
+    two_drad = 2.0 * drad
+    b_ = x * y * two_drad + 2.0 * p1 * x + 2.0 * p2 * y
     iz = 1.0 / z
-    J = np.empty((len(Xc), 2, 3))
-    J[:, :, 0] = D[:, :, 0] * iz[:, None]
-    J[:, :, 1] = D[:, :, 1] * iz[:, None]
-    J[:, :, 2] = -(D[:, :, 0] * x[:, None] + D[:, :, 1] * y[:, None]) * iz[:, None]
+    a_ = (rad + x * x * two_drad + 2.0 * p1 * y + 6.0 * p2 * x) * (camera.fx * iz)
+    c_ = (rad + y * y * two_drad + 6.0 * p1 * y + 2.0 * p2 * x) * (camera.fy * iz)
+    b0 = b_ * (camera.fx * iz)
+    b1 = b_ * (camera.fy * iz)
+    # chain with d(x, y)/d(X_cam) = [[1/z, 0, -x/z], [0, 1/z, -y/z]], written out
+    # (the 1/z is already in a_, b0, b1, c_); one (N, 6) stack instead of strided writes
+    J = np.stack([a_, b0, -(a_ * x + b0 * y), b1, c_, -(b1 * x + c_ * y)], axis=1).reshape(-1, 2, 3)
     uv = np.stack([camera.fx * xd + camera.cx, camera.fy * yd + camera.cy], axis=-1)
     return uv, J
 

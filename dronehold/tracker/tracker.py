@@ -42,7 +42,7 @@ from dronehold.geometry import invert
 from dronehold.tracker.pose import MIN_POINTS, optimise_pose, orthonormalised, projection_jacobian
 from dronehold.tracker.relocaliser import Relocaliser
 from dronehold.tracker.replica import MapReplica
-from dronehold.vision.patch import PATCH_SIZE, extract_patches, refine_subpixel, refinement_rows, warp_patches, zero_mean
+from dronehold.vision.patch import PATCH_SIZE, extract_patches, refine_subpixel, refinement_rows, warp_patches
 from dronehold.vision.pyramid import Pyramid, build_pyramid, from_level, to_level
 
 MIN_CORNERS = 20            # fewer FAST corners than this in the whole pyramid: nothing to track (covered lens)
@@ -56,12 +56,14 @@ TEMPLATE_BORDER = 1
 # adaptive fine radius (fine stage without a coarse stage, [tracker] adaptive_fine_radius):
 # radius = clip(GAIN * (largest level-0 inlier distance from its prediction over the last
 # FRAMES good frames) + MARGIN, MIN, fine_radius_px). In a hover the prior is off by
-# ~0.5-2 px while the full radius is 10 px: the small radius scores ~4x fewer
-# (point, corner) pairs and meets fewer repeated-texture outliers. A search whose
-# inliers reach EDGE_FRACTION of the radius, or that is not "good", is redone full.
+# ~0.5-2 px (own motion model, rendered bench) to 2-5 px (the EKF's prior in a
+# lockstep flight) while the full radius is 10 px: the small radius scores 2-4x
+# fewer (point, corner) pairs and meets fewer repeated-texture outliers (more
+# inliers found). A search whose inliers reach EDGE_FRACTION of the radius, or that
+# is not "good", is redone with the full radius.
 ADAPTIVE_FRAMES = 5
-ADAPTIVE_GAIN = 2.0
-ADAPTIVE_MARGIN_PX = 2.0
+ADAPTIVE_GAIN = 1.25
+ADAPTIVE_MARGIN_PX = 1.5
 ADAPTIVE_MIN_PX = 3.0
 ADAPTIVE_EDGE_FRACTION = 0.75
 ADAPTIVE_MIN_MATCHES = 20
@@ -358,9 +360,10 @@ class Tracker:
         return _Projection(slots, uv, level, M)
 
     # ------------------------------------------------------------------ search
-    def _templates(self, slots: np.ndarray, M: np.ndarray, level: np.ndarray) -> np.ndarray:
-        """(N, S+2, S+2) warped templates for these point slots, re-warping only those
-        whose sampling matrix or search level changed since they were cached."""
+    def _templates(self, slots: np.ndarray, M: np.ndarray, level: np.ndarray) -> None:
+        """Bring the cached warped templates (and their refinement rows) of these point
+        slots up to date, re-warping only those whose sampling matrix or search level
+        changed since they were cached."""
         rp = self.replica
         key = (rp.map_id, rp.generation, id(rp))
         cap = len(rp.point_id)
@@ -401,7 +404,6 @@ class Tracker:
             self._tpl_level[s_todo] = level[todo]
             self._tpl_ok[s_todo] = True
             self._rows_W[s_todo], self._rows_kt[s_todo], self._rows_et[s_todo] = refinement_rows(self._tpl[s_todo])
-        return self._tpl[slots]
 
     def _search(self, pyr: Pyramid, proj: _Projection, idx: np.ndarray, radius0_px: float):
         """Patch search for proj[idx]: returns (slots, level-0 uv, level, zmssd, predicted
@@ -411,7 +413,7 @@ class Tracker:
         (point, corner) pair within the point's level radius is scored, the best corner
         per point kept, and those refined in one call on the pyramid's atlas image."""
         slots, uv0, level, M = proj.slots[idx], proj.uv0[idx], proj.level[idx], proj.M[idx]
-        tpl = self._templates(slots, M, level)
+        self._templates(slots, M, level)
         energy = self._rows_et[slots]
         max_ssd = self.s.max_ssd_per_pixel * PATCH_SIZE * PATCH_SIZE
         table = _corner_table(pyr)
@@ -429,7 +431,7 @@ class Tracker:
         s_p = slots[pts[pi]]
         A, B = self._pair_buffers(len(pi))
         np.take(self._rows_W[:, 2], s_p, axis=0, out=A)
-        np.take(table.zm, ci, axis=0, out=B)
+        np.take(table.raw, ci, axis=0, out=B)         # t is zero-mean: t.c = t.zm(c)
         ssd = self._rows_et[s_p] + table.energy[ci] - 2.0 * np.einsum("ij,ij->i", A, B)
         # pairs come grouped by point (pi ascending): the best corner of each group is
         # its first pair at the group's minimum
@@ -446,7 +448,7 @@ class Tracker:
         atlas, offsets = pyr.atlas_f32()
         s_sel = slots[sel]
         rows = (self._rows_W[s_sel], self._rows_kt[s_sel], self._rows_et[s_sel])
-        pos, ok, fin = refine_subpixel(atlas, tpl[sel], table.xy[bc] + offsets[lv], SUBPIXEL_ITERATIONS,
+        pos, ok, fin = refine_subpixel(atlas, None, table.xy[bc] + offsets[lv], SUBPIXEL_ITERATIONS,
                                        max_shift_px=2.0, start_patches=table.raw[bc], rows=rows)
         pos = pos - offsets[lv]
         # the atlas holds all levels: keep what stays inside its own level, as the
@@ -477,8 +479,7 @@ class _CornerTable:
     xy: np.ndarray          # (K, 2) float32 corner pixels in their own level
     level: np.ndarray       # (K,) level of each corner
     raw: np.ndarray         # (K, S*S) float32 patches at the corners
-    zm: np.ndarray          # (K, S*S) the same, zero-mean
-    energy: np.ndarray      # (K,) |zm|^2
+    energy: np.ndarray      # (K,) |zero-mean patch|^2
     width: np.ndarray       # (levels,) level image sizes
     height: np.ndarray
 
@@ -487,11 +488,11 @@ def _corner_table(pyr: Pyramid) -> _CornerTable:
     table = pyr.__dict__.get("_corner_table")
     if table is None:
         raw = np.concatenate([extract_patches(lvl.image, lvl.corners) for lvl in pyr.levels])
-        zm = zero_mean(raw)
+        total = raw.sum(axis=1)
         table = _CornerTable(
             xy=np.concatenate([lvl.corners for lvl in pyr.levels]).astype(np.float32).reshape(-1, 2),
             level=np.concatenate([np.full(len(lvl.corners), L, np.int64) for L, lvl in enumerate(pyr.levels)]),
-            raw=raw, zm=zm, energy=np.einsum("ij,ij->i", zm, zm),
+            raw=raw, energy=np.einsum("ij,ij->i", raw, raw) - total * total / raw.shape[1],
             width=np.array([lvl.image.shape[1] for lvl in pyr.levels]),
             height=np.array([lvl.image.shape[0] for lvl in pyr.levels]))
         pyr.__dict__["_corner_table"] = table

@@ -152,7 +152,7 @@ def refinement_rows(templates: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.n
     return W, np.einsum("nkp,np->nk", W[:, :2], inner), np.einsum("np,np->n", inner, inner)
 
 
-def refine_subpixel(image: np.ndarray, templates: np.ndarray, start: np.ndarray, iterations: int = 6,
+def refine_subpixel(image: np.ndarray, templates: np.ndarray | None, start: np.ndarray, iterations: int = 6,
                     max_shift_px: float = 3.0, start_patches: np.ndarray | None = None,
                     rows: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -163,28 +163,38 @@ def refine_subpixel(image: np.ndarray, templates: np.ndarray, start: np.ndarray,
     converged (step < 0.05 px) stop iterating.
 
     templates: (N, S+2, S+2) patches with a one-pixel border (`warp_patches(...,
-    border=1)`); rows: their `refinement_rows`, when the caller keeps them.
+    border=1)`), or None when rows are given; rows: their `refinement_rows`,
+    when the caller keeps them.
     start_patches: the image patches (N, S*S) already extracted at `start` (e.g.
     at FAST corners), which saves the first sampling. Returns
     (positions (N, 2), ok (N,) bool — converged and moved less than max_shift_px,
     zmssd (N,) at the last evaluated position, within the final < 0.05 px step of
     the returned one)."""
-    T = np.asarray(templates, np.float32)
-    n = len(T)
     start = np.asarray(start, np.float32).reshape(-1, 2)
+    if templates is None:
+        # the rows carry everything an iteration needs (the caller keeps them with its templates)
+        if rows is None:
+            raise DroneholdError("refine_subpixel needs templates or their refinement rows")
+        n, P = len(rows[0]), int(rows[0].shape[-1])
+        size = int(round(P ** 0.5))
+    else:
+        T = np.asarray(templates, np.float32)
+        n = len(T)
+        if n and (T.ndim != 3 or T.shape[1] != T.shape[2] or T.shape[1] < 4):
+            raise DroneholdError(f"templates must be (N, S+2, S+2), got {T.shape}")
+        size = T.shape[1] - 2 if n else PATCH_SIZE
+        P = size * size
     if n == 0:
         return start.copy(), np.zeros(0, bool), np.zeros(0, np.float32)
-    if T.ndim != 3 or T.shape[1] != T.shape[2] or T.shape[1] < 4:
-        raise DroneholdError(f"templates must be (N, S+2, S+2), got {T.shape}")
-    size = T.shape[1] - 2
-    P = size * size
+    if len(start) != n:
+        raise DroneholdError(f"{n} templates but {len(start)} start positions")
     # Everything an iteration needs is a dot product of the raw image samples s with a
     # fixed per-template row (the rows are zero-mean, so the samples' mean drops out):
     #   step  = -H^-1 G (zm(s) - t) = -(K s) + K t,   K = H^-1 G
     #   zmssd = |s|^2 - (1.s)^2 / P - 2 t.s + |t|^2
     # one batched (N, 4, P) x (N, P) product per iteration instead of a dozen passes.
     W, k_t, e_t = rows if rows is not None else refinement_rows(T)
-    if W.shape != (n, 4, P) or k_t.shape != (n, 2) or e_t.shape != (n,):
+    if size * size != P or W.shape != (n, 4, P) or k_t.shape != (n, 2) or e_t.shape != (n,):
         raise DroneholdError(f"refinement rows do not fit {n} templates of {size}x{size}")
     image = image if image.dtype == np.float32 else image.astype(np.float32)
     pos = start.copy()
