@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import socket
+import time
 
 from dronehold import config
 from dronehold.runtime.notify import Notifier
@@ -23,6 +24,17 @@ def test_watchdog_period_is_half_watchdog_sec_and_respects_pid():
     assert Notifier({"NOTIFY_SOCKET": "/x", "WATCHDOG_USEC": "10000000", "WATCHDOG_PID": "1"}).watchdog_period_s == 0.0
 
 
+def test_a_reader_that_never_reads_cannot_block_the_sender(tmp_path):
+    path = str(tmp_path / "stuck.sock")
+    stuck = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    stuck.bind(path)
+    n = Notifier({"NOTIFY_SOCKET": path})
+    results = [n.watchdog() for _ in range(200)]     # far beyond the datagram queue
+    stuck.close()
+    n.close()
+    assert results[0] and not all(results)
+
+
 def test_supervisor_talks_to_systemd(tmp_path):
     path = str(tmp_path / "notify.sock")
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -33,17 +45,24 @@ def test_supervisor_talks_to_systemd(tmp_path):
     sup = Supervisor(settings, [StageSpec.for_name("api")], notifier=notifier)
     sup.start()
     try:
-        assert sup.wait_running(20)
+        got = []
+
+        def drain():
+            while True:
+                try:
+                    got.append(sock.recv(4096).decode())
+                except BlockingIOError:
+                    return
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not sup.ready_sent:
+            sup.poll(0.05)
+            drain()
         for _ in range(10):
             sup.poll(0.05)
+            drain()
     finally:
         sup.shutdown()
-    got = []
-    while True:
-        try:
-            got.append(sock.recv(4096).decode())
-        except BlockingIOError:
-            break
+    drain()
     sock.close()
     assert "READY=1" in got and "STOPPING=1" in got
     assert got.count("WATCHDOG=1") >= 2

@@ -34,10 +34,13 @@ class Notifier:
         try:
             if self._sock is None:
                 self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                # never block the supervisor: a unix datagram queue holds ~10 messages
+                # and a stalled reader would otherwise stop supervision
+                self._sock.setblocking(False)
             self._sock.sendto(text.encode(), self.address)
             return True
         except OSError:
-            return False      # systemd gone or socket not ours: flight goes on
+            return False      # systemd gone, busy or not ours: flight goes on
 
     def ready(self) -> bool:
         return self.send("READY=1")
