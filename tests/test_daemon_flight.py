@@ -40,7 +40,8 @@ def flight(tmp_path_factory):
                                   # no map in these short flights: HOLD on the EKF's navdata dead reckoning,
                                   # as the lockstep comparison does
                                   "failsafe.vision_coast_s=30.0"],
-                      sim_args=["--fps", "15"])   # half the rendering: keeps real time on a busy 2-core CI box
+                      sim_args=["--fps", "15"],     # half the rendering: keeps real time on a busy 2-core box
+                      stages=["link", "ekf", "controller", "tracker", "api"])   # no map is built: no mapper
     try:
         stack.start()
         client = Client(settings=stack.settings, name="flight-test")

@@ -102,7 +102,8 @@ class DemoStack:
 
     def __init__(self, settings: config.Settings, config_path: str | None = None, scene: str | None = None,
                  seed: int = 1, ephemeral_ports: bool = False, runtime_dir: str | None = None,
-                 extra_sets: list[str] | None = None, sim_args: list[str] | None = None) -> None:
+                 extra_sets: list[str] | None = None, sim_args: list[str] | None = None,
+                 stages: list[str] | None = None) -> None:
         self.ports = choose_ports(settings, ephemeral_ports)
         sets = [f"drone.host=\"127.0.0.1\"", f"drone.at_port={self.ports['at']}",
                 f"drone.navdata_port={self.ports['navdata']}", f"drone.video_port={self.ports['video']}",
@@ -121,7 +122,8 @@ class DemoStack:
                         "--at-port", str(self.ports["at"]), "--navdata-port", str(self.ports["navdata"]),
                         "--video-port", str(self.ports["video"]), "--control-port", str(self.ports["control"]),
                         "--truth-endpoint", self.truth_endpoint, *(["--scene", scene] if scene else []), *(sim_args or [])]
-        self.daemon_cmd = [sys.executable, "-m", "dronehold", "daemon", *cfg, *sum((["--set", s] for s in sets), [])]
+        self.daemon_cmd = [sys.executable, "-m", "dronehold", "daemon", *cfg, *sum((["--set", s] for s in sets), []),
+                           *(["--stages", ",".join(stages)] if stages else [])]
         self.sim: subprocess.Popen | None = None
         self.daemon: subprocess.Popen | None = None
         self.sim_log = self.log_dir / "demo-sim.log"
