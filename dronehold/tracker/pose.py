@@ -27,6 +27,7 @@ from dronehold.geometry import se3_exp
 from dronehold.tracker.mestimator import tukey_sigma, tukey_weights
 
 MIN_POINTS = 6
+CONVERGED_PX = 0.02        # stop when a step moves the image less than this (noise: >= 0.4 px)
 
 
 @dataclass
@@ -105,6 +106,8 @@ def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs:
         return Xc_, r_, Jp_
 
     Xc, r, Jp = evaluate(T)
+    fx = float(max(camera.fx, camera.fy))
+    depth = float(np.median(np.abs(Xc[:, 2]))) + 1e-9
     for it in range(1, iterations + 1):
         front = Xc[:, 2] > 1e-6
         rn = np.sqrt((r * r).sum(axis=1))
@@ -147,7 +150,11 @@ def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs:
                 accepted = True
                 break
             lam = max(lam * 10.0, 1e-3)
-        if not accepted or np.abs(delta).max() < 1e-5:     # 10 um / 10 urad: far below the noise
+        # converged when the step moves the image by less than CONVERGED_PX (rotation
+        # plus translation at the median depth): a threshold in map units would ask
+        # ~0.001 px of the translation in a map whose units are several scene depths,
+        # and iterate to the cap along the weak translation/rotation direction
+        if not accepted or fx * (np.abs(delta[3:]).max() + np.abs(delta[:3]).max() / depth) < CONVERGED_PX:
             break
     # covariance: inverse information, scaled by the weighted residual variance (>= 0.5 px)
     r = np.where(np.abs(r) < 1e5, r, 0.0)
