@@ -55,15 +55,20 @@ class _Base:
         self._prefix = uuid.uuid4().hex[:8]
         self._seq = itertools.count(1)
         self._ctx = self._make_context()
-        self._api = self._socket(zmq.DEALER, self.api_endpoint)
-        self._api.setsockopt(zmq.IMMEDIATE, 1)
-        self._api.connect(self.api_endpoint)
         self._tel = None
-        if self.telemetry_endpoint:
-            self._tel = self._socket(zmq.SUB, self.telemetry_endpoint)
-            self._tel.setsockopt(zmq.SUBSCRIBE, b"")
-            self._tel.setsockopt(zmq.RCVHWM, 100)
-            self._tel.connect(self.telemetry_endpoint)
+        try:
+            self._api = self._socket(zmq.DEALER, self.api_endpoint)
+            self._api.setsockopt(zmq.IMMEDIATE, 1)
+            self._api.connect(self.api_endpoint)
+            if self.telemetry_endpoint:
+                self._tel = self._socket(zmq.SUB, self.telemetry_endpoint)
+                self._tel.setsockopt(zmq.SUBSCRIBE, b"")
+                self._tel.setsockopt(zmq.RCVHWM, 100)
+                self._tel.connect(self.telemetry_endpoint)
+        except BaseException:
+            self._ctx.destroy(linger=0)      # no context left behind for the garbage collector
+            self._ctx = None
+            raise
 
     def _make_context(self):
         return zmq.Context()
