@@ -267,7 +267,7 @@ class Telemetry(Message):
     quality: str = "lost"
     map_points: int = 0
     keyframes: int = 0
-    points_2d: list[float] = field(default_factory=list)
+    points_2d: list[float] = field(default_factory=list)      # tracked points, full-image pixels (640x360)
     battery_pct: int = 0
     link_ok: bool = False
     latency_ms: dict = field(default_factory=dict)             # {"frame_to_command_p50": ..., ...}

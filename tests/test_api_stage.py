@@ -102,7 +102,7 @@ def test_failsafe_events_and_telemetry(api):
     assert tel.failsafes == ["stale_state"] and tel.hold_point == [0.4, -0.1, 1.0, 0.0]
     assert tel.hold_history == [0.4, -0.1] and tel.trajectory == [0.5, -0.2]
     assert tel.state["x"] == 0.5 and "covariance" not in tel.state
-    assert tel.thumbnail_size == [8, 4] and len(tel.thumbnail) == 32 and tel.points_2d == [8.0, 4.0]
+    assert tel.thumbnail_size == [8, 4] and len(tel.thumbnail) == 32 and tel.points_2d == [64.0, 32.0]
     assert tel.latency_ms == {"frame_to_command_p50": 150.0} and tel.quality == "good" and tel.map_points == 120
     assert messages.decode(messages.encode(tel)) == tel
     assert not api.link_ok(2.0)           # navdata older than link_lost_s

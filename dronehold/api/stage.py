@@ -296,7 +296,7 @@ class ApiStage(Stage):
             trajectory=[c for xy in self.trajectory for c in xy],
             quality=pose.quality if pose else "lost",
             map_points=pose.map_points if pose else 0, keyframes=pose.keyframes if pose else 0,
-            points_2d=[float(v) / THUMB_STEP for v in pose.points_2d] if pose and thumb else [],
+            points_2d=[float(v) for v in pose.points_2d] if pose and thumb else [],   # full-image pixels, as the tracker reports them
             battery_pct=self.navdata.battery_pct if self.navdata else 0,
             link_ok=self.link_ok(now), latency_ms=self.latency_ms(), failsafes=sorted(active),
             events=list(self.events)[-10:], thumbnail=thumb, thumbnail_size=size,
