@@ -174,7 +174,7 @@ class MapperSettings:
 class ControlSettings:
     """PID position hold. `pid` is the seed's `[control] pid = [P I D]`; the
     per-axis keys override it for one axis each when non-empty."""
-    pid: tuple[float, ...] = setting((1.5, 0.1, 0.8), length=3, doc="P, I, D for x and y (the seed's key; the seed used [0.5 0 0.5] on the latest state, these suit the predicted state: README, Holding position)")
+    pid: tuple[float, ...] = setting((1.5, 0.3, 0.8), length=3, doc="P, I, D for x and y (the seed's key; the seed used [0.5 0 0.5] on the latest state, these suit the predicted state: README, Holding position)")
     pid_z: tuple[float, ...] = setting((0.6, 0.001, 0.1), length=3)
     pid_yaw: tuple[float, ...] = setting((0.05, 0.0, 0.0), length=3, doc="per degree")
     print_control: bool = setting(False, doc="print the controller's terms every step")
