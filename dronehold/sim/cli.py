@@ -59,7 +59,10 @@ def main(argv: list[str]) -> int:
                        video_port=d.video_port if args.video_port is None else args.video_port,
                        control_port=d.control_port if args.control_port is None else args.control_port,
                        truth_endpoint=args.truth_endpoint, truth_file=args.truth_file)
-    signal.signal(signal.SIGTERM, lambda *_: server.stop())
+    # both only set the stop flag, which `serve` checks every loop iteration (at most ~one render long),
+    # so the sockets are closed in the `finally` below instead of a KeyboardInterrupt landing anywhere
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: server.stop())
     p = server.ports
     print(f"dronehold sim: scene {scene.name!r} ({args.scene}), seed {args.seed}; listening on {args.host}: "
           f"AT udp/{p['at']}, navdata udp/{p['navdata']}, video tcp/{p['video']}, config tcp/{p['control']}",

@@ -14,8 +14,15 @@ socket is logged and counted (`SimServer.counters`, `SimDrone.counters`),
 never raised. Ground truth (for benchmarks/tests only, never for the pipeline)
 goes to a ZeroMQ PUB endpoint as msgpack dicts and/or a JSONL file at
 `truth_hz`. Port 0 binds an ephemeral port (tests); `SimServer.ports` tells which.
-When the machine is too slow to keep real time, video frames are skipped (counted
-in `SimDrone.counters.video_skipped_late`) so physics and navdata stay on time.
+Keeping real time on a starved machine (one loop iteration, each at most ~one render long):
+drain the AT and navdata sockets completely (stamping each datagram with its arrival
+time before any simulation work), then advance the drone by at most `MAX_CATCHUP_S`
+of simulated time, deliver what is due and publish truth; repeat without sleeping
+while behind. Physics, firmware and navdata always run; a video capture already more
+than `MAX_VIDEO_LAG_S` behind the wall clock is not rendered (counted in
+`SimDrone.counters.video_skipped_late`): video is dropped first. The stop flag is
+checked every iteration, so `stop()` (SIGTERM/SIGINT in `sim.cli`) ends `serve`
+within one iteration.
 """
 
 from __future__ import annotations
@@ -32,7 +39,7 @@ from dataclasses import dataclass, field
 import msgpack
 
 from dronehold.errors import DroneholdError
-from dronehold.sim.core import SimDrone
+from dronehold.sim.core import DT_S, SimDrone
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +49,11 @@ VIDEO_CLIENT_STALL_S = 5.0               # buffer full this long: disconnect the
 MAX_VIDEO_CLIENTS = 8
 MAX_CONTROL_CLIENTS = 8
 LOOP_PERIOD_S = 0.002
-MAX_LAG_S = 0.1                          # further behind real time than this: skip video frames
+# a capture this far behind the wall clock is skipped: rendering it would hold physics, navdata and the
+# sockets back by a render time on top of the lag (navdata has 20-40 ms of latency to absorb it)
+MAX_VIDEO_LAG_S = 0.03
+MAX_CATCHUP_S = 0.01                     # simulated time advanced per loop iteration while behind
+MAX_DRAIN_DATAGRAMS = 4096               # per socket per iteration: bounds one iteration under a flood
 
 
 @dataclass
@@ -59,6 +70,8 @@ class ServerCounters:
     control_bytes_in: int = 0
     socket_errors: int = 0
     truth_published: int = 0
+    at_max_drained: int = 0             # most AT datagrams read in one iteration
+    loop_max_gap_s: float = 0.0         # longest wall time between two socket polls
 
 
 @dataclass
@@ -83,7 +96,7 @@ class SimServer:
         self._navdata_addr: tuple | None = None
         self._t0 = time.monotonic()
         drone.wall_clock = self.now            # late video captures are skipped (see SimDrone.wall_clock)
-        drone.max_video_lag_s = MAX_LAG_S
+        drone.max_video_lag_s = MAX_VIDEO_LAG_S
         self._stop = threading.Event()
         self.truth_period_s = 1.0 / truth_hz
         self._next_truth_t = 0.0
@@ -146,10 +159,20 @@ class SimServer:
     def serve(self, seconds: float | None = None) -> None:
         """Run until `stop()` or for `seconds` of real time."""
         end = None if seconds is None else self.now() + seconds
+        last_poll = time.monotonic()
         while not self._stop.is_set() and (end is None or self.now() < end):
-            due = self.drone.next_event_time()
-            timeout = LOOP_PERIOD_S if due is None else max(0.0, min(LOOP_PERIOD_S, due - self.now()))
-            for key, _ in self._sel.select(timeout):
+            now = self.now()
+            if now - self.drone.time >= DT_S:
+                timeout = 0.0              # behind real time: poll the sockets and keep catching up
+            else:
+                due = self.drone.next_event_time()
+                next_step = self.drone.time + DT_S
+                timeout = max(0.0, min(LOOP_PERIOD_S, next_step - now, LOOP_PERIOD_S if due is None else due - now))
+            events = self._sel.select(timeout)
+            t_poll = time.monotonic()
+            self.counters.loop_max_gap_s = max(self.counters.loop_max_gap_s, t_poll - last_poll)
+            last_poll = t_poll
+            for key, _ in events:
                 try:
                     self._on_readable(key)
                 except OSError as exc:
@@ -158,41 +181,49 @@ class SimServer:
             now = self._pump()
             if now >= self._next_truth_t:
                 self._publish_truth()
-                self._next_truth_t = now + self.truth_period_s
+                # keep the rate (no drift from late iterations) but never burst to catch up
+                self._next_truth_t = max(self._next_truth_t + self.truth_period_s, now)
 
     def _pump(self) -> float:
-        """Advance the drone to now and send everything due; returns now."""
+        """Advance the drone by at most MAX_CATCHUP_S towards now and send everything due; returns now."""
         now = self.now()
-        for out in self.drone.take_outgoing(now):
+        target = min(now, self.drone.time + MAX_CATCHUP_S)
+        for out in self.drone.take_outgoing(target):
             self._deliver(out.channel, out.data)
         self._flush_clients(now)
         return now
 
+    def _drain(self, sock: socket.socket) -> list[tuple[bytes, tuple, float]]:
+        """Every datagram waiting on sock (up to MAX_DRAIN_DATAGRAMS), stamped with its arrival time."""
+        got = []
+        while len(got) < MAX_DRAIN_DATAGRAMS:
+            try:
+                data, addr = sock.recvfrom(MAX_UDP_BYTES)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:       # keep what was read; the next poll tries again
+                self.counters.socket_errors += 1
+                log.warning("socket error reading %s: %s", sock.getsockname(), exc)
+                break
+            got.append((data, addr, self.now()))
+        return got
+
     def _on_readable(self, key) -> None:
         what = key.data
         if what == "at":
-            for _ in range(16):
-                try:
-                    data, _addr = self._at.recvfrom(MAX_UDP_BYTES)
-                except BlockingIOError:
-                    return
-                self.counters.at_datagrams += 1
-                self.drone.receive_at(data, self.now())
-                # receiving advanced the drone (maybe through a video frame): send what is due now,
-                # so a burst of datagrams never holds back navdata and video
-                self._pump()
+            # read everything first: simulation work (a video frame) between reads would delay the rest
+            datagrams = self._drain(self._at)
+            self.counters.at_datagrams += len(datagrams)
+            self.counters.at_max_drained = max(self.counters.at_max_drained, len(datagrams))
+            for data, _addr, t_arrival in datagrams:
+                self.drone.receive_at(data, t_arrival)
         elif what == "nav":
-            for _ in range(16):
-                try:
-                    data, addr = self._nav.recvfrom(MAX_UDP_BYTES)
-                except BlockingIOError:
-                    return
+            for _data, addr, t_arrival in self._drain(self._nav):
                 self.counters.navdata_inits += 1
                 if addr != self._navdata_addr:
                     log.info("navdata client %s:%d", *addr)
                 self._navdata_addr = addr
-                self.drone.receive_navdata_init(self.now())
-                self._pump()
+                self.drone.receive_navdata_init(t_arrival)
         elif what in ("video-listen", "control-listen"):
             listener = self._video if what == "video-listen" else self._control
             clients = self._video_clients if what == "video-listen" else self._control_clients
