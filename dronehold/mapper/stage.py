@@ -20,7 +20,13 @@ keyframe may arrive after it).
 
 World anchor: map frame = keyframe 1's camera frame; `world_from_map` is the EKF's
 camera pose at keyframe 1's capture time (`geometry.T_world_from_cam` of the
-nearest State), identity when no State is known (offline `dronehold vo`).
+nearest State), identity when no State is known at all (offline `dronehold vo`).
+The States near keyframe 1 are kept while it is held: the second init keyframe
+may come many seconds later (the operator, or the parallax rule, decides when),
+longer than the rolling State history. When States are known but none is near
+keyframe 1 the map goes out without an anchor (`world_from_map` empty) and the
+EKF anchors it at its own pose: an identity anchor would put the map's camera
+at the world origin, looking up, and the filter would jump there.
 
 Map file: with `[mapper] map_file` set, an existing file is loaded at start (sent
 as a reset on the first tick) and the map is saved on `close()`.
@@ -77,12 +83,13 @@ class MapperStage(Stage):
         self.maker = MapMaker(self.camera, settings)
         self.states: deque[State] = deque()
         self.pending_init: Keyframe | None = None
-        self.world_from_map = WorldFromMap()
+        self.init_states: list[State] = []   # States within STATE_MATCH_S of the held init keyframe
+        self.world_from_map: WorldFromMap | None = WorldFromMap()
         self.map_created_t = -math.inf
         self.version = 0
         self.seq = 0
         self.counts = {"keyframes_in": 0, "init_failures": 0, "keyframes_rejected": 0, "global_ba_runs": 0,
-                       "refined_observations": 0}
+                       "refined_observations": 0, "unanchored_maps": 0}
         self.last_ba_rms_px = 0.0
         self.last_keyframe_ms: dict = {}     # CPU ms by step of the last keyframe insertion
         self._send_reset = False
@@ -127,7 +134,8 @@ class MapperStage(Stage):
         return MapUpdate(t=t, seq=self._next_seq(), map_id=m.map_id, version=self.version, reset=d.reset,
                          keyframes=records, keyframe_poses=poses, point_ids=ids.tolist(), point_xyz=xyz.reshape(-1).tolist(),
                          point_keyframe=src.tolist(), point_level=lv.tolist(), point_uv=uv.reshape(-1).tolist(),
-                         removed_point_ids=removed, world_from_map=self.world_from_map.to_list())
+                         removed_point_ids=removed,
+                         world_from_map=self.world_from_map.to_list() if self.world_from_map is not None else [])
 
     # ------------------------------------------------------------------ handle
     def handle(self, msg: Message) -> list[Message]:
@@ -135,6 +143,8 @@ class MapperStage(Stage):
             self.states.append(msg)
             while self.states and self.states[0].t < msg.t - STATE_HISTORY_S:
                 self.states.popleft()
+            if self.pending_init is not None and abs(msg.t - self.pending_init.t) <= STATE_MATCH_S:
+                self.init_states.append(msg)     # late or out-of-order States around keyframe 1
             return []
         if isinstance(msg, OperatorRequest):
             if msg.action == "init_map" and self.maker.initialised and msg.t - self.map_created_t > INIT_REQUEST_GRACE_S:
@@ -148,6 +158,7 @@ class MapperStage(Stage):
             # the tracker abandoned an initialisation: its next init keyframe is a first one
             if msg.source == "tracker" and msg.name in TRACKER_INIT_ABANDONED and self.pending_init is not None:
                 self.pending_init = None
+                self.init_states = []
             return []
         return []
 
@@ -169,6 +180,7 @@ class MapperStage(Stage):
                     self.maker.reset()
                     out.append(self._event(kf.t, "info", "map_reset", "map dropped for re-initialisation"))
                 self.pending_init = kf
+                self.init_states = [s for s in self.states if abs(s.t - kf.t) <= STATE_MATCH_S]
                 out.append(self._event(kf.t, "info", "init_keyframe", "first init keyframe taken: move the camera "
                                        f"~{self.settings.mapper.init_baseline_m * 100:.0f} cm sideways and take the second"))
                 return out
@@ -179,9 +191,15 @@ class MapperStage(Stage):
                 self.counts["init_failures"] += 1
                 return [self._event(kf.t, "error", "init_failed", f"map initialisation failed: {exc}", "warning")]
             self.world_from_map = self._anchor(first.t)
+            self.init_states = []
             self.map_created_t = kf.t
             self.last_ba_rms_px = rep.ba.final_rms_px
             out = [self._update(kf.t, self.maker.take_delta())]
+            if self.world_from_map is None:
+                self.counts["unanchored_maps"] += 1
+                out.append(self._event(kf.t, "info", "map_unanchored",
+                                       f"no EKF state within {STATE_MATCH_S} s of the first init keyframe: "
+                                       "the map goes out without a world anchor (the EKF anchors it)", "warning"))
             out.append(self._event(kf.t, "info", "map_initialised",
                                    f"map initialised with {rep.n_points} points (median parallax {rep.median_parallax_deg:.1f} deg, "
                                    f"{rep.n_inliers}/{rep.n_matches} matches fit)"))
@@ -207,13 +225,15 @@ class MapperStage(Stage):
                             f"keyframe {rep.kf_id} added ({kf.reason}): {rep.n_found} points re-found, {rep.n_new} new; "
                             f"map {len(m.keyframes)} keyframes, {len(m.points)} points")]
 
-    def _anchor(self, t: float) -> WorldFromMap:
-        """The EKF's camera pose at time t as the map's world anchor (identity without States)."""
-        if not self.states:
+    def _anchor(self, t: float) -> WorldFromMap | None:
+        """The EKF's camera pose at time t as the map's world anchor: identity when no
+        State was ever seen (offline), None when none is within STATE_MATCH_S of t."""
+        candidates = [*self.init_states, *self.states]
+        if not candidates:
             return WorldFromMap()
-        best = min(self.states, key=lambda s: abs(s.t - t))
+        best = min(candidates, key=lambda s: abs(s.t - t))
         if abs(best.t - t) > STATE_MATCH_S:
-            return WorldFromMap()
+            return None
         T = T_world_from_cam(np.array([best.x, best.y, best.z]), math.radians(best.roll_deg), math.radians(best.pitch_deg),
                              math.radians(best.yaw_deg), self.settings.camera.offset_m)
         return WorldFromMap(1.0, T[:3, :3], T[:3, 3])
@@ -247,4 +267,4 @@ class MapperStage(Stage):
 
     def close(self) -> None:
         if self.map_path is not None and self.maker.map is not None:
-            save_map(self.map_path, self.maker.map, self.world_from_map)
+            save_map(self.map_path, self.maker.map, self.world_from_map or WorldFromMap())
