@@ -130,7 +130,7 @@ def fast_corners(image: np.ndarray, threshold: int, border: int = CORNER_BORDER_
     kps = det.detect(image, None)
     if not kps:
         return np.zeros((0, 2), np.int32)
-    xy = np.round(np.array([k.pt for k in kps], np.float32)).astype(np.int32)
+    xy = np.round(cv2.KeyPoint_convert(kps).reshape(-1, 2)).astype(np.int32)   # C-level, not a Python loop
     h, w = image.shape
     keep = (xy[:, 0] >= border) & (xy[:, 1] >= border) & (xy[:, 0] < w - border) & (xy[:, 1] < h - border)
     return xy[keep]
