@@ -152,6 +152,10 @@ class SimDrone:
         # None (lockstep) keeps the run deterministic.
         self.wall_clock = None
         self.max_video_lag_s = 0.1
+        # real-time servers set render_async(job, t_capture) -> bool: run job() (render + encode, returns the
+        # PaVE record) off the simulation thread and hand the record back through `deliver_video`; False
+        # means still busy with the previous frame, and this one is skipped. None (lockstep): render inline.
+        self.render_async = None
         self.camera = camera_from_settings_or_file(settings)
         self.video_fps = int(video_fps or settings.drone.video_fps)
         self._frame_number = 0
@@ -427,6 +431,9 @@ class SimDrone:
         w_body = np.array([b.pitch_rate, b.roll_rate, -b.yaw_rate])
         w_cam = R_BODY_FROM_CAM.T @ w_body
         occluded = self._in_window("occlusion", t)
+        if self.render_async is not None:
+            self._capture_async(t, w_cam, occluded)
+            return
         img = self._renderer.render(self.truth_camera_pose(), w_cam, occluded=occluded,
                                     noise_seed=int(self._rng_video.integers(1 << 31)))
         if self._was_video_dropout:
@@ -435,6 +442,29 @@ class SimDrone:
         record = self._encoder.encode(img, self._frame_number, int(round(t * 1000.0)))
         self.counters.video_frames += 1
         self._emit("video", self._latency("video", t, VIDEO_LATENCY_S), record)
+
+    def _capture_async(self, t: float, w_cam: np.ndarray, occluded: bool) -> None:
+        # everything the frame needs is taken now, on the simulation thread; the job touches only the
+        # renderer and the encoder, which nothing else uses while render_async is set
+        pose, seed = self.truth_camera_pose(), int(self._rng_video.integers(1 << 31))
+        frame_number, t_ms, idr = self._frame_number, int(round(t * 1000.0)), self._was_video_dropout
+        renderer, encoder = self._renderer, self._encoder
+
+        def job() -> bytes:
+            img = renderer.render(pose, w_cam, occluded=occluded, noise_seed=seed)
+            if idr:
+                encoder.force_idr()
+            return encoder.encode(img, frame_number, t_ms)
+        if not self.render_async(job, t):
+            self.counters.video_skipped_late += 1      # the previous frame is still being rendered
+            return
+        self._was_video_dropout = False
+
+    def deliver_video(self, record: bytes, t_capture: float) -> None:
+        """A record rendered by `render_async` for the capture at t_capture: queue it with the video
+        latency (a record finished after that goes out at the next `take_outgoing`)."""
+        self.counters.video_frames += 1
+        self._emit("video", self._latency("video", t_capture, VIDEO_LATENCY_S), record)
 
     # ------------------------------------------------------------------ truth
 

@@ -6,7 +6,8 @@
     TCP video_port (5555)    PaVE records to every connected client
     TCP control_port (5559)  config text after AT*CTRL=4 to every connected client
 
-One thread, one `selectors` loop, non-blocking sockets; simulated time is
+One loop thread (one `selectors` loop, non-blocking sockets) plus one thread that
+renders and encodes video frames (`_VideoWorker`); simulated time is
 `time.monotonic()` since start. A video client that does not read is never
 waited for: records it cannot take are dropped for it alone (never half a
 record), and a client whose buffer stays full is disconnected. Garbage on any
@@ -19,8 +20,9 @@ drain the AT and navdata sockets completely (stamping each datagram with its arr
 time before any simulation work), then advance the drone by at most `MAX_CATCHUP_S`
 of simulated time, deliver what is due and publish truth; repeat without sleeping
 while behind. Physics, firmware and navdata always run; a video capture already more
-than `MAX_VIDEO_LAG_S` behind the wall clock is not rendered (counted in
-`SimDrone.counters.video_skipped_late`): video is dropped first. The stop flag is
+than `MAX_VIDEO_LAG_S` behind the wall clock, or due while the previous frame is
+still rendering, is not rendered (counted in `SimDrone.counters.video_skipped_late`):
+video is dropped first, and a render never blocks the loop. The stop flag is
 checked every iteration, so `stop()` (SIGTERM/SIGINT in `sim.cli`) ends `serve`
 within one iteration.
 """
@@ -74,6 +76,61 @@ class ServerCounters:
     loop_max_gap_s: float = 0.0         # longest wall time between two socket polls
 
 
+class _VideoWorker:
+    """One thread rendering and encoding video frames for the loop thread (`SimDrone.render_async`):
+    a render (tens of ms on a loaded machine) then never holds back socket reads, physics, navdata or
+    truth. One frame at a time: a capture while the previous one is still rendering is refused (the
+    drone skips it), so video is what gets dropped when the CPU is short. The renderer and the H.264
+    encoder release the GIL for most of their work."""
+
+    def __init__(self) -> None:
+        self._cv = threading.Condition()
+        self._job = None                  # (job, t_capture) waiting or running
+        self._done: list[tuple[bytes, float]] = []
+        self._closed = False
+        self.errors = 0
+        self._thread = threading.Thread(target=self._run, name="sim-video", daemon=True)
+        self._thread.start()
+
+    def submit(self, job, t_capture: float) -> bool:
+        with self._cv:
+            if self._job is not None or self._closed:
+                return False
+            self._job = (job, t_capture)
+            self._cv.notify()
+            return True
+
+    def take_done(self) -> list[tuple[bytes, float]]:
+        with self._cv:
+            done, self._done = self._done, []
+        return done
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while self._job is None and not self._closed:
+                    self._cv.wait()
+                if self._closed:
+                    return
+                job, t_capture = self._job
+            try:
+                record = job()
+            except Exception:          # a broken frame must not end the video (or the thread)
+                self.errors += 1
+                log.exception("rendering a video frame failed")
+                record = None
+            with self._cv:
+                if record is not None:
+                    self._done.append((record, t_capture))
+                self._job = None
+
+    def close(self, timeout_s: float = 1.0) -> None:
+        with self._cv:
+            self._closed = True
+            self._cv.notify()
+        self._thread.join(timeout_s)
+
+
 @dataclass
 class _TcpClient:
     sock: socket.socket
@@ -97,6 +154,10 @@ class SimServer:
         self._t0 = time.monotonic()
         drone.wall_clock = self.now            # late video captures are skipped (see SimDrone.wall_clock)
         drone.max_video_lag_s = MAX_VIDEO_LAG_S
+        self._video_worker = None
+        if drone.video_enabled:
+            self._video_worker = _VideoWorker()
+            drone.render_async = self._video_worker.submit
         self._stop = threading.Event()
         self.truth_period_s = 1.0 / truth_hz
         self._next_truth_t = 0.0
@@ -188,6 +249,9 @@ class SimServer:
         """Advance the drone by at most MAX_CATCHUP_S towards now and send everything due; returns now."""
         now = self.now()
         target = min(now, self.drone.time + MAX_CATCHUP_S)
+        if self._video_worker is not None:
+            for record, t_capture in self._video_worker.take_done():
+                self.drone.deliver_video(record, t_capture)
         for out in self.drone.take_outgoing(target):
             self._deliver(out.channel, out.data)
         self._flush_clients(now)
@@ -331,6 +395,10 @@ class SimServer:
         self.counters.truth_published += 1
 
     def close(self) -> None:
+        if getattr(self, "_video_worker", None) is not None:
+            self._video_worker.close()
+            self.drone.render_async = None
+            self._video_worker = None
         for clients in (self._video_clients, self._control_clients):
             for fd in list(clients):
                 self._drop_client(clients, fd, "closed by the simulator")
