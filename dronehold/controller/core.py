@@ -83,6 +83,13 @@ class Controller:
             return None
         return t
 
+    def _state_fresh_t(self, state_t: float) -> float:
+        """The host time a State could first exist: its t is the navdata capture time
+        (arrival - delays.navdata_s), so measured from t a state is already that old
+        when its navdata arrives, and stale_state would fire on bus delay of only
+        stale_state_s - navdata_s. The age that is ours is from the arrival on."""
+        return state_t + self.settings.delays.navdata_s
+
     def _advance(self, t: float) -> None:
         self.now = max(self.now, t)
 
@@ -95,13 +102,13 @@ class Controller:
             self.predicted = msg
             if self.control.steer_on == "predicted":
                 self.steer = msg
-                self.failsafes.on_state(produced_t, msg.vision)
+                self.failsafes.on_state(self._state_fresh_t(produced_t), msg.vision)
         elif isinstance(msg, State):
             self._advance(msg.t)
             self.latest = msg
             if self.control.steer_on == "state":
                 self.steer = msg
-                self.failsafes.on_state(msg.t, msg.vision)
+                self.failsafes.on_state(self._state_fresh_t(msg.t), msg.vision)
         elif isinstance(msg, Navdata):
             self._advance(msg.t_arrival)
             self.ctrl_major = msg.ctrl_state >> 16
