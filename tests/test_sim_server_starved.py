@@ -83,6 +83,7 @@ def run_starved(tmp_dir: Path, *, slow_render_s: float | None, duration_s: float
         for dg in at.pack_datagrams([enc.config("general:navdata_demo", "FALSE")]):
             cmd.sendto(dg, ("127.0.0.1", srv.ports["at"]))
         video = socket.create_connection(("127.0.0.1", srv.ports["video"]), timeout=0.2)
+        ctl = socket.create_connection(("127.0.0.1", srv.ports["control"]), timeout=0.2)
         # full-mode navdata flowing: start measuring from here
         end = time.monotonic() + 10.0
         while time.monotonic() < end:
@@ -92,6 +93,7 @@ def run_starved(tmp_dir: Path, *, slow_render_s: float | None, duration_s: float
             except socket.timeout:
                 pass
         counts = {"navdata": 0, "video": 0}
+        config = {"text": b"", "t_done": None}
         stop_readers = threading.Event()
 
         def read_navdata():
@@ -109,8 +111,17 @@ def run_starved(tmp_dir: Path, *, slow_render_s: float | None, duration_s: float
                     counts["video"] += len(framer.feed(video.recv(65536)))
                 except socket.timeout:
                     pass
+        def read_config():          # the TCP 5559 dump after AT*CTRL=4, ending in a NUL
+            while not stop_readers.is_set() and config["t_done"] is None:
+                try:
+                    config["text"] += ctl.recv(65536)
+                except socket.timeout:
+                    continue
+                if config["text"].endswith(b"\0"):
+                    config["t_done"] = time.monotonic()
         readers = [threading.Thread(target=read_navdata, daemon=True),
-                   threading.Thread(target=read_video, daemon=True)]
+                   threading.Thread(target=read_video, daemon=True),
+                   threading.Thread(target=read_config, daemon=True)]
         skipped0, frames0 = drone.counters.video_skipped_late, drone.counters.video_frames
         truth0 = srv.counters.truth_published
         for r in readers:
@@ -121,7 +132,11 @@ def run_starved(tmp_dir: Path, *, slow_render_s: float | None, duration_s: float
             due = t_start + 0.03 * k
             while time.monotonic() < due:
                 time.sleep(max(0.0, min(0.005, due - time.monotonic())))
-            dg = at.pack_datagrams([enc.pcmd(1, 0.0, 0.0, 0.0, 0.0)])[0]
+            commands = [enc.pcmd(1, 0.0, 0.0, 0.0, 0.0)]
+            if k == 10:
+                commands.append(enc.ctrl(at.CTRL_GET_CONFIG))
+                t_config_asked = time.monotonic()
+            dg = at.pack_datagrams(commands)[0]
             sent[dg] = time.monotonic()
             cmd.sendto(dg, ("127.0.0.1", srv.ports["at"]))
         time.sleep(0.3)             # let the last ones arrive
@@ -141,6 +156,7 @@ def run_starved(tmp_dir: Path, *, slow_render_s: float | None, duration_s: float
         cmd.close()
         if video is not None:
             video.close()
+            ctl.close()
     delays = [arrivals[dg] - t for dg, t in sent.items() if dg in arrivals]
     rows = [json.loads(line) for line in truth_file.read_text().splitlines()]
     truth_gaps = [b["t"] - a["t"] for a, b in zip(rows, rows[1:])]
@@ -153,6 +169,8 @@ def run_starved(tmp_dir: Path, *, slow_render_s: float | None, duration_s: float
             "truth_hz": truth / window_s, "truth_max_gap_s": max(truth_gaps),
             "loop_max_gap_ms": 1e3 * srv.counters.loop_max_gap_s,
             "sim_lag_at_end_ms": 1e3 * (srv.now() - drone.time),
+            "config_text": config["text"],
+            "config_ms": None if config["t_done"] is None else 1e3 * (config["t_done"] - t_config_asked),
             "cpu_pct": 100.0 * ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / window_s}
 
 
@@ -171,6 +189,10 @@ def test_starved_server_keeps_at_navdata_and_truth_on_time_and_drops_video(tmp_p
     assert r["video_skipped_late"] >= 20, r
     assert r["video_fps_delivered"] >= 3, r
     assert r["sim_lag_at_end_ms"] < 200, r
+    # the config read-back on TCP 5559 works while starved
+    text = r.pop("config_text")
+    assert r["config_ms"] is not None and text.endswith(b"\0"), r
+    assert b"general:navdata_demo = FALSE" in text and b"control:euler_angle_max = " in text
 
 
 def _start_sim(extra_code: str, *args: str) -> subprocess.Popen:
@@ -234,5 +256,6 @@ if __name__ == "__main__":
     for slow in (None, SLOW_RENDER_S):
         with tempfile.TemporaryDirectory() as d:
             fig = run_starved(Path(d), slow_render_s=slow, duration_s=float(os.environ.get("DURATION_S", "6")))
+        fig.pop("config_text")
         print(f"slow_render_s={slow}: " + ", ".join(f"{k}={v:.1f}" if isinstance(v, float) else f"{k}={v}"
                                                      for k, v in fig.items()), flush=True)
