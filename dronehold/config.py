@@ -195,6 +195,7 @@ class ControlSettings:
 class FailsafeSettings:
     stale_state_s: float = setting(0.15, min=0.02, max=2.0, doc="no fresh state for this long -> hover command")
     vision_coast_s: float = setting(1.0, min=0.0, max=30.0, doc="vision lost in HOLD: hold on the filter for this long, then hover")
+    dead_reckoning_s: float = setting(5.0, min=0.0, max=60.0, doc="HOLD/GOTO before vision was ever good (no map yet, e.g. the init move): navdata-only steering for this long, then hover")
     link_lost_s: float = setting(0.5, min=0.05, max=10.0, doc="navdata silent for this long -> link lost -> hover")
     link_lost_land_s: float = setting(5.0, min=0.5, max=120.0, doc="link lost for this long -> land")
     low_battery_pct: int = setting(15, min=0, max=100, doc="land below this battery level")

@@ -267,14 +267,16 @@ def test_vision_lost_in_hold_coasts_then_hovers_then_resumes():
     assert commands(out)[-1].kind == "move" and commands(out)[-1].mode == "HOLD"
 
 
-def test_no_vision_failsafe_before_vision_was_ever_good():
+def test_longer_dead_reckoning_before_vision_was_ever_good():
     # before the first map the filter runs on navdata only; the seed's init move is flown that way
     f = Flight()
     f.run(0.1, state={"vision": "lost"})
     f.feed(req(f.t, "goto", x=0.1, y=0.0))
     out = f.run(2.0, state={"vision": "lost"})
-    assert not [m for m in out if isinstance(m, Event) and m.kind == "failsafe"]
+    assert [(m.name, m.active) for m in out if isinstance(m, Event) and m.kind == "failsafe"] == [("vision_coast", True)]
     assert commands(out)[-1].kind == "move"
+    out = f.run(3.5, state={"vision": "lost"})     # past dead_reckoning_s = 5 s: no runaway on navdata alone
+    assert failsafe_events(out, "vision_lost")[0].active and commands(out)[-1].kind == "hover"
 
 
 def test_link_lost_hovers_then_lands():

@@ -5,9 +5,9 @@ times of states, navdata, heartbeats and the vision quality, and evaluated once
 per command period. Each failsafe is a named condition with an action:
 
   stale_state     no fresh state for failsafe.stale_state_s (steering modes) -> hover
-  vision_coast    vision lost in HOLD/GOTO (armed once vision was good: before
-                  the first map the filter is navdata-only by design): keep
-                  steering on the filter's dead reckoning for failsafe.vision_coast_s ...
+  vision_coast    vision lost in HOLD/GOTO: keep steering on the filter's dead
+                  reckoning for failsafe.vision_coast_s (failsafe.dead_reckoning_s
+                  before vision was ever good: the seed's init move flies that way) ...
   vision_lost     ... then hover until vision returns; HOLD then resumes
   link_lost       navdata silent for failsafe.link_lost_s -> hover
   link_lost_land  ... still silent after failsafe.link_lost_land_s -> land
@@ -91,13 +91,19 @@ class Failsafes:
         s, on = self.s, {}
         if mode in STATE_MODES and self.last_state_t is not None and now - self.last_state_t > s.stale_state_s:
             on["stale_state"] = f"no state for {now - self.last_state_t:.3f} s (> {s.stale_state_s} s)"
-        if mode in STEERING_MODES and not self.vision_ok and self.vision_good_t is not None:
+        if mode in STEERING_MODES and not self.vision_ok and self.last_state_t is not None:
             # coast from the later of: vision last usable, the steering mode entered.
             # Before vision was ever usable (no map yet) the filter is navdata-only by
-            # design — the seed's init move of ~10 cm is flown that way — so not armed.
-            lost_s = now - max(self.vision_good_t, mode_entered_t)
-            if lost_s > s.vision_coast_s:
-                on["vision_lost"] = f"vision lost for {lost_s:.2f} s (> coast {s.vision_coast_s} s)"
+            # design — the seed's ~10 cm init move is flown that way — so the allowance
+            # is the longer dead_reckoning_s; past it, a HOLD on navdata alone would
+            # fly off on the optical flow's bias (metres in the corridor scene).
+            if self.vision_good_t is None:
+                since, allowance = mode_entered_t, s.dead_reckoning_s
+            else:
+                since, allowance = max(self.vision_good_t, mode_entered_t), s.vision_coast_s
+            lost_s = now - since
+            if lost_s > allowance:
+                on["vision_lost"] = f"vision lost for {lost_s:.2f} s (> {allowance} s without it)"
             else:
                 on["vision_coast"] = f"vision lost {lost_s:.2f} s ago, coasting on the filter"
         if self.last_navdata_t is not None:
