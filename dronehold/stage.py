@@ -16,9 +16,11 @@ from `handle`, counts it (Heartbeat.dropped) and goes on.
 
 from __future__ import annotations
 
+import importlib
 from typing import ClassVar
 
 from dronehold.config import Settings
+from dronehold.errors import DroneholdError
 from dronehold.messages import Message
 
 
@@ -44,3 +46,13 @@ class Stage:
 
     def close(self) -> None:
         """Release resources; save what must survive (e.g. the map)."""
+
+
+def load_class(path: str) -> type:
+    """'package.module:Class' -> the class, with a clear error if it is missing
+    (both runtimes build their stages from such paths)."""
+    module, _, name = path.partition(":")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as exc:
+        raise DroneholdError(f"cannot load {path}: {exc}") from None

@@ -73,15 +73,22 @@ def _poses(result) -> list[tuple]:
 import pytest  # noqa: E402
 
 
-@pytest.mark.slow
-def test_simulated_flight_recorded_and_replayed_twice_is_deterministic(tmp_path):
+@pytest.fixture(scope="module")
+def recorded_flight(tmp_path_factory):
+    """A simulated flight (take off, the seed's map initialisation, 3 s HOLD) recorded in lockstep."""
     from dronehold.recorder.bench import record_flight
-    from dronehold.recorder.replay import replay_lockstep
-    from dronehold.recorder.logtool import summarise
+    path = tmp_path_factory.mktemp("flight") / "flight.mcap"
+    rec = record_flight(config.Settings(), path, hold_s=3.0)
+    return path, rec
 
+
+@pytest.mark.slow
+def test_simulated_flight_recorded_and_replayed_twice_is_deterministic(recorded_flight):
+    from dronehold.recorder.logtool import summarise
+    from dronehold.recorder.replay import replay_lockstep
+
+    path, rec = recorded_flight
     settings = config.Settings()
-    path = tmp_path / "flight.mcap"
-    rec = record_flight(settings, path, hold_s=3.0)
     info = summarise(path)
     assert info["complete"] and info["link_channels"]["navdata"] > 100 * rec["sim_s"]
     assert info["messages"]["operator_request"] >= 3          # takeoff, init_map, hold
@@ -92,3 +99,37 @@ def test_simulated_flight_recorded_and_replayed_twice_is_deterministic(tmp_path)
     assert _poses(first) == _poses(second)
     # the replayed pipeline sees the same flight: it initialises a map and tracks
     assert any(q == "good" for _, q, _ in _poses(first))
+
+
+@pytest.mark.slow
+def test_process_runtime_replay_at_real_time_gives_the_same_poses(recorded_flight, tmp_path):
+    """The daemon (one process per stage) replays the recording at real time; its
+    recorder captures the poses computed now, which match the lockstep replay's
+    frame by frame after a similarity alignment (the map is rebuilt, so its gauge may differ)."""
+    from dronehold.mapper.align import umeyama_sim3
+    from dronehold.recorder.mcapfile import read_messages
+    from dronehold.recorder.replay import replay_lockstep
+
+    path, rec = recorded_flight
+    settings = config.Settings()
+    lock = {p.frame_number: p for p in replay_lockstep(path, settings, show_progress=False)["_computed"]["visual_pose"]
+            if p.quality == "good"}
+    out_dir = tmp_path / "rec"
+    r = subprocess.run([sys.executable, "-m", "dronehold", "daemon", "--replay", str(path), "--slowdown", "1",
+                        "--seconds", str(rec["sim_s"] + 12.0),
+                        "--set", f'runtime.runtime_dir="{tmp_path / "run"}"',
+                        "--set", f'recorder.directory="{out_dir}"'],
+                       capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr[-3000:]
+    files = list(out_dir.glob("*.mcap"))
+    assert len(files) == 1, r.stderr[-2000:]
+    proc = {p.frame_number: p for p in read_messages(files[0], topics=["visual_pose"]) if p.quality == "good"}
+    common = sorted(set(lock) & set(proc))
+    assert len(common) > 0.5 * len(lock), (len(common), len(lock), len(proc))
+    A = np.array([np.array(proc[k].T_map_from_cam).reshape(4, 4)[:3, 3] for k in common])
+    B = np.array([np.array(lock[k].T_map_from_cam).reshape(4, 4)[:3, 3] for k in common])
+    s, R, t = umeyama_sim3(A, B)
+    err = np.linalg.norm((s * A @ R.T + t) - B, axis=1)
+    print(f"process vs lockstep replay: {len(common)} common good frames of {len(lock)}, "
+          f"position difference median {np.median(err) * 100:.2f} cm, p95 {np.percentile(err, 95) * 100:.2f} cm")
+    assert np.median(err) < 0.02

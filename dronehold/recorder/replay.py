@@ -35,6 +35,7 @@ from dronehold.recorder.mcapfile import RecordingError, read_messages
 log = logging.getLogger(__name__)
 
 INBOUND_CHANNELS = ("navdata", "video")
+PIPELINE_WAIT_S = 20.0     # process replay: longest wait for the stages to come up
 
 
 @dataclass(frozen=True)
@@ -146,22 +147,38 @@ class ReplayLinkIO:
         self._thread: threading.Thread | None = None
         self.sent = 0
         self.finished = threading.Event()
+        self._pipeline_up = threading.Event()
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="replay-link", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
+        # start when the pipeline answers (the first command reaches the link), so the
+        # stages still starting up do not miss the beginning of the flight
+        if not self._pipeline_up.wait(PIPELINE_WAIT_S):
+            log.warning("replay: no command from the pipeline after %.0f s; replaying anyway", PIPELINE_WAIT_S)
+        log.info("replay: %d records over %.1f s at real time x %g", len(self.recording.inbound),
+                 self.recording.t_last - self.recording.t_first, self.slowdown)
         start_wall = time.monotonic()
         first = self.recording.t_first
         next_send = start_wall
+        # the operator's requests of the flight go onto the bus at their times too
+        # (init_map, keyframe, hold ...), so the replayed pipeline builds its map as the flight did
+        requests = sorted(self.recording.requests, key=lambda r: r.t)
+        ri = 0
         for p in self.recording.inbound:
+            while ri < len(requests) and requests[ri].t <= p.t_deliver:
+                with self._lock:
+                    self._out.append(requests[ri].replace(t=start_wall + (requests[ri].t - first) * self.slowdown))
+                ri += 1
             due = start_wall + (p.t_deliver - first) * self.slowdown
             while not self._stop.is_set():
                 now = time.monotonic()
                 if now >= next_send:
                     # the pipeline's commands go nowhere, but the core's send loop runs as live
-                    self.sent += len(self.core.datagrams_due(now))
+                    with self._lock:
+                        self.sent += len(self.core.datagrams_due(now))
                     next_send += self.settings.link.send_period_s
                 wait = min(due, next_send) - now
                 if wait <= 0 and now >= due:
@@ -170,9 +187,9 @@ class ReplayLinkIO:
             if self._stop.is_set():
                 return
             now = time.monotonic()
-            msgs = self.core.on_navdata(p.data, now) if p.channel == "navdata" else self.core.on_video(p.data, now)
             with self._lock:
-                self._out.extend(msgs)
+                feed = self.core.on_navdata if p.channel == "navdata" else self.core.on_video
+                self._out.extend(feed(p.data, now))
                 self._out.extend(self.core.drain_outputs())
         self.finished.set()
 
@@ -193,7 +210,11 @@ class ReplayLinkIO:
             time.sleep(min(0.002, timeout_s))
 
     def submit(self, msg: m.Message) -> None:
-        self.core.on_message(msg)
+        if not isinstance(msg, (m.Command, m.OperatorRequest)):
+            return
+        self._pipeline_up.set()
+        with self._lock:
+            self._out.extend(self.core.on_message(msg, now=time.monotonic()))
 
     def stats(self) -> dict:
         s = dict(self.core.stats())

@@ -14,6 +14,7 @@ with one clear line (DroneholdError, printed by the CLI).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import logging
 import tomllib
@@ -83,8 +84,13 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--stages", default="", help="comma-separated subset of stages to run (default all)")
     ap.add_argument("--join", default="", metavar="STAGE", help="run only STAGE in the foreground, connected to the configured (tcp) bus")
     ap.add_argument("--seconds", type=float, default=0.0, help="stop (landing first) after this many seconds")
+    ap.add_argument("--replay", default="", metavar="FILE", help="feed a recording to the pipeline instead of a drone")
+    ap.add_argument("--slowdown", type=float, default=0.0, help="with --replay: real time x N (default [application] slowdown_times)")
     args = ap.parse_args(argv)
     settings = apply_overrides(config.load(args.config), args.set)
+    if args.replay:
+        from dronehold.recorder.replay import load_recording
+        load_recording(args.replay)   # a clear error now rather than in the link process
     if args.join:
         if args.join not in STAGE_CLASSES:
             raise ConfigError(f"--join: unknown stage {args.join!r}")
@@ -92,7 +98,11 @@ def main(argv: list[str]) -> int:
         return 0
     from dronehold.runtime.supervisor import Supervisor
     only = [s.strip() for s in args.stages.split(",") if s.strip()] or None
-    sup = Supervisor(settings, stage_specs(settings, only))
+    specs = stage_specs(settings, only)
+    if args.replay:
+        specs = [dataclasses.replace(s, replay_file=str(args.replay), replay_slowdown=args.slowdown)
+                 if s.runner == "link" else s for s in specs]
+    sup = Supervisor(settings, specs)
     sup.install_signals()
     sup.start()
     eps = sup.endpoints

@@ -28,7 +28,6 @@ is the figure worth reporting.
 from __future__ import annotations
 
 import heapq
-import importlib
 import inspect
 import logging
 import time
@@ -38,7 +37,7 @@ from typing import Any, Callable, Iterable
 from dronehold.config import Settings
 from dronehold.errors import DroneholdError
 from dronehold.messages import Frame, Heartbeat, Message, OperatorReply, OperatorRequest, Truth
-from dronehold.stage import Stage
+from dronehold.stage import Stage, load_class
 
 log = logging.getLogger(__name__)
 
@@ -51,15 +50,6 @@ DEFAULT_STAGES = (
     "dronehold.api.stage:ApiStage",
 )
 LINK_CORE = "dronehold.link.core:LinkCore"
-
-
-def load_class(path: str) -> type:
-    """'package.module:Class' -> the class, with a clear error if it is missing."""
-    module, _, name = path.partition(":")
-    try:
-        return getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError) as exc:
-        raise DroneholdError(f"lockstep: cannot load {path}: {exc}") from None
 
 
 class _StageSlot:

@@ -32,7 +32,6 @@ when their parent is gone.
 from __future__ import annotations
 
 import bisect
-import importlib
 import logging
 import os
 import resource
@@ -49,6 +48,7 @@ from dronehold.errors import DroneholdError, MessageError
 from dronehold.messages import (Command, Event, Frame, Heartbeat, Keyframe, LinkBytes, MapUpdate, Message, Navdata,
                                 OperatorRequest, PredictedState, State, VisualPose)
 from dronehold.runtime import bus as busmod
+from dronehold.stage import load_class
 
 log = logging.getLogger(__name__)
 
@@ -73,19 +73,13 @@ class StageSpec:
     name: str
     target: str                  # "module:Class"
     runner: str = "stage"        # "stage" | "link" | "api"
+    replay_file: str = ""        # link only: feed this recording instead of talking to a drone
+    replay_slowdown: float = 0.0  # with replay_file: real time x this (0 = [application] slowdown_times)
 
     @classmethod
     def for_name(cls, name: str, target: str | None = None) -> "StageSpec":
         runner = "link" if name == "link" else "api" if name == "api" else "stage"
         return cls(name, target or STAGE_CLASSES[name], runner)
-
-
-def load_class(target: str) -> type:
-    module, _, attr = target.partition(":")
-    try:
-        return getattr(importlib.import_module(module), attr)
-    except (ImportError, AttributeError) as exc:
-        raise DroneholdError(f"cannot load stage class {target}: {exc}") from None
 
 
 class _Stop:
@@ -365,9 +359,13 @@ def _setup_logging(name: str) -> None:
 
 def build_runner(spec: StageSpec, settings: Settings, endpoints: dict[str, str]) -> StageRunner:
     if spec.runner == "link":
-        from dronehold.link.io import LinkIO
         core = load_class(spec.target)(settings)
-        io = LinkIO(settings, core)
+        if spec.replay_file:
+            from dronehold.recorder.replay import ReplayLinkIO
+            io = ReplayLinkIO(settings, core, spec.replay_file, spec.replay_slowdown or None)
+        else:
+            from dronehold.link.io import LinkIO
+            io = LinkIO(settings, core)
         io.start()
         return LinkRunner(spec.name, io, core, settings, endpoints)
     stage = load_class(spec.target)(settings)
