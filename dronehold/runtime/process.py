@@ -352,9 +352,8 @@ class LinkRunner(StageRunner):
 
 
 def _setup_logging(name: str) -> None:
-    root = logging.getLogger()
-    if not root.handlers:
-        logging.basicConfig(level=logging.INFO, format=f"%(asctime)s %(levelname)s [{name}] %(name)s: %(message)s")
+    from dronehold import logs
+    logs.setup(name)
 
 
 def build_runner(spec: StageSpec, settings: Settings, endpoints: dict[str, str]) -> StageRunner:
