@@ -6,6 +6,12 @@ for latency accounting), OperatorRequest, Event (the supervisor's stage-down
 reports), Heartbeat (stage watchdog). Outputs: Command (to the link and the
 EKF's command queue), Event (mode changes, failsafes on/off, refused requests).
 `tick` runs at 50 Hz so the failsafe timers fire even when no state arrives.
+
+States, predicted states and visual poses are latest-only inputs (a CONFLATE
+socket each in the process runtime): the controller needs only the newest, and
+after a stall (a loaded machine) an ordinary queue made it steer its next
+command on the oldest queued state — up to a few hundred ms old — since a
+command is made on the first state that finds one due.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from dronehold.stage import Stage
 class ControllerStage(Stage):
     name: ClassVar[str] = "controller"
     inputs = (PredictedState, State, Navdata, VisualPose, OperatorRequest, Event, Heartbeat)
+    latest_only = (PredictedState, State, VisualPose)
     tick_hz: ClassVar[float] = 50.0
 
     def __init__(self, settings: Settings) -> None:
