@@ -253,6 +253,10 @@ def status_line(tel: Telemetry, truth: dict | None = None) -> str:
     return line
 
 
+INIT_PUSHES = 3          # sideways pushes of ~10 cm each at most while waiting for the map
+INIT_WAIT_S = 2.0        # wait this long for the map after each push
+
+
 def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] = print,
                 truth: Truth | None = None) -> dict:
     """Take off, initialise the map, HOLD for hold_s, land. Returns figures:
@@ -270,10 +274,19 @@ def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] 
     time.sleep(2.0)                           # let the climb settle
     say("initialise the map (first keyframe; the tracker picks the second by parallax)")
     client.call("init_map", timeout_s=2.0)
-    for i in range(6):                        # drift sideways a little: parallax for the second keyframe
-        client.call("teleop", timeout_s=1.0, roll=0.15 if (i // 3) % 2 == 0 else -0.15)
-        time.sleep(0.15)
-    tel = wait_for(client, lambda t: t.map_points > 0, 8.0, event)
+    # drift sideways (push right, brake) until the tracker has the parallax for the
+    # second keyframe: one push was often too little, and the map then came many
+    # seconds later, in HOLD, after a long navdata-only drift
+    tel = None
+    for _push in range(INIT_PUSHES):
+        for i in range(7):                    # ~0.6 s right, ~0.45 s braking
+            client.call("teleop", timeout_s=1.0, roll=0.15 if i < 4 else -0.15)
+            time.sleep(0.15)
+        tel = wait_for(client, lambda t: t.map_points > 0, INIT_WAIT_S, event)
+        if tel is not None:
+            break
+    if tel is None:
+        tel = wait_for(client, lambda t: t.map_points > 0, 4.0, event)
     say(f"map: {tel.map_points} points, {tel.keyframes} keyframes" if tel else "no map yet: holding on navdata + EKF only")
     time.sleep(0.5)
     say("HOLD")
