@@ -51,9 +51,9 @@ VIDEO_CLIENT_STALL_S = 5.0               # buffer full this long: disconnect the
 MAX_VIDEO_CLIENTS = 8
 MAX_CONTROL_CLIENTS = 8
 LOOP_PERIOD_S = 0.002
-# a capture this far behind the wall clock is skipped: rendering it would hold physics, navdata and the
-# sockets back by a render time on top of the lag (navdata has 20-40 ms of latency to absorb it)
-MAX_VIDEO_LAG_S = 0.03
+# a capture this far behind the wall clock is late: rendered and encoded (15-60 ms on a loaded machine) it
+# would miss its delivery 100-150 ms after capture; skipped, its CPU goes to the physics catch-up instead
+MAX_VIDEO_LAG_S = 0.05
 MAX_CATCHUP_S = 0.01                     # simulated time advanced per loop iteration while behind
 MAX_DRAIN_DATAGRAMS = 4096               # per socket per iteration: bounds one iteration under a flood
 
