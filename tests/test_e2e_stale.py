@@ -46,3 +46,18 @@ def test_stale_state_counts_from_the_navdata_arrival():
     assert fired_at is not None
     # not before stale_state_s after the arrival (counted from t it fired ~navdata_s earlier)
     assert last_state_arrival + stale_s <= fired_at <= last_state_arrival + stale_s + 0.03
+
+
+def test_command_state_t_is_the_capture_time_of_the_navdata_behind_it():
+    st = ControllerStage(SETTINGS)
+    cmds = []
+    for k in range(20):
+        t = round(0.01 * (k + 1), 6)
+        st.handle(_nav(t))
+        cmds += [m for m in st.handle(_predicted(t)) if m.TYPE == "command"]
+        st.tick(t)
+    assert cmds
+    for c in cmds:
+        # a navdata captured at state_t arrived at state_t + navdata_s, before the command
+        assert c.state_t + NAV_DELAY_S <= c.t + 1e-9
+        assert abs(round((c.state_t + NAV_DELAY_S) / 0.01) * 0.01 - (c.state_t + NAV_DELAY_S)) < 1e-6

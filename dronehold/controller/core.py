@@ -211,8 +211,12 @@ class Controller:
         self.commands += 1
         target = self.mode.target()
         s = self.steer
+        # state_t: the filter time the state was computed at (for a PredictedState its
+        # navdata's capture time, not t = that + horizon), so the link's latency meter
+        # finds the navdata behind the command and not a newer one
+        state_t = 0.0 if s is None else s.t - s.horizon_s if isinstance(s, PredictedState) else s.t
         return Command(t=self.now, seq=self.seq, kind=kind, roll=roll, pitch=pitch, gaz=gaz, yaw=yaw,
-                       mode=self.mode.name, cause=cause, state_t=s.t if s else 0.0,
+                       mode=self.mode.name, cause=cause, state_t=state_t,
                        frame_t_arrival=self.frame_t_arrival, target=target.as_list() if target else [])
 
     # ---------------------------------------------------------------------- step
