@@ -35,8 +35,19 @@ def server():
     srv.close()
 
 
+_open_udp: list[socket.socket] = []
+
+
+@pytest.fixture(autouse=True)
+def _close_udp():
+    yield
+    while _open_udp:
+        _open_udp.pop().close()
+
+
 def _udp():
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    _open_udp.append(s)      # closed after the test (no ResourceWarning under -W error)
     s.bind(("127.0.0.1", 0))
     s.settimeout(2.0)
     return s
