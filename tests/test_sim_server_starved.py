@@ -9,6 +9,7 @@ script: `python3 tests/test_sim_server_starved.py`)."""
 import json
 import os
 import re
+import select
 import signal
 import socket
 import statistics
@@ -201,6 +202,11 @@ def _start_sim(extra_code: str, *args: str) -> subprocess.Popen:
     p = subprocess.Popen([sys.executable, "-c", code, "--at-port", "0", "--navdata-port", "0", "--video-port", "0",
                           "--control-port", "0", "--fps", "30", *args],
                          cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ready, _, _ = select.select([p.stdout], [], [], 60.0)     # a start-up that hangs fails, not hangs
+    if not ready:
+        p.kill()
+        p.wait()
+        pytest.fail("dronehold sim printed nothing within 60 s")
     line = p.stdout.readline()
     assert "listening on" in line, (line, p.stderr.read() if p.poll() is not None else "")
     return p
@@ -242,13 +248,18 @@ def test_a_signal_stops_the_sim_within_2_s_while_rendering_is_slow(signum):
 
 @pytest.mark.slow
 def test_seconds_is_honoured_while_rendering_is_slow():
-    t0 = time.monotonic()
     p = _start_sim(SLOW_RENDERER, "--seconds", "1.5")
-    rc = p.wait(10)
+    t0 = time.monotonic()            # it prints "listening" just before serving (start-up is not timed)
+    try:
+        rc = p.wait(10)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
     took = time.monotonic() - t0
     p.stdout.close()
     p.stderr.close()
-    assert rc == 0 and took < 1.5 + 2.0 + 3.0, took     # + start-up of a Python process with cv2/av
+    assert rc == 0 and took < 1.5 + 2.0, took
 
 
 if __name__ == "__main__":
