@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from dronehold import config
+from dronehold.recorder.logtool import summarise
 from dronehold.recorder.replay import replay_lockstep
 from dronehold.recorder.report import print_mapping
 from dronehold.recorder.stage import RecorderStage
@@ -28,10 +29,11 @@ def record_flight(settings: config.Settings, path: Path, hold_s: float, seed: in
     trace = bench_hold.fly(settings, config.SCENES_DIR / "room.toml", bench_hold.PROFILES["calm"], "dronehold",
                            seed, push_m=0.0, push_dir_deg=90.0, duration_s=hold_s,
                            stages=[*DEFAULT_STAGES, recorder])
-    info = recorder.info()
-    recorder.close()
-    rec_cpu = trace.compute.get("recorder", {})
-    return {"sim_s": trace.sim_s, "messages": info["messages"], "recorder_compute": rec_cpu,
+    recorder.close()           # fly() closed it already; closing twice is harmless
+    messages = sum(summarise(path)["messages"].values())
+    frames = trace.compute.get("pipeline", {}).get("frames", 0)
+    rec_cpu_ms = trace.compute.get("recorder", {}).get("cpu_ms_per_frame", float("nan")) * frames
+    return {"sim_s": trace.sim_s, "messages": messages, "recorder_cpu_ms": rec_cpu_ms,
             "file_mb": path.stat().st_size / 1e6}
 
 
@@ -49,7 +51,7 @@ def main(argv: list[str]) -> int:
         rep = replay_lockstep(path, settings, show_progress=not args.json)
         rep.pop("_computed")
         replay_wall = time.perf_counter() - wall0
-    total_ms = rec["recorder_compute"].get("total_ms", float("nan"))
+    total_ms = rec["recorder_cpu_ms"]
     out = {
         "flight_s": round(rec["sim_s"], 2),
         "messages_recorded": rec["messages"],
@@ -60,6 +62,7 @@ def main(argv: list[str]) -> int:
         "replay_wall_s": round(replay_wall, 2),
         "replay_speed_x_realtime": round(rep["duration_s"] / replay_wall, 2),
         "replay_commands_computed": rep["computed"].get("command", 0),
+        "replay_cpu_ms_per_frame": rep["cpu_ms_per_frame"],
     }
     print_mapping(out, args.json)
     return 0

@@ -257,6 +257,8 @@ def replay_lockstep(path: str | Path, settings: config.Settings, show_progress: 
     if show_progress:
         sys.stderr.write("\n")
     wall = time.perf_counter() - wall0
+    compute = runtime.compute_stats()
+    runtime.close()
     duration = source.t_end - 0.0
     return {
         "file": str(path),
@@ -269,6 +271,7 @@ def replay_lockstep(path: str | Path, settings: config.Settings, show_progress: 
         "recorded": {k: len(v) for k, v in rec.outputs.items()},
         "at_datagrams_now": len(source.at_received),
         "at_datagrams_recorded": len(rec.at_sent),
+        "cpu_ms_per_frame": {k: round(v.get("cpu_ms_per_frame", 0.0), 2) for k, v in compute.items()},
         "_computed": computed,
     }
 
