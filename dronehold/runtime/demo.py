@@ -253,8 +253,10 @@ def status_line(tel: Telemetry, truth: dict | None = None) -> str:
     return line
 
 
-INIT_PUSHES = 3          # sideways pushes of ~10 cm each at most while waiting for the map
-INIT_WAIT_S = 2.0        # wait this long for the map after each push
+INIT_ATTEMPTS = 3        # map initialisations tried before holding on navdata alone
+INIT_STEP_M = 0.15       # sideways move between the two init keyframes (the seed: ~10 cm)
+INIT_MOVE_S = 6.0        # longest wait for that move
+INIT_WAIT_S = 5.0        # wait this long for the map to track after the second keyframe
 
 
 def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] = print,
@@ -272,22 +274,30 @@ def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] 
     if wait_for(client, lambda t: t.flight_state in FLYING, 20.0, event) is None:
         raise DroneholdError("the drone did not take off within 20 s")
     time.sleep(2.0)                           # let the climb settle
-    say("initialise the map (first keyframe; the tracker picks the second by parallax)")
-    client.call("init_map", timeout_s=2.0)
-    # drift sideways (push right, brake) until the tracker has the parallax for the
-    # second keyframe: one push was often too little, and the map then came many
-    # seconds later, in HOLD, after a long navdata-only drift
+    # the seed's initialisation: first keyframe, fly ~15 cm sideways, second keyframe;
+    # retried from where the drone is (alternating right and left) if the mapper refuses.
+    # HOLD only once the map tracks: a hold point set on navdata dead reckoning drifts,
+    # and the drone would fly to that drifted point when vision arrives.
     tel = None
-    for _push in range(INIT_PUSHES):
-        for i in range(7):                    # ~0.6 s right, ~0.45 s braking
-            client.call("teleop", timeout_s=1.0, roll=0.15 if i < 4 else -0.15)
-            time.sleep(0.15)
-        tel = wait_for(client, lambda t: t.map_points > 0, INIT_WAIT_S, event)
+    for attempt in range(INIT_ATTEMPTS):
+        here = wait_for(client, lambda t: bool(t.state), 5.0, event)
+        if here is None:
+            raise DroneholdError("no state estimate from the daemon")
+        st = here.state
+        step = INIT_STEP_M if attempt % 2 == 0 else -INIT_STEP_M
+        say(f"initialise the map: keyframe, {step * 100:+.0f} cm sideways, keyframe (attempt {attempt + 1})")
+        client.call("init_map", timeout_s=2.0)
+        target_x = st["x"] + step * math.cos(math.radians(st["yaw_deg"]))
+        target_y = st["y"] - step * math.sin(math.radians(st["yaw_deg"]))
+        client.call("goto", timeout_s=2.0, x=target_x, y=target_y, z=st["z"], yaw_deg=st["yaw_deg"])
+        wait_for(client, lambda t: bool(t.state) and math.dist((t.state["x"], t.state["y"]), (target_x, target_y)) < 0.03,
+                 INIT_MOVE_S, event)
+        if wait_for(client, lambda t: t.map_points > 0, 0.5, event) is None:
+            client.call("keyframe", timeout_s=2.0)       # the second init keyframe (the seed's key K)
+        tel = wait_for(client, lambda t: t.map_points > 0 and t.quality == "good", INIT_WAIT_S, event)
         if tel is not None:
             break
-    if tel is None:
-        tel = wait_for(client, lambda t: t.map_points > 0, 4.0, event)
-    say(f"map: {tel.map_points} points, {tel.keyframes} keyframes" if tel else "no map yet: holding on navdata + EKF only")
+    say(f"map: {tel.map_points} points, {tel.keyframes} keyframes" if tel else "no map: holding on navdata + EKF only")
     time.sleep(0.5)
     say("HOLD")
     client.call("hold", timeout_s=2.0, on=True)
