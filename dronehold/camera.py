@@ -123,20 +123,13 @@ _OPTIONAL_KEYS = ("rms_px", "views", "flip_y")
 
 def load_calibration(path) -> "Camera":
     """Read a calibration file (format above); errors name the file and the key."""
-    import tomllib
     from pathlib import Path
 
+    from dronehold.config import read_toml
     from dronehold.errors import ConfigError
 
     p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: calibration file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p}: cannot read calibration: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    raw = read_toml(p, "calibration file")
     cam = raw.get("camera")
     if not isinstance(cam, dict):
         raise ConfigError(f"{p}: a calibration file needs a [camera] table")

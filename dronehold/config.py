@@ -19,7 +19,6 @@ import dataclasses
 import os
 import sys
 import tomllib
-import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -365,13 +364,21 @@ def load(path: str | os.PathLike | None = None) -> Settings:
         if explicit:
             raise ConfigError(f"{p}: configuration file not found")
         return Settings()
+    return from_dict(read_toml(p, "configuration file"), str(p))
+
+
+def read_toml(path: str | os.PathLike, what: str) -> dict:
+    """A TOML file as a dict; a missing, unreadable or malformed file is a
+    ConfigError that names the file and what it was meant to be."""
+    p = Path(path)
     try:
-        raw = tomllib.loads(p.read_text(encoding="utf-8"))
+        return tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: {what} not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: cannot read {what}: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read: {exc.strerror}") from None
-    return from_dict(raw, str(p))
 
 
 def resolve_path(settings: Settings, value: str) -> Path:

@@ -51,13 +51,13 @@ Texture tables are described in `dronehold.sim.textures`.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from dronehold.config import read_toml
 from dronehold.errors import ConfigError
 from dronehold.sim import textures
 
@@ -306,15 +306,7 @@ class Scene:
     @classmethod
     def load(cls, path: str | Path) -> "Scene":
         p = Path(path)
-        try:
-            raw = tomllib.loads(p.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ConfigError(f"{p}: scene file not found") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"{p}: cannot read scene file: {exc}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-        return cls.from_dict(raw, str(p), p.parent)
+        return cls.from_dict(read_toml(p, "scene file"), str(p), p.parent)
 
     @classmethod
     def from_dict(cls, raw: dict, where: str = "<dict>", base_dir: Path = Path(".")) -> "Scene":
