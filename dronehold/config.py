@@ -125,6 +125,7 @@ class EkfSettings:
     publish_hz: float = setting(400.0, min=10.0, max=400.0, doc="most State messages per second (navdata above this rate is fused, not all published)")
     model_c: tuple[float, ...] = setting((0.58, 17.5, 7.0, 24.0, 25.0, 90.0, 0.8, 0.6), length=8, doc="flight model c1..c8 (tum_ardrone, values used at run time)")
     nav_velocity_gate_m_s: float = setting(1.0, min=0.05, doc="navdata velocity this far from the prediction is a glitch, not fused")
+    nav_velocity_unlocked_sigma_m_s: float = setting(3.0, min=0.001, doc="navdata body velocity noise while the optical flow has no lock (it misses most of the motion vision sees)")
     vision_yaw_sigma_deg: float = setting(3.0, min=0.01, doc="visual yaw noise at good tracking")
     vision_bad_factor: float = setting(3.0, min=1.0, doc="visual sigma multiplier while tracking is bad")
     vision_ref_points: int = setting(100, min=1, doc="points found at which the visual sigma is nominal (fewer: sigma * sqrt(ref / n))")

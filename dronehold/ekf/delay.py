@@ -25,6 +25,7 @@ filter re-anchors instead of coasting forever.
 from __future__ import annotations
 
 import bisect
+from collections import deque
 import math
 from dataclasses import dataclass, field
 
@@ -34,6 +35,13 @@ from dronehold.ekf import sensors
 from dronehold.ekf.filter import Ekf
 from dronehold.ekf.model import DX, DY, DZ, N_STATE, PITCH, ROLL, X, Y, YAW, Z, FlightModel
 from dronehold.geometry import wrap_deg
+
+
+FLOW_CHECK_WINDOW_S = 0.5    # displacement window of the optical-flow check
+FLOW_CHECK_MIN_MOTION_M = 0.1   # windows in which vision saw less motion say nothing
+FLOW_CHECK_SAMPLES = 45      # median over this many moving windows
+FLOW_UNLOCKED_RATIO = 0.7    # the flow misses more than this share of the motion: no lock
+FLOW_LOCKED_RATIO = 0.4      # ... less than this: locked again
 
 
 @dataclass
@@ -52,6 +60,7 @@ class NoiseModel:
     reanchor_after: int = 15
     reanchor_spread_m: float = 0.3
     command_timeout_s: float = 0.2
+    nav_velocity_unlocked_m_s: float = 3.0   # velocity noise while the optical flow has no lock
 
 
 @dataclass
@@ -132,6 +141,13 @@ class DelayedFusion:
         self._odom = np.zeros(3)
         self._odom_alt = 0.0
         self.last_vision_action = ""
+        # optical-flow check: how far navdata odometry and vision disagree (m/s), measured
+        # over FLOW_CHECK_WINDOW_S; over a textureless floor the flow has no lock and reads ~0
+        # while the drone moves, and trusting it then drives the drone into the walls
+        self._flow_pairs: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
+        self._flow_errors: deque[float] = deque(maxlen=FLOW_CHECK_SAMPLES)
+        self.flow_miss_ratio = 0.0
+        self._flow_unlocked = False
 
     # ------------------------------------------------------------- commands
     def add_command(self, t_effect: float, u: tuple[float, float, float, float] | None) -> None:
@@ -213,10 +229,46 @@ class DelayedFusion:
             # captured far after the newest navdata: clocks disagree; never fuse into the future
             self.counters.too_old += 1
             return "too_old"
+        self._check_flow(e)
         # a pose captured after the newest navdata (navdata late or missing) moves the
         # filter ahead of "now"; the next navdata then re-propagates from its snapshot
         self._insert(e)
         return e.action
+
+    @property
+    def flow_unlocked(self) -> bool:
+        """The optical flow misses most of the motion vision sees (no lock)."""
+        return self._flow_unlocked
+
+    def _check_flow(self, e: VisionEntry) -> None:
+        """Compare the horizontal displacement of the visual poses over ~FLOW_CHECK_WINDOW_S
+        with the navdata odometry's. For windows where vision saw the drone move, the
+        flow's miss ratio |d_vision - d_odometry| / |d_vision| is ~0.1-0.3 for a biased
+        but locked flow and ~1 for a flow without lock (it reads ~0 whatever the motion);
+        its median, with hysteresis, decides `flow_unlocked`. Hovering windows say nothing."""
+        odom = self.odometry_at(e.t)
+        if odom is None:
+            return
+        pairs = self._flow_pairs
+        pairs.append((e.t, np.asarray(e.position_m[:2], float), odom[:2].copy()))
+        while len(pairs) > 2 and e.t - pairs[1][0] >= FLOW_CHECK_WINDOW_S:
+            pairs.popleft()
+        t0, v0, o0 = pairs[0]
+        if e.t - t0 > 3.0 * FLOW_CHECK_WINDOW_S:
+            pairs.clear()                   # a vision gap: start a new window
+            return
+        dv, do = pairs[-1][1] - v0, pairs[-1][2] - o0
+        moved = float(np.linalg.norm(dv))
+        if e.t - t0 < FLOW_CHECK_WINDOW_S or moved < FLOW_CHECK_MIN_MOTION_M:
+            return
+        self._flow_errors.append(float(np.linalg.norm(dv - do)) / moved)
+        if len(self._flow_errors) < FLOW_CHECK_SAMPLES // 2:
+            return                          # a median of a few windows is vision noise, not the flow
+        self.flow_miss_ratio = float(np.median(self._flow_errors))
+        if self.flow_miss_ratio > FLOW_UNLOCKED_RATIO:
+            self._flow_unlocked = True
+        elif self.flow_miss_ratio < FLOW_LOCKED_RATIO:
+            self._flow_unlocked = False
 
     def _insert(self, e) -> None:
         if self.t_filter is None or e.t >= self.t_filter:
@@ -297,6 +349,10 @@ class DelayedFusion:
                     self.counters.floor_steps += 1
             z_obs = None if step or not in_range else e.altitude_m + c.altitude_offset_m
             sigma_v = n.nav_velocity_good_m_s if e.vision_good else n.nav_velocity_lost_m_s
+            if self._flow_unlocked:
+                # the flow misses most of the motion (textureless floor, darkness): it would
+                # out-vote the camera at 200 Hz; keep it only as a weak hint
+                sigma_v = max(sigma_v, n.nav_velocity_unlocked_m_s)
             psi = math.radians(x[YAW])
             vx_pred = x[DX] * math.sin(psi) + x[DY] * math.cos(psi)
             vy_pred = x[DX] * math.cos(psi) - x[DY] * math.sin(psi)

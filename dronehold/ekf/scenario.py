@@ -61,6 +61,7 @@ class Scenario:
     nav_delay_s: float = 0.03           # capture -> arrival (the link subtracts settings.delays.navdata_s)
     nav_velocity_sigma: float = 0.05
     nav_velocity_bias: tuple[float, float] = (0.03, -0.02)
+    nav_flow_locked: bool = True        # False: textureless floor, the flow reads bias + noise whatever the motion
     nav_attitude_sigma: float = 0.2
     nav_attitude_bias: tuple[float, float] = (0.3, -0.2)
     nav_yaw_drift_deg_s: float = 0.3
@@ -199,7 +200,7 @@ def generate(s: Scenario) -> Flight:
         psi = Y[i] * DEG
         v_body = np.array([V[i, 0] * math.sin(psi) + V[i, 1] * math.cos(psi),
                            V[i, 0] * math.cos(psi) - V[i, 1] * math.sin(psi)])
-        v_body = v_body + bias_v + s.nav_velocity_sigma * rng.standard_normal(2)
+        v_body = (v_body if s.nav_flow_locked else 0.0) + bias_v + s.nav_velocity_sigma * rng.standard_normal(2)
         arrival = t + s.nav_delay_s + 0.003 * rng.random()
         nav = Navdata(t=arrival - s.nav_delay_s, t_arrival=arrival, seq=seq, drone_seq=seq, state=1,
                       ctrl_state=4 << 16, battery_pct=80,

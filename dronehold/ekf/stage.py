@@ -36,6 +36,7 @@ from dronehold.messages import Command, Event, MapUpdate, Message, Navdata, Pred
 from dronehold.stage import Stage
 
 FLYING_CTRL_MAJOR = (3, 4, 6, 7, 8)   # flying, hovering, taking off, go-to-fix, landing
+_Z_ONLY = np.array([0.0, 0.0, 1.0])
 
 
 def is_flying(nav: Navdata) -> bool:
@@ -62,7 +63,7 @@ class EkfStage(Stage):
                            e.nav_attitude_sigma_deg, e.nav_yaw_sigma_deg, e.nav_altitude_sigma_m, e.floor_step_m,
                            e.ultrasonic_min_m,
                            e.vision_yaw_sigma_deg, e.vision_gate_sigma, e.vision_reanchor_after,
-                           e.vision_reanchor_spread_m, e.command_timeout_s)
+                           e.vision_reanchor_spread_m, e.command_timeout_s, e.nav_velocity_unlocked_sigma_m_s)
         self.fusion = DelayedFusion(model, noise, e.predict_dt_s, e.history_s)
         self.scale_estimator = ScaleEstimator(e.scale_window_s, e.scale_sigma_visual, e.scale_sigma_metric_m,
                                               e.scale_z_weight, e.scale_min_motion_m,
@@ -269,6 +270,9 @@ class EkfStage(Stage):
             return
         visual = anchor.s * (anchor.R @ T_map_from_cam[:3, 3])       # map units, world axes
         metric = odom + R_world_from_body(roll, pitch, yaw) @ np.array([0.0, self.settings.camera.offset_m, 0.0])
+        if self.fusion.flow_unlocked:
+            # horizontal odometry from a flow without lock says nothing about scale: altitude only
+            visual, metric = visual * _Z_ONLY, metric * _Z_ONLY
         if self.scale_estimator.add(t, visual, metric):
             est = self.scale_estimator.estimate
             self._scale_target = est.scale
