@@ -13,17 +13,11 @@ from dronehold.runtime.bench_hold import figures, fly, PROFILES, run_experiment
 
 SCENES = sorted(SCENES_DIR.glob("*.toml"))
 
-# Known failure, kept visible (strict: it must be fixed, and a fix must unmark it).
-# Measured (tests/test_corridor_hold.py): vision is NOT the cause. In the corridor
-# the tracker keeps 100-150 of 200-350 searched points ("good") while the drone is
-# between the walls; the plain floor gives the optical flow no lock, its navdata
-# velocity is a random walk near 0, and the EKF fuses it (nav_velocity_sigma_m_s
-# 0.4 at ~200 Hz) over the 15 Hz visual poses: estimated velocity ~0 while the
-# drone moves at up to 0.7 m/s, position lagging truth 0.1-0.3 m, no D damping;
-# the hold oscillates with growing amplitude into the side wall and only then loses
-# tracking; the firmware hover then drifts metres. With the navdata velocity
-# de-weighted (sigma 3.0) the same flight ends 2.5 cm off: the fix is in the EKF.
-KNOWN_BAD = {"corridor": "EKF trusts the no-lock optical-flow velocity over vision in the corridor; the hold oscillates into the wall"}
+# Known failures, kept visible (strict: a fix must unmark them). None now: the
+# corridor failed (4-11 m) until the EKF's optical-flow check (dronehold/ekf/delay.py):
+# its plain floor gives the flow no lock, and the flow's ~0 velocity at 200 Hz
+# out-voted the 15 Hz visual poses until the hold oscillated into the wall.
+KNOWN_BAD: dict[str, str] = {}
 
 
 def _scene_param(p):
