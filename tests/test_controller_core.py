@@ -3,7 +3,6 @@ PID limits and anti-windup, the modes and every failsafe's on/off Event."""
 
 from __future__ import annotations
 
-import math
 
 import pytest
 

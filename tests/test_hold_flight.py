@@ -9,7 +9,7 @@ import pytest
 
 from dronehold.config import SCENES_DIR, Settings
 from dronehold.errors import DroneholdError
-from dronehold.runtime.bench_hold import figures, fly, PROFILES, run_experiment
+from dronehold.runtime.bench_hold import figures, PROFILES, run_experiment
 
 SCENES = sorted(SCENES_DIR.glob("*.toml"))
 

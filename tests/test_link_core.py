@@ -1,7 +1,6 @@
 """LinkCore without sockets: navdata -> Navdata, video -> Frame, commands ->
 AT datagrams, the config handshake, watchdog and emergency, on simulated time."""
 
-import math
 import random
 
 import numpy as np

@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings as hsettings, strategies as 
 from dronehold.config import Settings
 from dronehold.link.core import LinkCore
 from dronehold.messages import Event, Frame, LinkBytes
-from dronehold.protocol import navdata as nd, pave
+from dronehold.protocol import pave
 
 FAST = hsettings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                           HealthCheck.function_scoped_fixture])

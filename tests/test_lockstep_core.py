@@ -4,7 +4,6 @@ HOLD loop through the real ControllerStage."""
 
 from __future__ import annotations
 
-import math
 import random
 from dataclasses import dataclass
 

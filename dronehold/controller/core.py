@@ -19,7 +19,7 @@ import math
 
 from dronehold.config import Settings
 from dronehold.controller import modes
-from dronehold.controller.failsafe import Failsafes, Verdict
+from dronehold.controller.failsafe import Failsafes
 from dronehold.controller.position import PositionController, Target
 from dronehold.errors import DroneholdError
 from dronehold.messages import Command, Event, Heartbeat, Message, Navdata, OperatorRequest, PredictedState, State, VisualPose

@@ -27,13 +27,13 @@ from __future__ import annotations
 import bisect
 from collections import deque
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from dronehold.ekf import sensors
 from dronehold.ekf.filter import Ekf
-from dronehold.ekf.model import DX, DY, DZ, N_STATE, PITCH, ROLL, X, Y, YAW, Z, FlightModel
+from dronehold.ekf.model import DX, DY, N_STATE, PITCH, ROLL, X, Y, YAW, Z, FlightModel
 from dronehold.geometry import wrap_deg
 
 

@@ -175,7 +175,7 @@ class BundleAdjuster:
         until the robust cost drops). Returns False once converged or out of iterations."""
         if self.done:
             return False
-        Nc, Np, M = len(self.T), len(self.X), len(self.cam)
+        Np, M = len(self.X), len(self.cam)
         P, r, valid = self._residuals(self.T, self.X)
         e = np.linalg.norm(r, axis=1)
         sigma = self._sigma(e[valid]) if valid.any() else self.min_sigma_px

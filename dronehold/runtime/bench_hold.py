@@ -103,7 +103,7 @@ def variant_settings(settings: config.Settings, variant: str) -> config.Settings
 
 
 def build_scene(scene_file: Path, profile: Profile):
-    from dronehold.sim.scene import Disturbance, Scene, Wind
+    from dronehold.sim.scene import Scene, Wind
 
     scene = Scene.load(scene_file)
     scene.disturbances = []          # the benchmark owns the timeline

@@ -105,7 +105,7 @@ class DemoStack:
                  extra_sets: list[str] | None = None, sim_args: list[str] | None = None,
                  stages: list[str] | None = None) -> None:
         self.ports = choose_ports(settings, ephemeral_ports)
-        sets = [f"drone.host=\"127.0.0.1\"", f"drone.at_port={self.ports['at']}",
+        sets = ["drone.host=\"127.0.0.1\"", f"drone.at_port={self.ports['at']}",
                 f"drone.navdata_port={self.ports['navdata']}", f"drone.video_port={self.ports['video']}",
                 f"drone.control_port={self.ports['control']}"]
         overrides: dict = {}

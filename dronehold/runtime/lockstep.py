@@ -37,7 +37,7 @@ from typing import Any, Callable, Iterable
 from dronehold.config import Settings
 from dronehold.errors import DroneholdError
 from dronehold.messages import Frame, Heartbeat, Message, OperatorReply, OperatorRequest, Truth
-from dronehold.stage import Stage, load_class
+from dronehold.stage import load_class
 
 log = logging.getLogger(__name__)
 

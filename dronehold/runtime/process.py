@@ -45,7 +45,7 @@ import zmq
 
 from dronehold.config import Settings
 from dronehold.errors import DroneholdError, MessageError
-from dronehold.messages import (Command, Event, Frame, Heartbeat, Keyframe, LinkBytes, MapUpdate, Message, Navdata,
+from dronehold.messages import (Command, Event, Heartbeat, Keyframe, LinkBytes, MapUpdate, Message, Navdata,
                                 OperatorRequest, PredictedState, State, VisualPose)
 from dronehold.runtime import bus as busmod
 from dronehold.stage import load_class
