@@ -26,7 +26,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("dronehold.link.inspect", "decode a navdata packet file or a PaVE video capture"),
     "replay": ("dronehold.recorder.replay", "feed a recorded flight back into the pipeline"),
     "log": ("dronehold.recorder.logtool", "summarise or export a recording (info, export --tum/--csv)"),
-    "bench": ("dronehold.bench", "benchmarks: ekf, tracker, hold, sim"),
+    "bench": ("dronehold.bench", "benchmarks: ekf, tracker, hold, sim, recorder, tui, link"),
     "vo": ("dronehold.vision.vo", "run tracker + mapper offline on an image folder, write a TUM trajectory"),
     "calibrate": ("dronehold.calibrate", "chessboard calibration of the front camera"),
     "keys": ("dronehold.api.keys", "generate CURVE key pairs for network endpoints"),
