@@ -95,7 +95,27 @@ class Manual(Mode):
         return teleop_output(ctx, ctx.teleop)
 
 
-class Hold(Mode):
+class _SteerTo(Mode):
+    """A mode that steers the four PIDs to one fixed target (HOLD, GOTO)."""
+
+    def __init__(self, target: Target) -> None:
+        self.goal = target
+
+    def target(self) -> Target:
+        return self.goal
+
+    def enter(self, ctx: ModeContext) -> None:
+        ctx.position.reset()
+
+    def _steer(self, ctx: ModeContext) -> Output:
+        """The PID output toward the goal; hover while there is no steering state."""
+        if ctx.steer is None:
+            return Output("hover")
+        move = ctx.position.step(self.goal, ctx.steer, ctx.dt_s)
+        return Output("move", move.roll, move.pitch, move.gaz, move.yaw)
+
+
+class Hold(_SteerTo):
     """Hold a fixed pose with the four PIDs on the steering state.
 
     Vertical and yaw teleop (no tilt) override those two axes and carry the hold
@@ -103,56 +123,33 @@ class Hold(Mode):
     tilt input leaves HOLD (the controller switches to MANUAL, seed §6.2)."""
     name = "HOLD"
 
-    def __init__(self, target: Target) -> None:
-        self.hold = target
-
-    def target(self) -> Target:
-        return self.hold
-
-    def enter(self, ctx: ModeContext) -> None:
-        ctx.position.reset()
-
     def step(self, ctx: ModeContext, now: float) -> Output:
-        s = ctx.steer
-        if s is None:
-            return Output("hover")
-        move = ctx.position.step(self.hold, s, ctx.dt_s)
-        out = Output("move", move.roll, move.pitch, move.gaz, move.yaw)
-        tele = ctx.teleop
-        if tele is not None and (tele.gaz or tele.yaw):
+        out = self._steer(ctx)
+        s, tele = ctx.steer, ctx.teleop
+        if s is not None and tele is not None and (tele.gaz or tele.yaw):
             manual = teleop_output(ctx, tele)
+            h = self.goal
             if tele.gaz:
                 out.gaz = manual.gaz
-                self.hold = Target(self.hold.x, self.hold.y, s.z, self.hold.yaw_deg)
+                self.goal = h = Target(h.x, h.y, s.z, h.yaw_deg)
             if tele.yaw:
                 out.yaw = manual.yaw
-                self.hold = Target(self.hold.x, self.hold.y, self.hold.z, s.yaw_deg)
+                self.goal = Target(h.x, h.y, h.z, s.yaw_deg)
         return out
 
 
-class Goto(Mode):
+class Goto(_SteerTo):
     """Fly to a waypoint with the position PIDs; within goto_tolerance_m and
     goto_tolerance_deg it reports `Event(kind="goto", name="reached")` and holds there."""
     name = "GOTO"
 
-    def __init__(self, target: Target) -> None:
-        self.waypoint = target
-
-    def target(self) -> Target:
-        return self.waypoint
-
-    def enter(self, ctx: ModeContext) -> None:
-        ctx.position.reset()
-
     def step(self, ctx: ModeContext, now: float) -> Output:
-        s = ctx.steer
+        out = self._steer(ctx)
+        s, w = ctx.steer, self.goal
         if s is None:
-            return Output("hover")
-        w = self.waypoint
+            return out
         dist_m = math.sqrt((w.x - s.x) ** 2 + (w.y - s.y) ** 2 + (w.z - s.z) ** 2)
         dyaw_deg = abs(wrap_deg(w.yaw_deg - s.yaw_deg))
-        move = ctx.position.step(w, s, ctx.dt_s)
-        out = Output("move", move.roll, move.pitch, move.gaz, move.yaw)
         if dist_m <= ctx.control.goto_tolerance_m and dyaw_deg <= ctx.control.goto_tolerance_deg:
             out.events.append(Event(t=now, source="controller", kind="goto", name="reached",
                                     text=f"waypoint {w.as_list()} reached: {dist_m:.3f} m, {dyaw_deg:.1f} deg off"))
