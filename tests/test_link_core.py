@@ -10,6 +10,7 @@ from dronehold.config import Settings
 from dronehold.link.core import LinkCore, NAVDATA_INIT_BYTES
 from dronehold.messages import Command, Event, Frame, LinkBytes, Navdata, OperatorRequest
 from dronehold.protocol import at, navdata as nd, pave
+from fake_firmware import FakeFirmware
 
 S = nd.StateBits
 
@@ -25,32 +26,23 @@ def commands_of(datagrams):
     return [c for d in datagrams for c in at.parse_datagram(d)]
 
 
-class ToyDrone:
-    """Just enough firmware for the handshake: ACK on CONFIG, clear on CTRL 5,
-    bootstrap until navdata_demo is configured."""
+class ToyDrone(FakeFirmware):
+    """Socketless firmware for the handshake: takes the link's datagrams, answers
+    with a packet when asked (bootstrap until navdata_demo is configured)."""
 
     def __init__(self):
-        self.state = S.NAVDATA_BOOTSTRAP
+        super().__init__(S.NAVDATA_BOOTSTRAP)
         self.seq = 0
-        self.config = {}
         self.received = []
 
     def take(self, datagrams):
         for c in commands_of(datagrams):
             self.received.append(c)
-            if c.name == "CONFIG":
-                self.config[c.args[0]] = c.args[1]
-                self.state |= S.COMMAND_ACK
-                if c.args[0] == "general:navdata_demo":
-                    self.state &= ~S.NAVDATA_BOOTSTRAP
-            elif c.name == "CTRL" and c.args[0] == 5:
-                self.state &= ~S.COMMAND_ACK
+            self.apply(c)
 
     def packet(self):
         self.seq += 1
-        if self.state & S.NAVDATA_BOOTSTRAP:
-            return nd.bootstrap_packet(self.state, self.seq)
-        return nd.build_packet(self.state, self.seq, 1, [(0, nd.demo_option(0x20000, 50, 0, 0, 0, 0, 0, 0, 0))])
+        return super().packet(self.seq, nd.demo_option(0x20000, 50, 0, 0, 0, 0, 0, 0, 0))
 
 
 def run_handshake(core, drone, t0=0.0, steps=400):

@@ -13,6 +13,7 @@ from dronehold.config import Settings
 from dronehold.link.io import LinkIO
 from dronehold.messages import Event, Frame, LinkBytes, Navdata, OperatorRequest, Command
 from dronehold.protocol import at, navdata as nd, pave
+from fake_firmware import FakeFirmware
 
 S = nd.StateBits
 
@@ -33,10 +34,9 @@ class PeerDrone:
         for s in (self.at, self.nav, self.vid):
             s.settimeout(0.05)
         self.records = [h for h in pave.PaveFramer().feed_raw(video_stream)]
-        self.state = S.NAVDATA_BOOTSTRAP | S.COM_WATCHDOG
+        self.firmware = FakeFirmware(S.NAVDATA_BOOTSTRAP | S.COM_WATCHDOG)
         self.lock = threading.Lock()
         self.datagrams: list[tuple[float, bytes]] = []
-        self.config: dict[str, str] = {}
         self.client = None
         self.inits = 0
         self.video_conn = None
@@ -60,17 +60,7 @@ class PeerDrone:
             with self.lock:
                 self.datagrams.append((t, data))
                 for c in at.parse_datagram(data):
-                    if c.name == "CONFIG":
-                        self.config[c.args[0]] = c.args[1]
-                        self.state |= S.COMMAND_ACK
-                        if c.args[0] == "general:navdata_demo":
-                            self.state &= ~S.NAVDATA_BOOTSTRAP
-                    elif c.name == "CTRL" and c.args[0] == 5:
-                        self.state &= ~S.COMMAND_ACK
-                    elif c.name == "COMWDG":
-                        self.state &= ~S.COM_WATCHDOG
-                    elif c.name == "REF" and c.int_arg(0) & at.REF_EMERGENCY_BIT:
-                        self.state |= S.EMERGENCY
+                    self.firmware.apply(c)
 
     def _nav_loop(self):
         seq = 0
@@ -89,11 +79,7 @@ class PeerDrone:
             while time.monotonic() >= next_t:       # ~100 Hz
                 seq += 1
                 with self.lock:
-                    state = self.state
-                if state & S.NAVDATA_BOOTSTRAP:
-                    pkt = nd.bootstrap_packet(state, seq)
-                else:
-                    pkt = nd.build_packet(state, seq, 1, [(0, nd.demo_option(0x20000, 55, 10, 20, 30, 0, 1, 2, 3))])
+                    pkt = self.firmware.packet(seq, nd.demo_option(0x20000, 55, 10, 20, 30, 0, 1, 2, 3))
                 try:
                     self.nav.sendto(pkt, self.client)
                 except OSError:
@@ -124,9 +110,17 @@ class PeerDrone:
         if conn is not None:
             conn.shutdown(socket.SHUT_RDWR)
 
+    @property
+    def state(self):
+        return self.firmware.state
+
+    @property
+    def config(self):
+        return self.firmware.config
+
     def set_state(self, bits):
         with self.lock:
-            self.state |= bits
+            self.firmware.state |= bits
 
     def close(self):
         self.running = False
