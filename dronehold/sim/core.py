@@ -58,6 +58,7 @@ CONTROL_LATENCY_S = (0.005, 0.02)
 VIDEO_DROP_PROBABILITY = 0.01
 PUSH_DURATION_S = 0.15               # a hand push lasts this long (constant force)
 MAX_AT_DATAGRAM_BYTES = 4096         # anything bigger is counted as garbage without parsing
+FRAME_TRUTH_KEEP = 600               # true camera poses kept per frame number (benchmarks score visual poses)
 
 
 @dataclass(frozen=True)
@@ -159,6 +160,9 @@ class SimDrone:
         self.camera = camera_from_settings_or_file(settings)
         self.video_fps = int(video_fps or settings.drone.video_fps)
         self._frame_number = 0
+        # frame number (as stamped in the PaVE header) -> true T_world_from_cam of the rendered image;
+        # the last FRAME_TRUTH_KEEP frames only (benchmarks look a visual pose's frame up within ~1 s)
+        self.frame_truth: dict[int, np.ndarray] = {}
         self._next_capture_step = 0
         self._capture_origin_step = 0        # capture k happens at origin + k / fps
         self._captured_since_origin = 0
@@ -415,6 +419,14 @@ class SimDrone:
         b = self.body
         return T_world_from_cam(b.position_m, b.roll, b.pitch, b.yaw, self.settings.camera.offset_m)
 
+    def _note_frame_truth(self) -> np.ndarray:
+        """The true camera pose of the frame being captured now, kept under its frame number."""
+        pose = self.truth_camera_pose()
+        self.frame_truth[self._frame_number] = pose
+        while len(self.frame_truth) > FRAME_TRUTH_KEEP:
+            del self.frame_truth[next(iter(self.frame_truth))]      # insertion order = oldest first
+        return pose
+
     def _capture(self, t: float) -> None:
         if self.wall_clock is not None and self.wall_clock() - t > self.max_video_lag_s:
             # the real-time server is behind the wall clock: drop frames rather than fall further behind
@@ -434,7 +446,8 @@ class SimDrone:
         if self.render_async is not None:
             self._capture_async(t, w_cam, occluded)
             return
-        img = self._renderer.render(self.truth_camera_pose(), w_cam, occluded=occluded,
+        pose = self._note_frame_truth()
+        img = self._renderer.render(pose, w_cam, occluded=occluded,
                                     noise_seed=int(self._rng_video.integers(1 << 31)))
         if self._was_video_dropout:
             self._encoder.force_idr()
@@ -446,7 +459,7 @@ class SimDrone:
     def _capture_async(self, t: float, w_cam: np.ndarray, occluded: bool) -> None:
         # everything the frame needs is taken now, on the simulation thread; the job touches only the
         # renderer and the encoder, which nothing else uses while render_async is set
-        pose, seed = self.truth_camera_pose(), int(self._rng_video.integers(1 << 31))
+        pose, seed = self._note_frame_truth(), int(self._rng_video.integers(1 << 31))
         frame_number, t_ms, idr = self._frame_number, int(round(t * 1000.0)), self._was_video_dropout
         renderer, encoder = self._renderer, self._encoder
 
