@@ -235,6 +235,14 @@ class RecorderSettings:
     chunk_size: int = setting(65536, min=1024, max=64 * 1024 * 1024, doc="small chunks keep a crash's loss under a second")
     keep: int = setting(50, min=1, doc="keep this many recordings, delete the oldest")
     max_total_mb: float = setting(20000.0, min=1.0)
+    truth_endpoint: str = setting("", doc="simulator runs only: record the Truth published on this endpoint ([sim] truth_endpoint, loopback); empty = no truth (dronehold demo sets it)")
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """`dronehold sim`'s ground-truth side channel (not part of the drone protocol; never fed to the pipeline)."""
+    truth_endpoint: str = setting("", doc="ZeroMQ PUB for msgpack Truth messages (t on the host monotonic clock), e.g. tcp://127.0.0.1:5600; empty = off")
+    truth_hz: float = setting(50.0, min=1.0, max=200.0, doc="Truth messages per second on truth_endpoint / --truth-file")
 
 
 @dataclass(frozen=True)
@@ -262,6 +270,7 @@ class Settings:
     application: ApplicationSettings = field(default_factory=ApplicationSettings)
     runtime: RuntimeSettings = field(default_factory=RuntimeSettings)
     recorder: RecorderSettings = field(default_factory=RecorderSettings)
+    sim: SimSettings = field(default_factory=SimSettings)
     tui: TuiSettings = field(default_factory=TuiSettings)
     source: str = field(default="<defaults>", compare=False)
 
