@@ -310,13 +310,18 @@ class Heartbeat(Message):
 class Truth(Message):
     """The simulator's true state, for benchmarks and recordings ONLY: no pipeline
     stage may consume it (the recorder stores it so `dronehold log export` can
-    write ground truth next to the estimate). World frame as in State; radians."""
+    write ground truth next to the estimate). World frame as in State; radians.
+    t is on the clock of the States it is compared with: the host monotonic clock
+    from `dronehold sim` (sim_t = the simulator's own time, t - sim_t = its start),
+    the simulated clock in lockstep (sim_t unused, 0)."""
     TYPE: ClassVar[str] = "truth"
     position_m: list[float] = field(default_factory=list)     # x, y, z
     velocity_m_s: list[float] = field(default_factory=list)
     roll: float = 0.0
     pitch: float = 0.0
     yaw: float = 0.0
+    sim_t: float = 0.0          # the simulator's clock (seconds since it started), real-time server only
+    flying: bool = False        # the simulated firmware says airborne
 
 
 # ----------------------------------------------------------------------------- codec
