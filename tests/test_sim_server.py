@@ -157,8 +157,9 @@ def test_cli_reports_a_port_in_use(capsys):
 
 
 def test_truth_on_zmq_and_jsonl_and_video_reconnects(tmp_path):
-    import msgpack
     import zmq
+
+    from dronehold.messages import Truth, decode
     probe = socket.socket()
     probe.bind(("127.0.0.1", 0))
     zport = probe.getsockname()[1]
@@ -175,8 +176,8 @@ def test_truth_on_zmq_and_jsonl_and_video_reconnects(tmp_path):
     th = threading.Thread(target=srv.serve, daemon=True)
     th.start()
     try:
-        msg = msgpack.unpackb(sub.recv())
-        assert {"t", "x", "y", "z", "roll", "pitch", "yaw", "ctrl_state", "flying"} <= set(msg)
+        msg = decode(sub.recv())             # a plain messages.encode frame, no bus prefix
+        assert isinstance(msg, Truth) and len(msg.position_m) == 3 and len(msg.velocity_m_s) == 3
         for _ in range(2):     # connect, read some records, drop the connection, come back
             s = _video_client(srv.ports["video"])
             framer, records = PaveFramer(), []

@@ -28,8 +28,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--video-port", type=int, default=None, help="TCP video port (default 5555)")
     ap.add_argument("--control-port", type=int, default=None, help="TCP config port (default 5559)")
     ap.add_argument("--seed", type=int, default=0, help="random seed (noise, latencies, gusts)")
-    ap.add_argument("--truth-endpoint", default="", help="publish ground truth on this ZeroMQ PUB endpoint (msgpack dicts), "
-                    "e.g. tcp://127.0.0.1:5600 — for benchmarks only")
+    ap.add_argument("--truth-endpoint", default=None, help="publish ground truth (msgpack Truth messages, host monotonic "
+                    "clock) on this loopback ZeroMQ PUB endpoint, e.g. tcp://127.0.0.1:5600 (default [sim] truth_endpoint, "
+                    "empty = off); the daemon records it with [recorder] truth_endpoint — for benchmarks/recordings only")
+    ap.add_argument("--truth-hz", type=float, default=None, help="ground-truth rate (default [sim] truth_hz, 50)")
     ap.add_argument("--truth-file", default="", help="write ground truth to this JSONL file — for benchmarks only")
     ap.add_argument("--fps", type=int, choices=(15, 30), default=None, help="video frame rate (default [drone] video_fps)")
     ap.add_argument("--seconds", type=float, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
@@ -58,7 +60,9 @@ def main(argv: list[str]) -> int:
                        navdata_port=d.navdata_port if args.navdata_port is None else args.navdata_port,
                        video_port=d.video_port if args.video_port is None else args.video_port,
                        control_port=d.control_port if args.control_port is None else args.control_port,
-                       truth_endpoint=args.truth_endpoint, truth_file=args.truth_file)
+                       truth_endpoint=settings.sim.truth_endpoint if args.truth_endpoint is None else args.truth_endpoint,
+                       truth_file=args.truth_file,
+                       truth_hz=settings.sim.truth_hz if args.truth_hz is None else args.truth_hz)
     # both only set the stop flag, which `serve` checks every loop iteration (at most ~one render long),
     # so the sockets are closed in the `finally` below instead of a KeyboardInterrupt landing anywhere
     for signum in (signal.SIGTERM, signal.SIGINT):

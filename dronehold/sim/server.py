@@ -12,9 +12,17 @@ renders and encodes video frames (`_VideoWorker`); simulated time is
 waited for: records it cannot take are dropped for it alone (never half a
 record), and a client whose buffer stays full is disconnected. Garbage on any
 socket is logged and counted (`SimServer.counters`, `SimDrone.counters`),
-never raised. Ground truth (for benchmarks/tests only, never for the pipeline)
-goes to a ZeroMQ PUB endpoint as msgpack dicts and/or a JSONL file at
-`truth_hz`. Port 0 binds an ephemeral port (tests); `SimServer.ports` tells which.
+never raised. Port 0 binds an ephemeral port (tests); `SimServer.ports` tells which.
+
+Ground truth (for benchmarks, tests and recordings only, never for the pipeline) is a
+side channel outside the drone protocol: `messages.Truth` at `truth_hz`, encoded with
+`messages.encode` (one ZeroMQ frame, no bus topic prefix) on a PUB bound to
+`truth_endpoint` (loopback only: `[sim] truth_endpoint`), and/or one JSON object per
+line in `truth_file`. Clock: the daemon stamps everything with host `time.monotonic()`
+(the link: arrival time minus the path's delay), and simulated time here is
+`time.monotonic() - start`, so `Truth.t = start + drone.time` is the same clock as the
+States it is scored against (`Truth.sim_t` keeps the simulator's own time). On one host
+CLOCK_MONOTONIC is shared by all processes, so no offset needs estimating.
 Keeping real time on a starved machine (one loop iteration, each at most ~one render long):
 drain the AT and navdata sockets completely (stamping each datagram with its arrival
 time before any simulation work), then advance the drone by at most `MAX_CATCHUP_S`
@@ -38,9 +46,9 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-import msgpack
-
+from dronehold import messages
 from dronehold.errors import DroneholdError
+from dronehold.runtime.paths import check_endpoint, is_loopback
 from dronehold.sim.core import DT_S, SimDrone
 
 log = logging.getLogger(__name__)
@@ -159,7 +167,10 @@ class SimServer:
             self._video_worker = _VideoWorker()
             drone.render_async = self._video_worker.submit
         self._stop = threading.Event()
+        if not 0.0 < truth_hz <= 1000.0:
+            raise DroneholdError(f"truth rate {truth_hz} Hz must be within (0, 1000]")
         self.truth_period_s = 1.0 / truth_hz
+        self._truth_seq = 0
         self._next_truth_t = 0.0
         self._zmq_ctx = self._zmq_pub = None
         self._truth_fh = None
@@ -169,6 +180,10 @@ class SimServer:
             self._video = self._bind(socket.SOCK_STREAM, video_port, "video (TCP)")
             self._control = self._bind(socket.SOCK_STREAM, control_port, "control/config (TCP)")
             if truth_endpoint:
+                check_endpoint(truth_endpoint, "sim.truth_endpoint")
+                if not is_loopback(truth_endpoint):
+                    raise DroneholdError(f"sim.truth_endpoint {truth_endpoint}: ground truth stays on this host "
+                                         "(ipc:// or tcp://127.0.0.1:PORT)")
                 import zmq
                 self._zmq_ctx = zmq.Context()
                 self._zmq_pub = self._zmq_ctx.socket(zmq.PUB)
@@ -380,18 +395,24 @@ class SimServer:
                 elif n:
                     client.full_since = None
 
+    def truth_message(self) -> messages.Truth:
+        """The drone's true state now as a `Truth` message on the host monotonic clock (see the module doc)."""
+        tr = self.drone.truth()
+        self._truth_seq += 1
+        return tr.to_message(self._truth_seq).replace(t=self._t0 + tr.t, sim_t=tr.t, flying=bool(tr.flying))
+
     def _publish_truth(self) -> None:
         if self._zmq_pub is None and self._truth_fh is None:
             return
-        d = self.drone.truth().to_dict()
+        msg = self.truth_message()
         if self._zmq_pub is not None:
             import zmq
             try:
-                self._zmq_pub.send(msgpack.packb(d), zmq.NOBLOCK)
+                self._zmq_pub.send(messages.encode(msg), zmq.NOBLOCK)
             except zmq.ZMQError:
                 pass
         if self._truth_fh is not None:
-            self._truth_fh.write(json.dumps(d) + "\n")
+            self._truth_fh.write(json.dumps(msg.to_dict()) + "\n")
         self.counters.truth_published += 1
 
     def close(self) -> None:
