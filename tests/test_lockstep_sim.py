@@ -54,6 +54,8 @@ def test_takeoff_then_hold_in_lockstep():
     assert math.hypot(truth.velocity_m_s[0], truth.velocity_m_s[1]) < 0.3
     stats = rt.compute_stats()
     assert stats["ekf"]["calls"] > 0 and stats["controller"]["msgs_out"] > 0
+    # the simulator's TCP 5559 dump reached the link and confirms the handshake's values
+    assert rt.link.stats()["config_readback"] == "verified" and rt.control_bytes > 0
 
 
 def test_emergency_goes_out_at_once_and_cuts_the_motors():

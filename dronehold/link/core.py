@@ -16,6 +16,12 @@ Inbound:
 - `on_video(tcp_bytes, t_arrival)` -> a `LinkBytes("video")` per PaVE record
   and a `Frame` per decoded image.
 
+- `on_control(tcp_bytes, t_arrival)` -> `LinkBytes("control")` and, once the
+  drone's whole configuration dump is in (TCP 5559, asked for with
+  `AT*CTRL=4` after the handshake), a `config_verified` or `config_mismatch`
+  Event (`dronehold.link.readback`): the handshake only proves the drone
+  acknowledged each key, the dump shows it holds the value.
+
 Problems are counted (`stats()`) and reported as `Event`s, at most one per
 problem kind per second; never as exceptions.
 
@@ -41,6 +47,8 @@ the AT datagrams to send now, each also queued as `LinkBytes("at")` for
   `CONFIG_MAX_TRIES` unanswered sends while navdata was arriving); `ready` once all are done. It
   starts when the first navdata arrives and restarts when the drone falls
   back to bootstrap;
+- `AT*CTRL=4` once the handshake is done (resent every READBACK_RETRY_S while
+  no dump arrives, READBACK_MAX_TRIES times, then reported unavailable);
 - one-shot FTRIM / CALIB;
 - REF with the flying level, and the current PCMD every time, so the drone's
   watchdog never fires. The PCMD is hover (flag 0) until a "move" Command
@@ -61,6 +69,7 @@ import math
 from dronehold.config import Settings
 from dronehold.errors import ProtocolError
 from dronehold.link.dejitter import DroneClock
+from dronehold.link.readback import ConfigDump, compare
 from dronehold.link.video import H264Decoder
 from dronehold.messages import COMMAND_KINDS, Command, Event, Frame, LinkBytes, Message, Navdata, OperatorRequest
 from dronehold.protocol import at, navdata as nd, pave
@@ -72,6 +81,8 @@ SEQUENCE_RESET_GAP = 1000                  # a navdata sequence this far back is
 DEJITTER_WINDOW_S = 2.0                    # drone-time span of the capture-time offset window
 EVENT_INTERVAL_S = 1.0                     # one Event per problem kind per second at most
 CONFIG_MAX_TRIES = 5                       # CONFIG resends before giving up on a key
+READBACK_RETRY_S = 2.0                     # ask for the config dump again after this long without one
+READBACK_MAX_TRIES = 3                     # then report it unavailable (the flight does not depend on it)
 
 
 def _wrap_deg(a: float) -> float:
@@ -126,6 +137,13 @@ class LinkCore:
         self._config_tries = 0
         self._config_done: list[str] = []
         self._config_failed: list[str] = []
+        # config read-back (TCP 5559) after the handshake
+        self._dump = ConfigDump()
+        self._readback = "off"                 # off | request | waiting | verified | mismatch | unavailable
+        self._readback_t = -math.inf
+        self._readback_tries = 0
+        self._readback_mismatches: list[str] = []
+        self._readback_missing: list[str] = []
         self._restart_config()
 
     # ------------------------------------------------------------------ helpers
@@ -375,6 +393,7 @@ class LinkCore:
         self._config_tries = 0
         self._config_done = []
         self._config_failed = []
+        self._readback = "off"
 
     @property
     def ready(self) -> bool:
@@ -434,6 +453,7 @@ class LinkCore:
             if not self._config_queue:
                 if self._config_phase != "done":
                     self._config_phase = "done"
+                    self._readback, self._readback_tries = "request", 0
                     self._outputs += self._event(now, "config_done", f"drone configured ({len(self._config_done)} "
                                                  f"keys, {len(self._config_failed)} failed)", "info", kind="info",
                                                  rate_limited=False)
@@ -444,6 +464,52 @@ class LinkCore:
             self._config_phase = "wait_ack"
             return [self.encoder.config(key, value)]
         return []
+
+    # -------------------------------------------------------------- read-back
+
+    def _readback_step(self, now: float) -> list[str]:
+        """AT*CTRL=4 once the handshake is done, resent a few times while no dump arrives."""
+        if self._readback not in ("request", "waiting"):
+            return []
+        if self._readback == "waiting" and now - self._readback_t < READBACK_RETRY_S:
+            return []
+        if self._readback_tries >= READBACK_MAX_TRIES:
+            self._readback = "unavailable"
+            self._outputs += self._event(now, "config_readback", "the drone sent no configuration dump on "
+                                         f"TCP {self.settings.drone.control_port} after {self._readback_tries} "
+                                         "requests: the configured values are acknowledged but not verified",
+                                         "warning", rate_limited=False)
+            return []
+        self._readback, self._readback_t = "waiting", now
+        self._readback_tries += 1
+        return [self.encoder.ctrl(at.CTRL_GET_CONFIG)]
+
+    def on_control(self, data: bytes, t_arrival: float) -> list[Message]:
+        """Bytes from the control port (TCP 5559): a `LinkBytes("control")` for the recorder and,
+        once a whole dump is in, an Event saying whether the drone holds the values the link sent."""
+        self._now = max(self._now, t_arrival)
+        out: list[Message] = [LinkBytes(t=t_arrival, seq=self._next_seq(), channel="control", data=bytes(data))]
+        self._count("control_bytes", len(data))
+        reported = self._dump.feed(data)
+        if reported is None:
+            return out
+        self._count("config_dumps")
+        if self._readback in ("off", "request") or self._config_phase != "done":
+            return out                  # a dump nobody asked for (another client's CTRL 4): nothing to check
+        sent = [(k, v) for k, v in self._config_items() if k in self._config_done]
+        self._readback_mismatches, self._readback_missing = compare(sent, reported)
+        if self._readback_mismatches:
+            self._readback = "mismatch"
+            out += self._event(t_arrival, "config_mismatch", "the drone does not hold the configured values: "
+                               + "; ".join(self._readback_mismatches), "error", rate_limited=False)
+        else:
+            self._readback = "verified"
+            absent = f" ({len(self._readback_missing)} not in its dump: {', '.join(self._readback_missing)})" \
+                if self._readback_missing else ""
+            out += self._event(t_arrival, "config_verified", f"the drone's configuration dump confirms "
+                               f"{len(sent) - len(self._readback_missing)} of {len(sent)} keys{absent}",
+                               "info", kind="info", rate_limited=False)
+        return out
 
     # ----------------------------------------------------------------- sending
 
@@ -462,6 +528,7 @@ class LinkCore:
             commands.append(self.encoder.comwdg())
         if self._config_phase != "done":
             commands += self._config_step(now)
+        commands += self._readback_step(now)
         for shot in self._one_shots:
             commands.append(self.encoder.ftrim() if shot == "ftrim" else self.encoder.calib(0))
         self._one_shots.clear()
@@ -531,5 +598,8 @@ class LinkCore:
             "config_failed": list(self._config_failed),
             "config_pending": [k for k, _ in self._config_queue],
             "config_resends": c.get("config_resends", 0),
+            "config_readback": self._readback,
+            "config_mismatches": list(self._readback_mismatches),
+            "config_dumps": c.get("config_dumps", 0),
             "ready": self.ready,
         }

@@ -10,7 +10,10 @@ Threads (all poll with short timeouts, so `stop()` returns promptly):
   init bytes every 100 ms until packets arrive, and again whenever navdata
   has been silent for `link.navdata_timeout_s`;
 - video: a TCP client to host:video_port; on refusal, drop or a silent
-  stream it logs, reports an Event and reconnects after `link.reconnect_s`.
+  stream it logs, reports an Event and reconnects after `link.reconnect_s`;
+- control: a TCP client to host:control_port (5559) that hands the drone's
+  configuration dump to the core (`on_control`, the config read-back). The
+  flight does not need it: a refused port is reported once and retried quietly.
 
 The core is not thread-safe: every call into it holds one lock. Messages
 (Navdata, Frame, LinkBytes, Event) collect in a queue that `poll(timeout_s)`
@@ -67,7 +70,7 @@ class LinkIO:
         self._running.set()
         self._at_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         for name, target in (("link-send", self._send_loop), ("link-navdata", self._navdata_loop),
-                             ("link-video", self._video_loop)):
+                             ("link-video", self._video_loop), ("link-control", self._control_loop)):
             th = threading.Thread(target=target, name=name, daemon=True)
             th.start()
             self._threads.append(th)
@@ -324,3 +327,34 @@ class LinkIO:
                 self._trouble("video_dropped", f"{reason} ({where}); reconnecting in "
                               f"{self.settings.link.reconnect_s:g} s", "warning")
                 self._sleep(self.settings.link.reconnect_s)
+
+    # ------------------------------------------------------------------ control
+
+    def _control_loop(self) -> None:
+        d = self.settings.drone
+        where = f"{d.host}:{d.control_port}"
+        reported = False
+        while self._running.is_set():
+            try:
+                sock = socket.create_connection((d.host, d.control_port), timeout=1.0)
+            except OSError as exc:
+                if not reported:
+                    reported = True
+                    self._trouble("control_connect_failed", f"cannot connect to the config port {where}: "
+                                  f"{exc.strerror or exc}; the configuration will not be read back", "info")
+                self._sleep(self.settings.link.reconnect_s)
+                continue
+            sock.settimeout(RECV_TIMEOUT_S)
+            self._inc("control_connects")
+            while self._running.is_set():
+                try:
+                    data = sock.recv(65536)
+                except socket.timeout:
+                    continue
+                except OSError:
+                    break
+                if not data:
+                    break
+                self._emit(self._core_call(self.core.on_control, data, time.monotonic(), default=[]))
+            sock.close()
+            self._sleep(self.settings.link.reconnect_s)

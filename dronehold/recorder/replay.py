@@ -34,7 +34,7 @@ from dronehold.recorder.mcapfile import RecordingError, read_messages
 
 log = logging.getLogger(__name__)
 
-INBOUND_CHANNELS = ("navdata", "video")
+INBOUND_CHANNELS = ("navdata", "video", "control")
 PIPELINE_WAIT_S = 20.0     # process replay: longest wait for the stages to come up
 
 
@@ -188,7 +188,8 @@ class ReplayLinkIO:
                 return
             now = time.monotonic()
             with self._lock:
-                feed = self.core.on_navdata if p.channel == "navdata" else self.core.on_video
+                feed = {"navdata": self.core.on_navdata, "video": self.core.on_video,
+                        "control": self.core.on_control}[p.channel]
                 self._out.extend(feed(p.data, now))
                 self._out.extend(self.core.drain_outputs())
         self.finished.set()

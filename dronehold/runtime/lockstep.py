@@ -9,7 +9,7 @@ A **source** is the drone's side of the link: `dronehold.sim.core.SimDrone` or
 `receive_at(datagram, t)`, `receive_navdata_init(t)` and `take_outgoing(t) ->
 [Outgoing(channel, t_deliver, data)]`. The link runs as its pure protocol core,
 `dronehold.link.core.LinkCore`: the source's outgoing bytes are fed to
-`on_navdata` / `on_video` at their `t_deliver`, and every
+`on_navdata` / `on_video` / `on_control` at their `t_deliver`, and every
 `[link] send_period_s` the core's `datagrams_due(now)` go to
 `source.receive_at`. Everything the link decodes is routed to the stages.
 
@@ -235,9 +235,8 @@ class Lockstep:
         elif out.channel == "video":
             msgs = slot.timed(self.link.on_video, out.data, out.t_deliver)
         elif out.channel == "control":
-            # TCP 5559 config read-back: LinkCore's handshake uses navdata ACK bits, not this text
-            self.control_bytes += len(out.data)
-            msgs = []
+            self.control_bytes += len(out.data)        # TCP 5559: the config dump after AT*CTRL=4
+            msgs = slot.timed(self.link.on_control, out.data, out.t_deliver)
         else:
             raise DroneholdError(f"lockstep: unknown source channel {out.channel!r}")
         for msg in msgs:
