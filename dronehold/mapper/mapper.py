@@ -82,14 +82,15 @@ class KeyframeReport:
 
 
 class _Stopwatch:
-    """Per-step CPU-time figures for reports (not stage time: the stage's clock is `now`)."""
+    """Per-step CPU-time figures for reports (not stage time: the stage's clock is `now`).
+    Process CPU time, not wall time: other flights share this machine's cores."""
 
     def __init__(self) -> None:
-        self.t = time.perf_counter()
+        self.t = time.process_time()
         self.laps: dict[str, float] = {}
 
     def lap(self, name: str) -> None:
-        now = time.perf_counter()
+        now = time.process_time()
         self.laps[name] = round((now - self.t) * 1e3, 1)
         self.t = now
 
