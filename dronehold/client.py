@@ -14,7 +14,9 @@ OperatorReply with the same request id; a daemon that is down, a refused
 CURVE handshake or a lost reply give a DroneholdError after `timeout_s`,
 never a hang (IMMEDIATE: nothing is queued towards a peer that is not
 connected). Replies to earlier, timed-out requests are discarded by id.
-`AsyncClient` has the same methods as coroutines (zmq.asyncio) for the TUI.
+`AsyncClient` has the same methods as coroutines (zmq.asyncio) for the TUI;
+several requests may be in flight at once (an emergency while a take-off
+waits): whichever coroutine reads a reply hands it to the one that asked.
 tcp endpoints use CURVE when `[runtime] curve_keys_dir` (or `keys_dir=`) is
 set; a non-loopback tcp endpoint without keys is refused (ConfigError).
 """
@@ -22,6 +24,7 @@ set; a non-loopback tcp endpoint without keys is refused (ConfigError).
 from __future__ import annotations
 
 import argparse
+import asyncio
 import itertools
 import json
 import os
@@ -176,6 +179,13 @@ class AsyncClient(_Base):
     Create and use it inside the running event loop; `await close()` in
     on_unmount so no context is left for the garbage collector."""
 
+    READ_SLICE_MS = 20      # a reader holds the socket this long at most, so others see their replies
+
+    def __init__(self, *args, **kw) -> None:
+        super().__init__(*args, **kw)
+        self._pending: dict[str, asyncio.Future] = {}     # request id -> the coroutine's reply slot
+        self._read_lock = asyncio.Lock()                   # one reader of the API socket at a time
+
     def _make_context(self):
         return zmq.asyncio.Context()
 
@@ -184,17 +194,39 @@ class AsyncClient(_Base):
         deadline = time.monotonic() + timeout_s
         if not await self._api.poll(max(0, int(timeout_s * 1000)), zmq.POLLOUT):
             raise self._unreachable(action, timeout_s)
+        pending, read_lock = self._pending, self._read_lock
+        waiter = asyncio.get_running_loop().create_future()
+        pending[req.request_id] = waiter
         try:
-            await self._api.send(messages.encode(req), zmq.NOBLOCK)
-        except zmq.Again:
-            raise self._unreachable(action, timeout_s) from None
-        while True:
-            remaining_ms = int((deadline - time.monotonic()) * 1000)
-            if remaining_ms <= 0 or not await self._api.poll(remaining_ms, zmq.POLLIN):
-                raise self._no_reply(action, timeout_s)
-            reply = self._match(await self._api.recv(), req.request_id)
-            if reply is not None:
-                return reply
+            try:
+                await self._api.send(messages.encode(req), zmq.NOBLOCK)
+            except zmq.Again:
+                raise self._unreachable(action, timeout_s) from None
+            while not waiter.done():
+                remaining_ms = int((deadline - time.monotonic()) * 1000)
+                if remaining_ms <= 0:
+                    raise self._no_reply(action, timeout_s)
+                async with read_lock:
+                    if waiter.done():          # another request's reader delivered ours meanwhile
+                        break
+                    if await self._api.poll(min(remaining_ms, self.READ_SLICE_MS), zmq.POLLIN):
+                        self._deliver(await self._api.recv(), pending)
+                await asyncio.sleep(0)         # let a waiter whose reply just came see it
+            return waiter.result()
+        finally:
+            pending.pop(req.request_id, None)
+
+    @staticmethod
+    def _deliver(frame: bytes, pending: dict) -> None:
+        """Hand a reply to the request waiting for it; one nobody waits for (timed out) is dropped."""
+        try:
+            reply = messages.decode(frame)
+        except MessageError:
+            return
+        if isinstance(reply, OperatorReply):
+            waiter = pending.get(reply.request_id)
+            if waiter is not None and not waiter.done():
+                waiter.set_result(reply)
 
     async def call(self, action: str, timeout_s: float = 1.0, **args) -> dict:
         return self._checked(await self.request(action, timeout_s, **args), action)

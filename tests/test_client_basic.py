@@ -139,3 +139,25 @@ def test_format_status_lists_stages():
                                              "rate_out_hz": 200.0, "dropped": 1, "restarts": 2}},
                           "latency_ms": {"frame_to_command_p50": 140.0}, "failsafes": ["stale_state"]})
     assert "ekf" in text and "HOLD" in text and "stale_state" in text and "140.0" in text
+
+
+async def test_async_requests_in_flight_at_once_each_get_their_reply(router, tmp_path):
+    import asyncio
+
+    server, ep = router
+    c = AsyncClient(api_endpoint=ep, telemetry_endpoint=f"ipc://{tmp_path}/tel.sock", settings=config.Settings())
+    try:
+        # 'keyframe' is answered only after the next request, so its reply arrives while the
+        # 'emergency' request is reading the socket: it must still reach the keyframe request
+        slow = asyncio.ensure_future(c.request("keyframe", timeout_s=3.0))
+        while not server.held:
+            await asyncio.sleep(0.01)
+        fast = await c.request("emergency", timeout_s=3.0)
+        late = await slow
+        assert fast.result["action"] == "emergency" and late.result == {"late": True}
+        # many at once, answered in arrival order, all matched by id
+        replies = await asyncio.gather(*(c.request("ping", timeout_s=3.0, n=i) for i in range(8)))
+        assert [r.result["args"]["n"] for r in replies] == list(range(8))
+        assert not c._pending
+    finally:
+        await c.close()
