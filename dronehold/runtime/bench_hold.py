@@ -15,6 +15,16 @@ on the simulator's truth, relative to where the drone was when HOLD was pressed
   overshoot_m        how far past the hold point it swung back (against the push)
   occlusion_max_m    largest deviation from 2 s of camera occlusion until 3 s after it
   vision_lost_s      time the filter had no vision while holding
+  vision_ate_m, vision_path_m, vision_ate_pct, vision_scale, vision_frames
+                     the tracker's trajectory against the truth: every VisualPose that
+                     is not "lost", of the last map (map_id), from that map's
+                     initialisation to the end of the flight (init GOTO, fly back,
+                     hover, hold, push, hold: the whole hover-and-push), its camera
+                     centre paired by PaVE frame number with the true camera centre
+                     of that frame's capture (`SimDrone.frame_truth`), Sim(3)-aligned
+                     (Umeyama); ATE = RMS residual (m), path = length of the true
+                     camera path over the same frames, scale = metres per map unit
+  vision_lost_frames frames the tracker reported "lost" while holding
   cpu_s_per_sim_s, compute_ms_per_frame (per stage): lockstep latencies are
                      zero by construction, so the compute time is what is reported
 
@@ -92,6 +102,11 @@ class Trace:
     sim_s: float = 0.0
     compute: dict = field(default_factory=dict)
     init_ok: bool = False
+    # vision vs truth: one row per VisualPose (t, frame_number, map_id, quality, keyframes) with its
+    # T_map_from_cam (None when lost), and the true T_world_from_cam of every captured frame
+    poses: list[tuple[float, int, int, str, int]] = field(default_factory=list)
+    pose_T: list[Any] = field(default_factory=list)
+    frame_truth: dict[int, Any] = field(default_factory=dict)
 
 
 def variant_settings(settings: config.Settings, variant: str) -> config.Settings:
@@ -180,6 +195,8 @@ def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: 
     rt.subscribe(watch)
     ctl = rt.stage("controller").core
     trace = Trace(variant)
+    if camera:
+        rt.subscribe(lambda msg: _note_pose(trace, drone, msg))
     cpu0 = time.process_time()
 
     def vision_ok() -> bool:
@@ -250,6 +267,62 @@ def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: 
     return trace
 
 
+def _note_pose(trace: Trace, drone, msg: Any) -> None:
+    """Keep each VisualPose and copy the simulator's per-frame truth before it is trimmed
+    (a pose arrives ~0.1-0.2 s after its capture, the simulator keeps ~20 s)."""
+    if not isinstance(msg, VisualPose):
+        return
+    import numpy as np
+
+    for n, T in drone.frame_truth.items():
+        if n not in trace.frame_truth:
+            trace.frame_truth[n] = T
+    ok = msg.quality != "lost" and len(msg.T_map_from_cam) == 16
+    trace.poses.append((msg.t, msg.frame_number, msg.map_id, msg.quality, msg.keyframes))
+    trace.pose_T.append(np.array(msg.T_map_from_cam, float).reshape(4, 4) if ok else None)
+
+
+def vision_pairs(trace: Trace, frame_offset: int = 0):
+    """(t, estimated camera centres in map units, true camera centres in m) of the scored
+    frames: not lost, the last map, truth known. frame_offset pairs a pose with the truth of
+    frame n + offset (0 is right; tests use others to show the pairing matters)."""
+    import numpy as np
+
+    scored = [(row, T) for row, T in zip(trace.poses, trace.pose_T) if T is not None]
+    if not scored:
+        return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+    last_map = scored[-1][0][2]
+    rows = [(row[0], T[:3, 3], trace.frame_truth[row[1] + frame_offset][:3, 3]) for row, T in scored
+            if row[2] == last_map and row[1] + frame_offset in trace.frame_truth]
+    if not rows:
+        return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+    return (np.array([r[0] for r in rows]), np.array([r[1] for r in rows]), np.array([r[2] for r in rows]))
+
+
+def vision_figures(trace: Trace, frame_offset: int = 0) -> dict[str, Any]:
+    """ATE of the tracker's camera path after Sim(3) alignment to the truth (see the module doc)."""
+    import numpy as np
+    from dronehold.mapper.align import path_length, umeyama_sim3
+
+    out: dict[str, Any] = {"vision_ate_m": None, "vision_path_m": None, "vision_ate_pct": None,
+                           "vision_scale": None, "vision_frames": 0}
+    if not trace.poses:                # the firmware baseline flies without the camera pipeline
+        out["vision_lost_frames"] = None
+        return out
+    out["vision_lost_frames"] = sum(1 for row in trace.poses if row[0] >= trace.t_hold and row[3] == "lost")
+    _, est, true = vision_pairs(trace, frame_offset)
+    out["vision_frames"] = len(est)
+    if len(est) < 3 or float(np.ptp(est, axis=0).max()) < 1e-9:
+        return out
+    s, R, t = umeyama_sim3(est, true)
+    err = np.linalg.norm(s * est @ R.T + t - true, axis=1)
+    ate = float(np.sqrt(np.mean(err ** 2)))
+    path = path_length(true)
+    out.update(vision_ate_m=ate, vision_path_m=path, vision_ate_pct=100.0 * ate / path if path > 0 else None,
+               vision_scale=s)
+    return out
+
+
 def figures(trace: Trace, push_dir_deg: float) -> dict[str, Any]:
     """The experiment's figures from one trace (metres, seconds)."""
     rx, ry = trace.ref_xy
@@ -301,6 +374,7 @@ def figures(trace: Trace, push_dir_deg: float) -> dict[str, Any]:
     out["map_points"] = trace.map_points
     out["n_found"] = trace.n_found
     out["init_ok"] = trace.init_ok
+    out.update(vision_figures(trace))
     return out
 
 
@@ -335,6 +409,9 @@ ROWS = (("dev_20s_m", "deviation 20 s after push", "m"), ("rms_hold_m", "RMS whi
         ("occlusion_max_m", "max around 2 s occlusion", "m"), ("vision_lost_s", "vision lost while holding", "s"),
         ("dev_20s_vs_prepush_m", "dev 20 s after vs before push", "m"), ("est_rms_hold_m", "RMS as estimated (EKF)", "m"),
         ("est_dev_20s_m", "dev 20 s after, as estimated", "m"),
+        ("vision_ate_m", "vision ATE (Sim(3))", "m"), ("vision_path_m", "vision path length", "m"),
+        ("vision_ate_pct", "vision ATE / path", "%"), ("vision_scale", "vision scale", "m/unit"),
+        ("vision_frames", "vision frames scored", ""), ("vision_lost_frames", "vision lost frames, held", ""),
         ("cpu_s_per_sim_s", "CPU s per simulated s", ""), ("map_points", "map points", ""))
 
 
