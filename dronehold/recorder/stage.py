@@ -3,8 +3,13 @@
 Recorded: raw navdata datagrams, PaVE records and AT datagrams (`LinkBytes`),
 operator requests, plus the pipeline's outputs (commands, states, visual poses,
 events) so a replay can be compared with what the flight computed, and the
-simulator's `Truth` when a benchmark provides it. The effective config and the
-camera calibration go into the file's metadata.
+simulator's `Truth` when there is one: in lockstep the runtime routes it
+(`Lockstep(truth_hz=...)`); in the daemon `[recorder] truth_endpoint` names the
+simulator's truth PUB (`[sim] truth_endpoint`, set by `dronehold demo`), which
+this stage declares as its `side_inputs`: the process runtime subscribes to it
+in the recorder's process only, never on the bus, so no pipeline stage sees it.
+The truth's t is the host monotonic clock, like the States'. The effective
+config and the camera calibration go into the file's metadata.
 
 A recording problem must never stop flight control: a write error (disk full,
 unplugged card) is reported once as an Event and the recorder stops writing;
@@ -20,13 +25,27 @@ from pathlib import Path
 
 from dronehold import messages as m
 from dronehold.config import Settings
-from dronehold.errors import DroneholdError
+from dronehold.errors import ConfigError, DroneholdError
 from dronehold.recorder.mcapfile import RecordingWriter, recording_path, rotate
+from dronehold.runtime.paths import check_endpoint, is_loopback
 from dronehold.stage import Stage
 
 log = logging.getLogger(__name__)
 
 FLUSH_PERIOD_S = 0.5
+
+
+def truth_endpoint(settings: Settings) -> str:
+    """`[recorder] truth_endpoint` checked (ipc or loopback tcp: ground truth never crosses hosts); "" = none.
+    ConfigError naming the key otherwise (the daemon calls this at start-up)."""
+    endpoint = settings.recorder.truth_endpoint
+    if not endpoint:
+        return ""
+    check_endpoint(endpoint, "recorder.truth_endpoint")
+    if not is_loopback(endpoint):
+        raise ConfigError(f"recorder.truth_endpoint {endpoint}: the simulator's truth is read on this host only "
+                          "(ipc:// or tcp://127.0.0.1:PORT)")
+    return endpoint
 
 
 class RecorderStage(Stage):
@@ -41,6 +60,8 @@ class RecorderStage(Stage):
         self.error = ""
         self._pending: list[m.Message] = []
         self._last_flush_t: float | None = None
+        self.side_inputs: dict[str, tuple] = {}
+        self.truth_count = 0
         if not settings.recorder.enabled:
             return
         if path is None:
@@ -55,6 +76,16 @@ class RecorderStage(Stage):
             log.info("recorder: writing %s", path)
         except DroneholdError as exc:
             self._fail(str(exc))
+            return
+        try:
+            endpoint = truth_endpoint(settings)
+        except ConfigError as exc:     # recording goes on without truth
+            log.error("recorder: %s — recording without ground truth", exc)
+            self._pending.append(m.Event(source=self.name, kind="error", name="recorder_no_truth",
+                                         text=str(exc), severity="warning"))
+            endpoint = ""
+        if endpoint:
+            self.side_inputs = {endpoint: (m.Truth,)}
 
     @property
     def path(self) -> Path | None:
@@ -83,6 +114,8 @@ class RecorderStage(Stage):
             else:
                 if self._last_flush_t is None:
                     self._last_flush_t = msg.t
+                if isinstance(msg, m.Truth):
+                    self.truth_count += 1
         out, self._pending = self._pending, []
         return out
 
@@ -98,7 +131,7 @@ class RecorderStage(Stage):
     def info(self) -> dict:
         w = self.writer
         return {"path": str(w.path) if w else "", "messages": w.count if w else 0,
-                "bytes": w.bytes_in if w else 0, "error": self.error}
+                "bytes": w.bytes_in if w else 0, "truth": self.truth_count, "error": self.error}
 
     def close(self) -> None:
         if self.writer is not None:

@@ -7,6 +7,10 @@ It never starts the simulator: point `[drone] host/ports` at a drone or at
 `dronehold sim`. Stages: link, tracker, mapper, ekf, controller, api,
 recorder; those in `[runtime] remote_stages` are left to another host (which
 runs `--join`); the recorder is skipped when disabled or not installed.
+Ground truth: with `[recorder] truth_endpoint` (the simulator's `[sim]
+truth_endpoint`, which `dronehold demo` sets) the recorder process also
+subscribes to the simulator's Truth PUB and records it — outside the bus, so no
+pipeline stage can consume it; a non-loopback endpoint is refused at start-up.
 Bad configuration, endpoints, keys or an address in use stop it at start-up
 with one clear line (DroneholdError, printed by the CLI).
 """
@@ -73,6 +77,10 @@ def stage_specs(settings: config.Settings, only: list[str] | None = None) -> lis
                 log.info("recorder not installed (%s missing): flying without a recording", module)
                 continue
             raise ConfigError(f"stage {name}: module {module} is not installed")
+        if name == "recorder":
+            from dronehold.recorder.stage import truth_endpoint
+            if truth_endpoint(settings):        # a bad endpoint: one clear line now, not a restarting recorder
+                log.info("recorder: ground truth from %s", settings.recorder.truth_endpoint)
         specs.append(StageSpec.for_name(name))
     return specs
 

@@ -14,6 +14,12 @@ at `tick_hz` on the host monotonic clock and sends a `Heartbeat` every
 counts). An exception other than DroneholdError is a bug: the process exits
 and the supervisor restarts it.
 
+A stage may also declare `side_inputs` ({endpoint: message classes}): PUB
+sockets outside the bus whose frames are plain `messages.encode` bytes — the
+simulator's ground truth for the recorder (`[recorder] truth_endpoint`). What
+comes in there goes to that stage's `handle` only and is never put on the bus,
+so no pipeline stage can consume it.
+
 The runner is the publisher, so it stamps `seq` per message type; a jump in
 the seq of a single-publisher input (navdata, commands, states, ...) means the
 bus dropped messages on the way (high-water mark), and counts as dropped.
@@ -21,8 +27,11 @@ bus dropped messages on the way (high-water mark), and counts as dropped.
 `LinkRunner` wraps `LinkIO` instead of a Stage: `poll()` output is published;
 bus Commands / OperatorRequests and the dedicated emergency socket (a PULL the
 api process PUSHes to, so emergency never waits behind the bus) go to
-`submit()`. It measures the latency from frame / navdata arrival to the
-moment the command that used it is handed to the link (see `LatencyMeter`).
+`submit()`. Latency from frame / navdata arrival to the command, at hand-off
+and on the wire, is measured by the link core's own meter
+(`dronehold.link.latency.LatencyMeter`, `LinkCore.latency`) and published in
+the heartbeat as `info["latency_ms"]`; a core without one (a test's fake) is
+metered here at hand-off.
 
 Children ignore SIGINT (Ctrl-C reaches the whole process group, and the
 supervisor must be able to land the drone first), stop on SIGTERM and exit
@@ -31,7 +40,6 @@ when their parent is gone.
 
 from __future__ import annotations
 
-import bisect
 import logging
 import os
 import resource
@@ -45,6 +53,8 @@ import zmq
 
 from dronehold.config import Settings
 from dronehold.errors import DroneholdError, MessageError
+from dronehold.link.latency import LatencyMeter
+from dronehold.messages import decode as decode_message
 from dronehold.messages import (Command, Event, Heartbeat, Keyframe, LinkBytes, MapUpdate, Message, Navdata,
                                 OperatorRequest, PredictedState, State, VisualPose)
 from dronehold.runtime import bus as busmod
@@ -110,6 +120,9 @@ class StageRunner:
         self.poller = zmq.Poller()
         for s in self.bus.subs:
             self.poller.register(s, zmq.POLLIN)
+        self._side: dict[zmq.Socket, tuple] = {}      # side-input SUB -> the message classes it may carry
+        for endpoint, types in dict(getattr(stage, "side_inputs", None) or {}).items():
+            self._add_side_input(endpoint, tuple(types))
         self._gap_types = {c.TYPE for c in self.inputs if c in SINGLE_PUBLISHER and c not in latest}
         self._last_seq: dict[str, int] = {}
         self._out_seq: dict[str, int] = {}
@@ -146,6 +159,31 @@ class StageRunner:
             self.send_drops += 1
 
     # ----------------------------------------------------------------- input
+    def _add_side_input(self, endpoint: str, types: tuple) -> None:
+        sub = self.ctx.socket(zmq.SUB)
+        sub.setsockopt(zmq.LINGER, 0)
+        sub.setsockopt(zmq.RCVHWM, busmod.BUS_HWM)
+        sub.setsockopt(zmq.SUBSCRIBE, b"")
+        sub.connect(endpoint)       # a publisher that is not up yet is reached when it binds
+        self._side[sub] = types
+        self.poller.register(sub, zmq.POLLIN)
+        log.info("%s: side input %s (%s)", self.name, endpoint, ", ".join(t.TYPE for t in types))
+
+    def receive_side(self, frame: bytes, types: tuple) -> Message | None:
+        """One side-input frame (no bus prefix); anything but the declared types counts as malformed."""
+        try:
+            msg = decode_message(frame)
+        except MessageError as exc:
+            msg, why = None, str(exc)
+        else:
+            why = f"unexpected {msg.TYPE} on a side input"
+        if msg is None or not isinstance(msg, types):
+            self.malformed += 1
+            self._error(f"side input message dropped: {why}")
+            return None
+        self.msgs_in += 1
+        return msg
+
     def _error(self, text: str) -> None:
         now = time.monotonic()
         if now - self._last_error_log > 1.0:       # one log line a second at most
@@ -181,12 +219,13 @@ class StageRunner:
         self.publish(out or [])
 
     def drain(self, sock: zmq.Socket) -> None:
+        side = self._side.get(sock)
         for _ in range(MAX_BATCH):
             try:
                 frame = sock.recv(zmq.NOBLOCK)
             except zmq.Again:
                 return
-            msg = self.receive(frame)
+            msg = self.receive(frame) if side is None else self.receive_side(frame, side)
             if msg is not None:
                 self.deliver(msg)
 
@@ -247,47 +286,9 @@ class StageRunner:
                 close()
         finally:
             self.bus.close()
+            for sub in self._side:
+                sub.close(0)
             self.ctx.destroy(linger=0)
-
-
-class LatencyMeter:
-    """Frame arrival -> command handed to the link, and navdata arrival ->
-    command, from Command.frame_t_arrival and Command.state_t. The navdata
-    behind a command is the newest one captured at or before its state_t (for
-    a predicted state, the newest before the command was made). The AT packet
-    leaves at the next send tick, up to link.send_period_s later."""
-
-    SAMPLES = 600
-
-    def __init__(self) -> None:
-        self.frame_ms: deque[float] = deque(maxlen=self.SAMPLES)
-        self.navdata_ms: deque[float] = deque(maxlen=self.SAMPLES)
-        self._nav_t: deque[float] = deque(maxlen=400)        # capture times, ascending
-        self._nav_arrival: deque[float] = deque(maxlen=400)
-
-    def navdata(self, msg: Navdata) -> None:
-        if self._nav_t and msg.t < self._nav_t[-1]:
-            return
-        self._nav_t.append(msg.t)
-        self._nav_arrival.append(msg.t_arrival or msg.t)
-
-    def command(self, cmd: Command, t_sent: float) -> None:
-        if cmd.frame_t_arrival > 0 and t_sent >= cmd.frame_t_arrival:
-            self.frame_ms.append(1000.0 * (t_sent - cmd.frame_t_arrival))
-        if cmd.state_t > 0 and self._nav_t:
-            i = bisect.bisect_right(self._nav_t, min(cmd.state_t, cmd.t or cmd.state_t)) - 1
-            if i >= 0:
-                self.navdata_ms.append(1000.0 * (t_sent - self._nav_arrival[i]))
-
-    def summary(self) -> dict[str, float]:
-        import numpy as np
-        out: dict[str, float] = {}
-        for key, values in (("frame_to_command", self.frame_ms), ("navdata_to_command", self.navdata_ms)):
-            if values:
-                a = np.asarray(values, dtype=float)
-                out[f"{key}_p50"] = float(np.percentile(a, 50))
-                out[f"{key}_p99"] = float(np.percentile(a, 99))
-        return out
 
 
 class LinkRunner(StageRunner):
@@ -306,7 +307,9 @@ class LinkRunner(StageRunner):
         self.emergency.setsockopt(zmq.LINGER, 0)
         self.emergency.bind(endpoints["emergency"])
         self.poller.register(self.emergency, zmq.POLLIN)
-        self.latency = LatencyMeter()
+        own = getattr(core, "latency", None)
+        self._meter_here = not isinstance(own, LatencyMeter)    # a core without its own meter: hand-off only
+        self.latency = LatencyMeter() if self._meter_here else own
         self._emergency_ids: deque[str] = deque(maxlen=32)
         self.next_tick = float("inf")     # LinkIO keeps its own send cadence
 
@@ -315,7 +318,7 @@ class LinkRunner(StageRunner):
             if msg.request_id and msg.request_id in self._emergency_ids:
                 return          # the same request came by the direct socket and the bus
             self._emergency_ids.append(msg.request_id)
-        if isinstance(msg, Command):
+        if isinstance(msg, Command) and self._meter_here:
             self.latency.command(msg, time.monotonic())
         try:
             self.io.submit(msg)
@@ -324,7 +327,7 @@ class LinkRunner(StageRunner):
             self._error(f"submit({msg.TYPE}) refused: {exc}")
 
     def route(self, msg: Message) -> None:
-        if isinstance(msg, Navdata):
+        if isinstance(msg, Navdata) and self._meter_here:
             self.latency.navdata(msg)
         self.send_bus(msg)
 
@@ -335,7 +338,9 @@ class LinkRunner(StageRunner):
         except DroneholdError as exc:
             stats = {"stats_error": str(exc)}
         info.update({k: v for k, v in stats.items() if isinstance(v, (int, float, str, bool))})
-        info["latency_ms"] = self.latency.summary()
+        # the core's summary comes through io.stats() (under the IO's lock: its threads feed the meter)
+        lat = stats.get("latency_ms")
+        info["latency_ms"] = lat if isinstance(lat, dict) and not self._meter_here else self.latency.summary()
         return info
 
     def step(self, timeout_s: float) -> None:
