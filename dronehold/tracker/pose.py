@@ -27,7 +27,7 @@ from dronehold.geometry import se3_exp
 from dronehold.tracker.mestimator import tukey_sigma, tukey_weights
 
 MIN_POINTS = 6
-CONVERGED_PX = 0.02        # stop when a step moves the image less than this (noise: >= 0.4 px)
+CONVERGED_PX = 0.05        # stop when a step moves the image less than this (noise: >= 0.4 px)
 
 
 @dataclass
@@ -79,6 +79,23 @@ def projection_jacobian(camera, X_cam: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return uv, J
 
 
+def pose_jacobian(Xc: np.ndarray, Jp: np.ndarray, inv_scale: np.ndarray) -> np.ndarray:
+    """(2N, 6) d(residual)/d(delta) from d(pixel)/d(X_cam) Jp (N, 2, 3): the chain with
+    dX_cam/d(delta) = [I, -[X_cam]x], whose rotation columns are cross(X_cam, j) for a
+    row j of Jp, scaled by the matches' 1/2^level. One (N, 2, 6) block written by
+    column slices (a dozen numpy calls on (N, 2) arrays; np.cross costs more)."""
+    n = len(Xc)
+    J = np.empty((n, 2, 6))
+    Js = Jp * inv_scale[:, None, None]
+    J[:, :, :3] = Js
+    ja, jb, jc = Js[:, :, 0], Js[:, :, 1], Js[:, :, 2]        # (N, 2) each
+    x_, y_, z_ = Xc[:, 0, None], Xc[:, 1, None], Xc[:, 2, None]
+    J[:, :, 3] = y_ * jc - z_ * jb
+    J[:, :, 4] = z_ * ja - x_ * jc
+    J[:, :, 5] = x_ * jb - y_ * ja
+    return J.reshape(2 * n, 6)
+
+
 def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs: np.ndarray,
                   levels: np.ndarray | None = None, iterations: int = 10, sigma_min_px: float = 0.4,
                   damping: float = 0.0) -> PoseResult:
@@ -97,35 +114,29 @@ def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs:
     sigma = sigma_min_px
     H = np.eye(6)
     it = 0
+    eye6 = np.eye(6)
 
     def evaluate(T_):
         # camera-frame points, residuals (level pixels) and d(pixel)/d(X_cam) at pose T_
         Xc_ = X @ T_[:3, :3].T + T_[:3, 3]
         pred_, Jp_ = projection_jacobian(camera, Xc_)
-        r_ = np.nan_to_num((pred_ - uv_obs) * inv_scale[:, None], nan=1e6)
+        r_ = (pred_ - uv_obs) * inv_scale[:, None]
+        if not np.isfinite(r_).all():
+            r_ = np.nan_to_num(r_, nan=1e6, posinf=1e6, neginf=-1e6)
         return Xc_, r_, Jp_
 
     Xc, r, Jp = evaluate(T)
+    r2 = (r * r).sum(axis=1)
     fx = float(max(camera.fx, camera.fy))
     depth = float(np.median(np.abs(Xc[:, 2]))) + 1e-9
     for it in range(1, iterations + 1):
         front = Xc[:, 2] > 1e-6
-        rn = np.sqrt((r * r).sum(axis=1))
+        rn = np.sqrt(r2)
         sigma = tukey_sigma(rn[front], sigma_min_px)
         w = tukey_weights(rn, sigma) * front
         if w.sum() < MIN_POINTS * 0.5:
             break
-        # chain with dXc/d(delta) = [I, -[Xc]x]: a row j of d(pixel)/d(Xc) gives
-        # j @ -[Xc]x = cross(Xc, j) for the rotation columns
-        J = np.empty((n, 2, 6))
-        J[:, :, :3] = Jp
-        x_, y_, z_ = Xc[:, 0, None], Xc[:, 1, None], Xc[:, 2, None]
-        ja, jb, jc = Jp[:, :, 0], Jp[:, :, 1], Jp[:, :, 2]        # (N, 2) each
-        J[:, :, 3] = y_ * jc - z_ * jb
-        J[:, :, 4] = z_ * ja - x_ * jc
-        J[:, :, 5] = x_ * jb - y_ * ja
-        J *= inv_scale[:, None, None]                    # (N, 2, 6)
-        J2 = J.reshape(2 * n, 6)
+        J2 = pose_jacobian(Xc, Jp, inv_scale)
         Jw2 = J2 * np.repeat(w, 2)[:, None]
         H = Jw2.T @ J2
         g = Jw2.T @ r.reshape(-1)
@@ -133,35 +144,43 @@ def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs:
         # lower the weighted cost (damping always would crawl along the weak
         # translation/rotation direction of a far, nearly planar scene). The accepted
         # evaluation is reused by the next iteration.
-        cost0 = float((w * (r * r).sum(axis=1)).sum())
+        cost0 = float(w @ r2)
         lam = damping
         accepted = False
         delta = np.zeros(6)
+        ridge = 1e-9 * np.trace(H) * eye6
         for _ in range(4):
-            Hd = H + (lam * np.diag(np.diag(H)) if lam > 0.0 else 0.0) + 1e-9 * np.trace(H) * np.eye(6)
+            Hd = H + ridge + (lam * np.diag(np.diag(H)) if lam > 0.0 else 0.0)
             try:
                 delta = -np.linalg.solve(Hd, g)
             except np.linalg.LinAlgError:
                 break
+            # converged when the step moves the image by less than CONVERGED_PX (rotation
+            # plus translation at the median depth): a threshold in map units would ask
+            # ~0.001 px of the translation in a map whose units are several scene depths,
+            # and iterate to the cap along the weak translation/rotation direction. Such a
+            # step is taken without evaluating the new pose (it cannot change the
+            # cost measurably; the covariance uses the residuals before it)
+            if lam == 0.0 and fx * (np.abs(delta[3:]).max() + np.abs(delta[:3]).max() / depth) < CONVERGED_PX:
+                T = se3_exp(delta) @ T
+                accepted = False
+                break
             T_new = se3_exp(delta) @ T
             Xc_n, r_n, Jp_n = evaluate(T_new)
-            if float((w * (r_n * r_n).sum(axis=1)).sum()) <= cost0 * (1.0 + 1e-9):
-                T, Xc, r, Jp = T_new, Xc_n, r_n, Jp_n
+            r2_n = (r_n * r_n).sum(axis=1)
+            if float(w @ r2_n) <= cost0 * (1.0 + 1e-9):
+                T, Xc, r, Jp, r2 = T_new, Xc_n, r_n, Jp_n, r2_n
                 accepted = True
                 break
             lam = max(lam * 10.0, 1e-3)
-        # converged when the step moves the image by less than CONVERGED_PX (rotation
-        # plus translation at the median depth): a threshold in map units would ask
-        # ~0.001 px of the translation in a map whose units are several scene depths,
-        # and iterate to the cap along the weak translation/rotation direction
         if not accepted or fx * (np.abs(delta[3:]).max() + np.abs(delta[:3]).max() / depth) < CONVERGED_PX:
             break
     # covariance: inverse information, scaled by the weighted residual variance (>= 0.5 px)
-    r = np.where(np.abs(r) < 1e5, r, 0.0)
+    r2 = np.where(r2 < 1e10, r2, 0.0)
     dof = max(2.0 * w.sum() - 6.0, 1.0)
-    var = max(float((w * (r * r).sum(axis=1)).sum()) / dof, 0.25)
+    var = max(float(w @ r2) / dof, 0.25)
     try:
-        cov_cam = np.linalg.inv(H + 1e-9 * np.eye(6)) * var
+        cov_cam = np.linalg.inv(H + 1e-9 * eye6) * var
     except np.linalg.LinAlgError:
         cov_cam = np.eye(6) * 1e3
     # left perturbation of T_cam_from_map by delta == T_map_from_cam moved by -R_map_from_cam (v, w)

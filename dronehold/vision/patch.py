@@ -61,9 +61,10 @@ def extract_patches(image: np.ndarray, centres: np.ndarray, size: int = PATCH_SI
     half = size // 2
     if c[:, 0].min() < half or c[:, 1].min() < half or c[:, 0].max() > w - half or c[:, 1].max() > h - half:
         raise DroneholdError("patch centre too close to the image border")
-    r = np.arange(-half, half)
-    idx = (c[:, 1, None, None] + r[None, :, None]) * w + (c[:, 0, None, None] + r[None, None, :])
-    return image.reshape(-1)[idx.reshape(len(c), -1)].astype(np.float32)
+    # a view of every size x size window (no copy); indexing it by the windows' top-left
+    # corners copies whole patches (2x faster than gathering flat pixel indices)
+    windows = np.lib.stride_tricks.sliding_window_view(image, (size, size))
+    return windows[c[:, 1] - half, c[:, 0] - half].reshape(len(c), size * size).astype(np.float32)
 
 
 def warp_patches(image: np.ndarray, centres: np.ndarray, warps: np.ndarray, size: int = PATCH_SIZE,
@@ -217,22 +218,29 @@ def refine_subpixel(image: np.ndarray, templates: np.ndarray | None, start: np.n
             sp = np.asarray(start_patches, np.float32).reshape(n, -1)
         else:
             sp = sample_patches(image, pos[work], size)
-        d = np.matmul(Ww, sp[:, :, None])[:, :, 0]            # (M, 4): K s, t.s, 1.s
+        d = np.einsum("nkp,np->nk", Ww, sp)                   # (M, 4): K s, t.s, 1.s
         ss = np.einsum("np,np->n", sp, sp)
         cur = ss - d[:, 3] * d[:, 3] / P - 2.0 * d[:, 2] + etw
         step = ktw - d[:, :2]                                 # (M, 2)
-        idx = work[live]
-        ssd[idx] = np.maximum(cur[live], 0.0)
-        step = step[live]
+        lw = np.flatnonzero(live)
+        idx = work[lw]
+        ssd[idx] = np.maximum(cur[lw], 0.0)
+        step = step[lw]
         pos[idx] += step
-        mag = np.abs(step).max(axis=1)
+        mag = _max_abs(step)
         last_step[idx] = mag
-        moving = (mag >= 0.05) & (np.abs(pos[idx] - start[idx]).max(axis=1) <= max_shift_px + 1.0)
-        live[np.flatnonzero(live)[~moving]] = False
+        moving = (mag >= 0.05) & (_max_abs(pos[idx] - start[idx]) <= max_shift_px + 1.0)
+        live[lw[~moving]] = False
     h, w = image.shape
     inside = (pos[:, 0] >= size / 2) & (pos[:, 1] >= size / 2) & (pos[:, 0] <= w - 2 - size / 2) & (pos[:, 1] <= h - 2 - size / 2)
-    ok = (last_step < 0.1) & (np.abs(pos - start).max(axis=1) <= max_shift_px) & inside
+    ok = (last_step < 0.1) & (_max_abs(pos - start) <= max_shift_px) & inside
     return pos, ok, ssd
+
+
+def _max_abs(v: np.ndarray) -> np.ndarray:
+    """max(|x|, |y|) per row of (M, 2): two element-wise calls, several times faster
+    than numpy's axis-1 reduction over two columns."""
+    return np.maximum(np.abs(v[:, 0]), np.abs(v[:, 1]))
 
 
 def patch_plane_steps(camera, uv_src: np.ndarray, T_map_from_src: np.ndarray, X_map: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
