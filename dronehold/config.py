@@ -68,6 +68,8 @@ class LinkSettings:
     video_threads: int = setting(1, min=1, max=4, doc="H.264 slice threads")
     command_stale_s: float = setting(0.25, min=0.05, max=2.0, doc="no Command for this long -> the link sends hover (PCMD flag 0)")
     emergency_max_sends: int = setting(10, min=1, max=100, doc="REF emergency bit held until navdata shows emergency, at most this many sends")
+    send_early: bool = setting(True, doc="a command made on a fresh visual pose goes out at once, not at the next send slot")
+    early_send_gap_s: float = setting(0.005, min=0.0, max=0.03, doc="an early send waits until this long after the previous AT datagram")
 
 
 @dataclass(frozen=True)
@@ -188,7 +190,8 @@ class ControlSettings:
     teleop_expiry_s: float = setting(0.3, min=0.05, max=2.0, doc="teleop input stops this long after its last repeat")
     teleop_tilt: float = setting(0.3, min=0.0, max=1.0)
     steer_on: str = setting("predicted", choices=("predicted", "state"), doc="predicted: steer on the delay-compensated PredictedState; state: on the latest State (the seed's way)")
-    command_period_s: float = setting(0.02, min=0.005, max=0.1, doc="shortest interval between two commands")
+    command_period_s: float = setting(0.02, min=0.005, max=0.1, doc="shortest interval between two scheduled commands")
+    command_on_vision: bool = setting(True, doc="also command at once on the first state after a new visual pose (false: only every command_period_s)")
 
 
 @dataclass(frozen=True)

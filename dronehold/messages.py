@@ -223,6 +223,7 @@ class Command(Message):
     state_t: float = 0.0        # t of the state it was computed from (latency accounting)
     frame_t_arrival: float = 0.0  # arrival time of the newest frame behind that state
     target: list[float] = field(default_factory=list)  # x, y, z, yaw_deg the mode steers to (HOLD/GOTO), else empty
+    send_now: bool = False      # made on the first state after a new visual pose: the link sends it at once, not at its next slot
 
 
 # ---------------------------------------------------------------------------- operator

@@ -8,6 +8,16 @@ navdata, the teleop input, and the current `modes.Mode`. Each step: the mode say
 what it wants, the failsafes may override it (hover / land), and one `Command`
 comes out with the mode, the failsafe names as `cause` and the target.
 
+Vision-paced commands: a good/bad VisualPose is folded into the steering state
+by the EKF, which publishes on its next navdata. The first steering state made
+from a navdata newer than every navdata seen when the pose arrived is taken to
+include it (exact in lockstep, where messages are handled in order; in the
+process runtime the EKF and the controller see the bus in nearly the same
+order, and a state it misses by one navdata is 5 ms later). `vision_in_state`
+then reports True once, the stage steps at once with `send_now`, and every
+command carries that frame's arrival as `frame_t_arrival` (the frame whose
+pose is in its state, not merely the newest one seen).
+
 Operator requests handled here: takeoff, land, emergency, ftrim, hold, goto,
 teleop, set_gains. Emergency produces its command immediately, never waiting for
 the next period. A malformed request gives an error Event, never an exception.
@@ -56,7 +66,11 @@ class Controller:
         self.latest: State | None = None
         self.teleop_input: modes.Teleop | None = None
         self.ctrl_major: int | None = None  # from navdata; None before the first packet
-        self.frame_t_arrival = 0.0
+        self.frame_t_arrival = 0.0          # arrival of the frame whose pose is in the steering state
+        self._pose_frame_t = 0.0            # arrival of a newer pose not yet in a steering state (0: none)
+        self._pose_after_nav_t = -math.inf  # newest navdata capture time seen when that pose arrived
+        self._nav_t = -math.inf             # newest navdata capture time seen
+        self._vision_new = False            # a steering state just took in a new pose (vision_in_state)
         self.last_step_t: float | None = None
         self.dt_s = 0.0
         self.override: str | None = None    # failsafe action applied at the last step
@@ -102,19 +116,26 @@ class Controller:
             self.predicted = msg
             if self.control.steer_on == "predicted":
                 self.steer = msg
-                self.failsafes.on_state(self._state_fresh_t(produced_t), msg.vision)
+                self.failsafes.on_state(self._state_fresh_t(produced_t), msg.vision, msg.covariance)
+                self._take_pose(produced_t)
         elif isinstance(msg, State):
             self._advance(msg.t)
             self.latest = msg
             if self.control.steer_on == "state":
                 self.steer = msg
-                self.failsafes.on_state(self._state_fresh_t(msg.t), msg.vision)
+                self.failsafes.on_state(self._state_fresh_t(msg.t), msg.vision, msg.covariance)
+                self._take_pose(msg.t)
         elif isinstance(msg, Navdata):
             self._advance(msg.t_arrival)
             self.ctrl_major = msg.ctrl_state >> 16
+            self._nav_t = max(self._nav_t, msg.t)
             self.failsafes.on_navdata(msg.t_arrival, msg.battery_pct)
         elif isinstance(msg, VisualPose):
-            self.frame_t_arrival = max(self.frame_t_arrival, msg.t_arrival)
+            # a lost pose is not fused: no state ever holds it
+            if msg.quality in ("good", "bad") and msg.t_arrival > max(self.frame_t_arrival, self._pose_frame_t):
+                if not self._pose_frame_t:
+                    self._pose_after_nav_t = self._nav_t
+                self._pose_frame_t = msg.t_arrival
         elif isinstance(msg, Heartbeat):
             self._advance(msg.t)
             self.failsafes.on_heartbeat(msg.stage, msg.t)
@@ -134,6 +155,20 @@ class Controller:
                 return [self._event("error", "request_refused", f"{msg.action} ({msg.request_id or '?'}): {exc}",
                                     severity="warning")]
         return []
+
+    def _take_pose(self, state_nav_t: float) -> None:
+        """A steering state from navdata captured at state_nav_t arrived: it holds the
+        pending pose if that navdata is newer than all seen when the pose came."""
+        if self._pose_frame_t and state_nav_t > self._pose_after_nav_t:
+            self.frame_t_arrival = self._pose_frame_t
+            self._pose_frame_t = 0.0
+            self._vision_new = True
+
+    def vision_in_state(self) -> bool:
+        """True once after a steering state took in a new visual pose (see the module
+        docstring); the stage then commands at once when `command_on_vision` is on."""
+        new, self._vision_new = self._vision_new, False
+        return new
 
     # ------------------------------------------------------------------ requests
     def _request(self, req: OperatorRequest) -> list[Message]:
@@ -206,7 +241,7 @@ class Controller:
         return [self._event("mode", mode.name, text)]
 
     def _command(self, kind: str, roll: float = 0.0, pitch: float = 0.0, gaz: float = 0.0, yaw: float = 0.0,
-                 cause: str = "") -> Command:
+                 cause: str = "", send_now: bool = False) -> Command:
         self.seq += 1
         self.commands += 1
         target = self.mode.target()
@@ -217,14 +252,16 @@ class Controller:
         state_t = 0.0 if s is None else s.t - s.horizon_s if isinstance(s, PredictedState) else s.t
         return Command(t=self.now, seq=self.seq, kind=kind, roll=roll, pitch=pitch, gaz=gaz, yaw=yaw,
                        mode=self.mode.name, cause=cause, state_t=state_t,
-                       frame_t_arrival=self.frame_t_arrival, target=target.as_list() if target else [])
+                       frame_t_arrival=self.frame_t_arrival, target=target.as_list() if target else [],
+                       send_now=send_now)
 
     # ---------------------------------------------------------------------- step
     def due(self, now: float) -> bool:
         return self.last_step_t is None or now - self.last_step_t >= self.control.command_period_s - 1e-9
 
-    def step(self, now: float) -> list[Message]:
-        """One command period: the mode's wish, overridden by the failsafes."""
+    def step(self, now: float, send_now: bool = False) -> list[Message]:
+        """One command period: the mode's wish, overridden by the failsafes.
+        send_now: made on a fresh visual pose, the link sends it at once."""
         self._advance(now)
         now = self.now
         self.dt_s = 0.0 if self.last_step_t is None else min(0.2, now - self.last_step_t)
@@ -236,15 +273,17 @@ class Controller:
             out += self._switch(modes.Land(), f"failsafe {verdict.cause}")
         if verdict.action == "hover" and self.mode.name in ("HOLD", "GOTO", "MANUAL"):
             self.override = "hover"
-            out.append(self._command("hover", cause=verdict.cause))
+            out.append(self._command("hover", cause=verdict.cause, send_now=send_now))
             return out
         if self.override == "hover":
             self.position.reset()       # integrals from before the override are stale
+            self.position.limit_error(self.settings.failsafe.resume_max_error_m)   # a slow return, no lurch
         self.override = verdict.action
         wish = self.mode.step(self, now)
         out += wish.events
         if wish.kind is not None:
-            out.append(self._command(wish.kind, wish.roll, wish.pitch, wish.gaz, wish.yaw, cause=verdict.cause))
+            out.append(self._command(wish.kind, wish.roll, wish.pitch, wish.gaz, wish.yaw, cause=verdict.cause,
+                                     send_now=send_now))
         if wish.next is not None:
             out += self._switch(wish.next, f"{self.mode.name} done")
         return out

@@ -7,6 +7,15 @@ reports), Heartbeat (stage watchdog). Outputs: Command (to the link and the
 EKF's command queue), Event (mode changes, failsafes on/off, refused requests).
 `tick` runs at 50 Hz so the failsafe timers fire even when no state arrives.
 
+When a steering state arrives, a command is made at once if it is the first
+state holding a new visual pose (`Controller.vision_in_state`, with `[control]
+command_on_vision`): that command is marked `send_now`, so the link sends it
+without waiting for its next 30 ms slot, and the path frame -> tracker -> ekf
+-> controller -> link -> socket has no timer wait left, only the wait for the
+EKF's next navdata (5 ms apart at 200 Hz, but WiFi delivers them in bursts:
+gaps up to ~20 ms in the simulator). Otherwise a command is made when one is due
+(`command_period_s` after the previous one), on a state or at a tick.
+
 States, predicted states and visual poses are latest-only inputs (a CONFLATE
 socket each in the process runtime): the controller needs only the newest, and
 after a stall (a loaded machine) an ordinary queue made it steer its next
@@ -37,8 +46,11 @@ class ControllerStage(Stage):
     def handle(self, msg: Message) -> list[Message]:
         out = self.core.on_message(msg)
         steering = PredictedState if self.settings.control.steer_on == "predicted" else State
-        if type(msg) is steering and self.core.due(self.core.now):
-            out += self.core.step(self.core.now)
+        if type(msg) is steering:
+            if self.core.vision_in_state() and self.settings.control.command_on_vision:
+                out += self.core.step(self.core.now, send_now=True)
+            elif self.core.due(self.core.now):
+                out += self.core.step(self.core.now)
         return out
 
     def tick(self, now: float) -> list[Message]:

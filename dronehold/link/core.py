@@ -58,7 +58,16 @@ the AT datagrams to send now, each also queued as `LinkBytes("at")` for
   take-off level that follows is a rising edge.
 
 `on_message` returns the Events a command causes; `urgent` is set after an
-emergency so the caller sends at once instead of at the next period.
+emergency so the caller sends at once instead of at the next period. A Command
+with `send_now` (the controller made it on a fresh visual pose) sets `urgent`
+too when `link.send_early` is on, with `urgent_gap_s` = `link.early_send_gap_s`:
+the IO sends at once but not sooner than that after its previous send (an
+emergency has no gap). Between early sends the 30 ms cadence still runs, so the
+drone's watchdog is fed as before.
+
+Latency: `latency` (`dronehold.link.latency.LatencyMeter`) gets every navdata
+message, every command at hand-off (`on_message` with `now`) and every command
+when the first AT datagram carrying its PCMD goes out (`datagrams_due`).
 """
 
 from __future__ import annotations
@@ -69,6 +78,7 @@ import math
 from dronehold.config import Settings
 from dronehold.errors import ProtocolError
 from dronehold.link.dejitter import DroneClock
+from dronehold.link.latency import LatencyMeter
 from dronehold.link.readback import ConfigDump, compare
 from dronehold.link.video import H264Decoder
 from dronehold.messages import COMMAND_KINDS, Command, Event, Frame, LinkBytes, Message, Navdata, OperatorRequest
@@ -129,7 +139,10 @@ class LinkCore:
         self._emergency_sends_left = 0
         self._reset_sends_left = 0             # REF bit 8 sends to leave emergency before a take-off
         self._one_shots: list[str] = []        # "ftrim", "calib"
-        self.urgent = False                    # something must go out now (emergency): the IO sends at once
+        self.urgent = False                    # something must go out now (emergency, send_now command): the IO sends at once
+        self.urgent_gap_s = 0.0                # ... but not sooner than this after its previous send (0: emergency)
+        self.latency = LatencyMeter()
+        self._unsent: Command | None = None    # the newest Command no AT datagram has carried yet
         # config handshake
         self._config_queue: list[tuple[str, str]] = []
         self._config_phase = "wait_navdata"    # wait_navdata | clear | send | wait_ack | ack | done
@@ -226,6 +239,7 @@ class LinkCore:
             return out + self._problem(t_arrival, "navdata_malformed",
                                        f"navdata seq {pkt.sequence} has non-finite values, dropped")
         self._count("navdata_messages")
+        self.latency.navdata(msg)
         return out + [msg]
 
     def _navdata_message(self, pkt: nd.NavdataPacket, t_arrival: float) -> Navdata | None:
@@ -332,6 +346,14 @@ class LinkCore:
         self._count("commands")
         self._have_command = True
         self._command_t = now
+        if now is not None:
+            self.latency.command(msg, now)
+        if self._unsent is not None:
+            self._count("commands_superseded")     # replaced before any datagram carried it
+        self._unsent = msg
+        if msg.send_now and self.settings.link.send_early and not self.urgent:
+            self.urgent = True
+            self.urgent_gap_s = self.settings.link.early_send_gap_s
         if msg.kind == "move":
             self._pcmd = (at.PCMD_PROGRESSIVE, *(float(v) for v in values))
         elif msg.kind == "hover":
@@ -365,6 +387,7 @@ class LinkCore:
             return
         self._emergency_sends_left = self.settings.link.emergency_max_sends
         self.urgent = True
+        self.urgent_gap_s = 0.0
         self._outputs += self._event(t, "emergency", f"EMERGENCY: motors cut ({why})", "critical",
                                      kind="failsafe", rate_limited=False)
 
@@ -517,6 +540,7 @@ class LinkCore:
         """The AT datagrams to send at `now`; call every link.send_period_s."""
         self._now = max(self._now, now)
         self.urgent = False
+        self.urgent_gap_s = 0.0
         commands: list[str] = []
         emergency = self._emergency_sends_left > 0
         resetting = not emergency and self._reset_sends_left > 0
@@ -551,6 +575,9 @@ class LinkCore:
                                          kind="failsafe", active=stale, rate_limited=False)
         flag, roll, pitch, gaz, yaw = (0, 0.0, 0.0, 0.0, 0.0) if stale else self._pcmd
         commands.append(self.encoder.pcmd(flag, roll, pitch, gaz, yaw))
+        if self._unsent is not None:
+            self.latency.sent(self._unsent, now)
+            self._unsent = None
         datagrams = at.pack_datagrams(commands)
         for d in datagrams:
             self._outputs.append(LinkBytes(t=now, seq=self._next_seq(), channel="at", data=d))
@@ -587,6 +614,8 @@ class LinkCore:
             "at_datagrams": c.get("at_datagrams", 0),
             "at_seq": self.encoder.next_seq - 1,
             "commands": c.get("commands", 0),
+            "commands_superseded": c.get("commands_superseded", 0),
+            "latency_ms": self.latency.summary(),
             "commands_invalid": c.get("command_invalid", 0),
             "command_stale": self._stale,
             "comwdg_sent": c.get("comwdg_sent", 0),

@@ -3,8 +3,10 @@ channels and the 30 ms send loop. The daemon's link stage process runs one.
 
 Threads (all poll with short timeouts, so `stop()` returns promptly):
 - send: every `link.send_period_s` (or at once when the core flags an
-  emergency) asks the core for `datagrams_due(now)` and sends them to
-  host:at_port over UDP;
+  emergency or a command made on a fresh visual pose, the latter no sooner
+  than `link.early_send_gap_s` after the previous send) asks the core for
+  `datagrams_due(now)` and sends them to host:at_port over UDP; a send out of
+  turn restarts the cadence;
 - navdata: a UDP socket on an ephemeral local port, connected to
   host:navdata_port (so only the drone's navdata port is heard); sends the
   init bytes every 100 ms until packets arrive, and again whenever navdata
@@ -190,6 +192,12 @@ class LinkIO:
             if not self._running.is_set():
                 break
             self._wake.clear()
+            if woke and last_sent is not None:
+                with self._lock:
+                    gap_s = getattr(self.core, "urgent_gap_s", 0.0) if getattr(self.core, "urgent", False) else 0.0
+                hold_s = last_sent + gap_s - time.monotonic()
+                if hold_s > 0 and self._wake.wait(hold_s):     # an emergency during the hold ends it
+                    self._wake.clear()
             now = time.monotonic()
             datagrams = self._core_call(self.core.datagrams_due, now, default=[])
             outputs = self._core_call(self.core.drain_outputs, default=[])

@@ -29,12 +29,11 @@ import time
 from pathlib import Path
 from typing import Callable
 
-import msgpack
 import zmq
 
-from dronehold import config
+from dronehold import config, messages
 from dronehold.client import Client
-from dronehold.errors import DroneholdError
+from dronehold.errors import DroneholdError, MessageError
 from dronehold.messages import Event, Telemetry
 from dronehold.runtime import paths
 
@@ -74,7 +73,9 @@ def choose_ports(settings: config.Settings, ephemeral: bool = False) -> dict[str
 
 class Truth:
     """The simulator's ground truth (benchmarks and tests only): the newest
-    sample as the sim's dict (t, x, y, z, vx, ..., metres, world frame)."""
+    `messages.Truth` the sim publishes, as a dict (t on the host monotonic
+    clock, sim_t, x, y, z, vx, vy, vz metres and m/s in the world frame, roll,
+    pitch, yaw radians, flying)."""
 
     def __init__(self, endpoint: str) -> None:
         self.ctx = zmq.Context()
@@ -87,11 +88,15 @@ class Truth:
     def poll(self) -> dict | None:
         while True:
             try:
-                self.latest = msgpack.unpackb(self.sub.recv(zmq.NOBLOCK), raw=False)
+                msg = messages.decode(self.sub.recv(zmq.NOBLOCK))
             except zmq.Again:
                 return self.latest
-            except (ValueError, msgpack.UnpackException):
+            except MessageError:
                 continue
+            if isinstance(msg, messages.Truth) and len(msg.position_m) == 3 and len(msg.velocity_m_s) == 3:
+                (x, y, z), (vx, vy, vz) = msg.position_m, msg.velocity_m_s
+                self.latest = {"t": msg.t, "sim_t": msg.sim_t, "x": x, "y": y, "z": z, "vx": vx, "vy": vy, "vz": vz,
+                               "roll": msg.roll, "pitch": msg.pitch, "yaw": msg.yaw, "flying": msg.flying}
 
     def close(self) -> None:
         self.ctx.destroy(linger=0)
@@ -242,9 +247,9 @@ def status_line(tel: Telemetry, truth: dict | None = None) -> str:
     pos = f"x {st.get('x', 0.0):+5.2f} y {st.get('y', 0.0):+5.2f} z {st.get('z', 0.0):4.2f} m yaw {st.get('yaw_deg', 0.0):+6.1f}" if st else "no state yet"
     line = (f"{tel.mode:<9} {tel.flight_state:<10} {pos}  vision {tel.quality:<4} map {tel.map_points:4d} pts "
             f"battery {tel.battery_pct:3d}%  link {'ok' if tel.link_ok else 'DOWN'}")
-    lat = tel.latency_ms.get("frame_to_command_p50")
+    lat = tel.latency_ms.get("frame_to_at_p50")       # frame arrival -> its command's AT datagram sent
     if lat:
-        line += f"  frame->cmd {lat:.0f} ms"
+        line += f"  frame->AT {lat:.0f} ms"
     if tel.failsafes:
         line += "  FAILSAFE " + ",".join(tel.failsafes)
     if truth and "x" in truth:
@@ -260,10 +265,13 @@ INIT_WAIT_S = 5.0        # wait this long for the map to track after the second 
 
 
 def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] = print,
-                truth: Truth | None = None) -> dict:
+                truth: Truth | None = None, during_hold: Callable[[Telemetry], None] | None = None,
+                status_every_s: float = 1.0) -> dict:
     """Take off, initialise the map, HOLD for hold_s, land. Returns figures:
     the hold point, the largest and final distance from it (EKF), and the
-    ground-truth drift over the hold when `truth` is given."""
+    ground-truth drift over the hold when `truth` is given. `during_hold` is
+    called with every Telemetry of the hold (tools/long_hold.py samples truth,
+    CPU and latency there); a status line is said every `status_every_s`."""
     def event(ev: Event) -> None:
         if ev.kind in ("failsafe", "error") or ev.name in ("map_ready", "map_initialised", "request_refused"):
             say(f"  event {ev.source}/{ev.name}: {ev.text}")
@@ -316,10 +324,12 @@ def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] 
         if tel is None:
             continue
         last = tel
+        if during_hold is not None:
+            during_hold(tel)
         if tel.state:
             worst = max(worst, math.dist(hold[:2], (tel.state["x"], tel.state["y"])))
         if time.monotonic() >= next_say:
-            next_say = time.monotonic() + 1.0
+            next_say = time.monotonic() + status_every_s
             say("  " + status_line(tel, truth.poll() if truth else None))
     out["max_dist_m"] = worst
     out["final_dist_m"] = math.dist(hold[:2], (last.state["x"], last.state["y"])) if last.state else float("nan")
