@@ -4,8 +4,9 @@ info: what a recording holds (duration, messages per type and link channel,
 rates, metadata, whether it was closed cleanly).
 export: the estimated trajectory (EKF `State`, body pose in the world frame) in
 TUM format `t tx ty tz qx qy qz qw` for `evo_ape tum gt.txt est.txt -as`; the
-simulator's ground truth (`Truth`) the same way when the recording has it; or a
-CSV of every State field for spreadsheets.
+simulator's ground truth (`Truth`) the same way when the recording has it (on
+the same clock as the States: host monotonic from a daemon run, simulated in
+lockstep); or a CSV of every State field for spreadsheets.
 """
 
 from __future__ import annotations
@@ -90,7 +91,8 @@ def export(path: str | Path, tum: str | None = None, truth: str | None = None, c
         written["tum"] = (tum, len(states))
     if truth:
         if not truths:
-            raise RecordingError(f"{path}: no ground truth in this recording (only simulator runs have it)")
+            raise RecordingError(f"{path}: no ground truth in this recording (only simulator runs have it: `dronehold demo`, "
+                                 "lockstep benchmarks, or a daemon with [recorder] truth_endpoint = the sim's --truth-endpoint)")
         with open(truth, "w") as f:
             for g in truths:
                 f.write(_tum_line(g.t, g.position_m, g.roll, g.pitch, g.yaw) + "\n")
