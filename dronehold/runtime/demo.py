@@ -12,6 +12,12 @@ stages, then the simulator goes). In the foreground runs the TUI
 `--script` flies `fly_mission` (take off, initialise the map, HOLD, land).
 Logs of the sim and the daemon go to files in the runtime directory.
 
+Ground truth: the sim publishes `Truth` on a free loopback port (`--truth-endpoint`)
+and the daemon's recorder records that stream (`recorder.truth_endpoint`), so
+`dronehold log export --truth` works on a demo's recording; `Truth` below reads the
+same stream (t on the host monotonic clock, like `time.monotonic()` here) for the
+true hold figures `--script` prints (`truth_hold_figures`).
+
 Also used by the end-to-end tests (`tests/test_daemon_flight.py`) and
 `tools/hold_script.py` (`fly_mission` against any running daemon).
 """
@@ -26,6 +32,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections import deque
 from pathlib import Path
 from typing import Callable
 
@@ -75,15 +82,20 @@ class Truth:
     """The simulator's ground truth (benchmarks and tests only): the newest
     `messages.Truth` the sim publishes, as a dict (t on the host monotonic
     clock, sim_t, x, y, z, vx, vy, vz metres and m/s in the world frame, roll,
-    pitch, yaw radians, flying)."""
+    pitch, yaw radians, flying); the last HISTORY messages for figures over a
+    time window (`since`)."""
+
+    HISTORY = 6000          # 2 minutes at 50 Hz
 
     def __init__(self, endpoint: str) -> None:
         self.ctx = zmq.Context()
         self.sub = self.ctx.socket(zmq.SUB)
         self.sub.setsockopt(zmq.LINGER, 0)
         self.sub.setsockopt(zmq.SUBSCRIBE, b"")
+        self.sub.setsockopt(zmq.RCVHWM, self.HISTORY)    # read seldom (once a second), lose nothing
         self.sub.connect(endpoint)
         self.latest: dict | None = None
+        self.history: deque[messages.Truth] = deque(maxlen=self.HISTORY)
 
     def poll(self) -> dict | None:
         while True:
@@ -95,11 +107,29 @@ class Truth:
                 continue
             if isinstance(msg, messages.Truth) and len(msg.position_m) == 3 and len(msg.velocity_m_s) == 3:
                 (x, y, z), (vx, vy, vz) = msg.position_m, msg.velocity_m_s
+                self.history.append(msg)
                 self.latest = {"t": msg.t, "sim_t": msg.sim_t, "x": x, "y": y, "z": z, "vx": vx, "vy": vy, "vz": vz,
                                "roll": msg.roll, "pitch": msg.pitch, "yaw": msg.yaw, "flying": msg.flying}
 
+    def since(self, t0: float, t1: float = float("inf")) -> list[messages.Truth]:
+        """The messages with t0 <= t <= t1 (host monotonic seconds, as time.monotonic() here)."""
+        self.poll()
+        return [tr for tr in self.history if t0 <= tr.t <= t1]
+
     def close(self) -> None:
         self.ctx.destroy(linger=0)
+
+
+def truth_hold_figures(samples: list[messages.Truth]) -> dict:
+    """True hold figures from the Truth samples of a hold, relative to the true position
+    when it began (the seed's plumb bob; frame-free: no EKF-to-simulator alignment):
+    horizontal RMS and largest distance, and the 3D drift from start to end."""
+    if len(samples) < 2:
+        return {}
+    p0 = samples[0].position_m
+    dist = [math.dist(p0[:2], s.position_m[:2]) for s in samples]
+    return {"truth_rms_m": math.sqrt(sum(d * d for d in dist) / len(dist)), "truth_max_m": max(dist),
+            "truth_drift_m": math.dist(p0, samples[-1].position_m), "truth_samples": len(samples)}
 
 
 class DemoStack:
@@ -117,11 +147,12 @@ class DemoStack:
         if runtime_dir:
             sets.append(f"runtime.runtime_dir=\"{runtime_dir}\"")
             overrides["runtime"] = {"runtime_dir": runtime_dir}
+        self.truth_endpoint = f"tcp://127.0.0.1:{self.ports['truth']}"
+        sets.append(f"recorder.truth_endpoint=\"{self.truth_endpoint}\"")    # the recording gets the sim's truth
         sets += extra_sets or []
         self.settings = settings.replace(**overrides) if overrides else settings
         self.endpoints = paths.endpoints(self.settings)
         self.log_dir = paths.runtime_dir(self.settings)
-        self.truth_endpoint = f"tcp://127.0.0.1:{self.ports['truth']}"
         cfg = ["--config", config_path] if config_path else []
         self.sim_cmd = [sys.executable, "-m", "dronehold", "sim", *cfg, "--seed", str(seed),
                         "--at-port", str(self.ports["at"]), "--navdata-port", str(self.ports["navdata"]),
@@ -269,7 +300,7 @@ def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] 
                 status_every_s: float = 1.0) -> dict:
     """Take off, initialise the map, HOLD for hold_s, land. Returns figures:
     the hold point, the largest and final distance from it (EKF), and the
-    ground-truth drift over the hold when `truth` is given. `during_hold` is
+    true ones over the hold when `truth` is given (`truth_hold_figures`). `during_hold` is
     called with every Telemetry of the hold (tools/long_hold.py samples truth,
     CPU and latency there); a status line is said every `status_every_s`."""
     def event(ev: Event) -> None:
@@ -315,7 +346,8 @@ def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] 
     hold = tel.hold_point
     out["hold_point"] = hold
     t0 = time.monotonic()
-    truth0 = truth.poll() if truth else None
+    if truth is not None:
+        truth.poll()            # empty the queue now: a full one would drop the hold's first samples
     worst = 0.0
     last = tel
     next_say = 0.0
@@ -334,9 +366,11 @@ def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] 
     out["max_dist_m"] = worst
     out["final_dist_m"] = math.dist(hold[:2], (last.state["x"], last.state["y"])) if last.state else float("nan")
     out["mode_at_end"] = last.mode
-    truth1 = truth.poll() if truth else None
-    if truth0 and truth1:
-        out["truth_drift_m"] = math.dist(*((d["x"], d["y"], d["z"]) for d in (truth0, truth1)))
+    if truth is not None:
+        figures = truth_hold_figures(truth.since(t0, time.monotonic()))
+        out.update(figures)
+        if not figures:
+            say("  no ground truth from the simulator during the hold")
     say("land")
     client.call("land", timeout_s=2.0)
     landed = wait_for(client, lambda t: t.flight_state == "landed", 20.0, event)
