@@ -340,7 +340,7 @@ class Tracker:
         # Jacobian applied to the patch plane's per-source-pixel steps (first order
         # of `vision.patch.affine_warps`)
         uv, Jp = projection_jacobian(self.camera, Xc)
-        ok = self.camera.in_image(np.nan_to_num(uv, nan=-1e9), 4.0)
+        ok = self.camera.in_image(uv, 4.0)          # NaN (non-finite map points) compares False
         slots, uv, Jp = slots[ok], uv[ok], Jp[ok]
         steps = np.stack([rp.dX_du[slots], rp.dX_dv[slots]], axis=-1)      # (N, 3, 2) map frame
         A = Jp @ (R @ steps)                                                # (N, 2, 2)
@@ -356,7 +356,15 @@ class Tracker:
         m = PATCH_SIZE // 2 + TEMPLATE_BORDER + 1
         inside = (uvL[:, 0] >= m) & (uvL[:, 1] >= m) & (uvL[:, 0] <= wL - 1 - m) & (uvL[:, 1] <= hL - 1 - m)
         slots, uv, A, level, src_level = slots[inside], uv[inside], A[inside], level[inside], src_level[inside]
-        M = np.linalg.inv(A) * np.power(2.0, (level - src_level).astype(float))[:, None, None]
+        # inverse of each 2x2 written out (np.linalg.inv on (N, 2, 2) costs ~10x more),
+        # scaled from the source level's pixels to the search level's
+        det = det[inside]
+        scale = np.power(2.0, (level - src_level).astype(float)) / det
+        M = np.empty_like(A)
+        M[:, 0, 0] = A[:, 1, 1] * scale
+        M[:, 0, 1] = -A[:, 0, 1] * scale
+        M[:, 1, 0] = -A[:, 1, 0] * scale
+        M[:, 1, 1] = A[:, 0, 0] * scale
         return _Projection(slots, uv, level, M)
 
     # ------------------------------------------------------------------ search
@@ -385,8 +393,10 @@ class Tracker:
             W[:n_old], kt[:n_old], et[:n_old] = self._rows_W[:n_old], self._rows_kt[:n_old], self._rows_et[:n_old]
             self._rows_W, self._rows_kt, self._rows_et = W, kt, et
             self._cache_key = key
-        stale = ~self._tpl_ok[slots] | (self._tpl_level[slots] != level) | \
-            (np.abs(self._tpl_M[slots] - M).reshape(len(slots), -1).max(axis=1) > WARP_REUSE_TOL)
+        dM = np.abs(self._tpl_M[slots] - M).reshape(len(slots), 4)
+        # max over the four entries by element-wise calls (an axis-1 max over 4 columns is slow)
+        dM_max = np.maximum(np.maximum(dM[:, 0], dM[:, 1]), np.maximum(dM[:, 2], dM[:, 3]))
+        stale = ~self._tpl_ok[slots] | (self._tpl_level[slots] != level) | (dM_max > WARP_REUSE_TOL)
         todo = np.flatnonzero(stale)
         if len(todo):
             s_todo = slots[todo]
