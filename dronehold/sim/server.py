@@ -172,6 +172,7 @@ class SimServer:
         self.truth_period_s = 1.0 / truth_hz
         self._truth_seq = 0
         self._next_truth_t = 0.0
+        self._last_truth_t = -1.0          # simulated time of the last sample (each instant once)
         self._zmq_ctx = self._zmq_pub = None
         self._truth_fh = None
         try:
@@ -254,11 +255,15 @@ class SimServer:
                 except OSError as exc:
                     self.counters.socket_errors += 1
                     log.warning("socket error on %s: %s", key.data, exc)
-            now = self._pump()
-            if now >= self._next_truth_t:
+            self._pump()
+            # truth is due on the simulated clock (the state it describes): behind real time the
+            # drone advances a few ms per iteration, and a wall-clock schedule would publish the same
+            # instant twice; keep the rate (no drift from late iterations) but never burst to catch up
+            t_sim = self.drone.time
+            if t_sim >= self._next_truth_t and t_sim > self._last_truth_t:
+                self._last_truth_t = t_sim
                 self._publish_truth()
-                # keep the rate (no drift from late iterations) but never burst to catch up
-                self._next_truth_t = max(self._next_truth_t + self.truth_period_s, now)
+                self._next_truth_t = max(self._next_truth_t + self.truth_period_s, t_sim)
 
     def _pump(self) -> float:
         """Advance the drone by at most MAX_CATCHUP_S towards now and send everything due; returns now."""
