@@ -142,6 +142,11 @@ class EkfSettings:
     scale_min_motion_m: float = setting(0.1, min=0.0, doc="pairs with less motion are ignored")
     scale_prior_sigma: float = setting(0.3, min=0.01, max=10.0, doc="relative uncertainty of the initial scale 1.0 (the mapper's assumed baseline)")
     scale_rate: float = setting(0.5, min=0.01, max=10.0, doc="largest relative scale change per second applied to vision")
+    flow_unverified_drift_m_s: float = setting(0.4, min=0.0, max=5.0, doc="coasting without vision on an optical flow the flow check has not verified: the position sigma grows by this much per second (a dead flow hides the drift)")
+    sonar_gate_m: float = setting(0.3, min=0.05, max=5.0, doc="a visual pose whose height disagrees with the sonar reference by more than this (+ its z noise and scale uncertainty) is rejected")
+    sonar_follow_m_s: float = setting(0.05, min=0.0, max=1.0, doc="the sonar reference follows accepted visual heights at most this fast (floor slopes, scale converging)")
+    sonar_reinit_after: int = setting(30, min=2, max=10000, doc="this many sonar-contradicting poses in a row: the map is wrong, an event suggests re-initialising it")
+    ultrasonic_max_m: float = setting(6.0, min=0.5, max=20.0, doc="ultrasonic readings at or above this (its maximum range) are not compared with vision")
 
 
 @dataclass(frozen=True)
@@ -203,6 +208,9 @@ class FailsafeSettings:
     link_lost_land_s: float = setting(5.0, min=0.5, max=120.0, doc="link lost for this long -> land")
     low_battery_pct: int = setting(15, min=0, max=100, doc="land below this battery level")
     stage_dead_s: float = setting(1.0, min=0.1, max=30.0, doc="no heartbeat for this long -> the stage is dead")
+    max_position_sigma_m: float = setting(0.15, min=0.01, max=10.0, doc="HOLD/GOTO: the steering state's horizontal 1-sigma (EKF covariance) above this -> hover (PCMD flag 0) instead of steering on it")
+    resume_position_sigma_m: float = setting(0.08, min=0.005, max=10.0, doc="... steering resumes once it is below this with vision usable again")
+    resume_max_error_m: float = setting(0.15, min=0.01, max=10.0, doc="after a hover failsafe the PIDs see at most this horizontal error until back within it (a slow return, no lurch)")
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,15 @@ per command period. Each failsafe is a named condition with an action:
                   reckoning for failsafe.vision_coast_s (failsafe.dead_reckoning_s
                   before vision was ever good: the seed's init move flies that way) ...
   vision_lost     ... then hover until vision returns; HOLD then resumes
+  position_uncertain  HOLD/GOTO once vision has been good: the steering state's
+                  horizontal 1-sigma (largest eigenvalue of the EKF's x/y
+                  covariance) above failsafe.max_position_sigma_m -> hover (PCMD
+                  flag 0, the firmware's own hover) instead of steering on an
+                  estimate that says it may be off by that much; latched until
+                  the sigma is below failsafe.resume_position_sigma_m with vision
+                  usable again. The EKF grows that sigma while it coasts on an
+                  optical flow it could not verify (or knows dead), so this cuts
+                  the vision_coast short exactly when the coast is worth little
   link_lost       navdata silent for failsafe.link_lost_s -> hover
   link_lost_land  ... still silent after failsafe.link_lost_land_s -> land
   low_battery     battery below failsafe.low_battery_pct while airborne -> land
@@ -19,10 +28,17 @@ Every change is reported as `Event(kind="failsafe", name, active, text=cause)`,
 and the active names go into the Command's `cause`. Watchdogs arm on the first
 message of their kind (before the first navdata the link is not connected, not
 lost). The strongest active action wins: land > hover > coast.
+
+After a hover override the controller resets the PID integrators and lets the
+PIDs see at most failsafe.resume_max_error_m of horizontal error until the
+drone is back within it (`PositionController.limit_error`): the estimate may
+have moved by decimetres when vision came back, and the full error would tilt
+the drone to its limit (a lurch).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from dronehold.config import FailsafeSettings
@@ -46,7 +62,21 @@ class Verdict:
 FAILSAFES: dict[str, str] = {
     "stale_state": "hover", "vision_coast": "coast", "vision_lost": "hover",
     "link_lost": "hover", "link_lost_land": "land", "low_battery": "land", "stage_dead": "hover",
+    "position_uncertain": "hover",
 }
+
+
+def horizontal_sigma_m(covariance: list[float] | tuple[float, ...] | None) -> float | None:
+    """1-sigma of the horizontal position along its worst direction: the square root of
+    the larger eigenvalue of the x/y block of a row-major 10x10 State covariance (None
+    when the state carries none or it is not finite)."""
+    if not covariance or len(covariance) != 100:
+        return None
+    a, b, d = covariance[0], 0.5 * (covariance[1] + covariance[10]), covariance[11]
+    if not all(math.isfinite(v) for v in (a, b, d)):
+        return None
+    lam = 0.5 * (a + d) + math.sqrt(max(0.0, 0.25 * (a - d) ** 2 + b * b))
+    return math.sqrt(max(0.0, lam))
 
 
 class Failsafes:
@@ -58,14 +88,17 @@ class Failsafes:
         self.battery_pct: int | None = None
         self.vision_good_t: float | None = None     # last time vision was usable
         self.vision_ok = True
+        self.sigma_xy_m: float | None = None        # horizontal 1-sigma of the newest steering state
+        self.uncertain = False                      # position_uncertain latched
         self.heartbeat_t: dict[str, float] = {}     # stage -> last heartbeat time
         self.stage_down: set[str] = set()           # stages reported dead by an Event
         self.active: dict[str, str] = {}            # name -> cause text
 
     # ------------------------------------------------------------------ inputs
-    def on_state(self, produced_t: float, vision: str) -> None:
+    def on_state(self, produced_t: float, vision: str, covariance: list[float] | None = None) -> None:
         self.last_state_t = produced_t if self.last_state_t is None else max(self.last_state_t, produced_t)
         self.vision_ok = vision in ("good", "bad")
+        self.sigma_xy_m = horizontal_sigma_m(covariance)
         if self.vision_ok:
             self.vision_good_t = produced_t
 
@@ -106,6 +139,18 @@ class Failsafes:
                 on["vision_lost"] = f"vision lost for {lost_s:.2f} s (> {allowance} s without it)"
             else:
                 on["vision_coast"] = f"vision lost {lost_s:.2f} s ago, coasting on the filter"
+        sigma = self.sigma_xy_m
+        if mode in STEERING_MODES and self.vision_good_t is not None and sigma is not None:
+            # before vision was ever good the filter is navdata-only by design (dead_reckoning_s)
+            if sigma > s.max_position_sigma_m:
+                self.uncertain = True
+            elif sigma < s.resume_position_sigma_m and self.vision_ok:
+                self.uncertain = False
+        else:
+            self.uncertain = False
+        if self.uncertain:
+            on["position_uncertain"] = (f"position sigma {sigma:.2f} m (> {s.max_position_sigma_m} m, resumes below "
+                                        f"{s.resume_position_sigma_m} m with vision): not steering on the estimate")
         if self.last_navdata_t is not None:
             silent_s = now - self.last_navdata_t
             if silent_s > s.link_lost_s:

@@ -8,6 +8,8 @@ derivative input is the measured body velocity (error rate = -velocity for a
 fixed target). Output: PCMD fractions (roll, pitch, gaz, yaw) clipped to the
 `[control]` limits. Gains come from `[control] pid` (x and y, the seed's key),
 `pid_z` and `pid_yaw` (per degree) and may be changed live with `set_gains`.
+`limit_error` caps the horizontal error the PIDs see (after a failsafe hover,
+dronehold.controller.failsafe) until the drone is back within the cap.
 """
 
 from __future__ import annotations
@@ -66,6 +68,7 @@ class PositionController:
         self.pid_y = Pid(control.pid, -tilt, tilt, lim)        # body forward -> -pitch
         self.pid_z = Pid(control.pid_z, -control.max_gaz_down, control.max_gaz_up, lim)
         self.pid_yaw = Pid(control.pid_yaw, -control.max_yaw, control.max_yaw, lim)
+        self.error_limit_m: float | None = None   # horizontal error cap (limit_error), None = off
 
     def set_gains(self, axis: str, pid: list[float] | tuple[float, ...]) -> None:
         if axis == "xy":
@@ -87,9 +90,22 @@ class PositionController:
         """Forget integrals (on entering a mode or after a failsafe override)."""
         for pid in (self.pid_x, self.pid_y, self.pid_z, self.pid_yaw):
             pid.reset()
+        self.error_limit_m = None
+
+    def limit_error(self, max_m: float) -> None:
+        """Until the target is within max_m, steer as if it were max_m away: the P term
+        stays bounded, so the return runs at about kp * max_m / kd instead of a lurch."""
+        self.error_limit_m = max_m
 
     def step(self, target: Target, state: State, dt_s: float) -> Move:
-        err_right, err_fwd = world_to_body_xy(target.x - state.x, target.y - state.y, state.yaw_deg)
+        dx, dy = target.x - state.x, target.y - state.y
+        if self.error_limit_m is not None:
+            dist = math.hypot(dx, dy)
+            if dist <= self.error_limit_m:
+                self.error_limit_m = None       # back within it: the ordinary hold from here on
+            else:
+                dx, dy = dx * self.error_limit_m / dist, dy * self.error_limit_m / dist
+        err_right, err_fwd = world_to_body_xy(dx, dy, state.yaw_deg)
         v_right, v_fwd = world_to_body_xy(state.vx, state.vy, state.yaw_deg)
         tx = self.pid_x.update(err_right, -v_right, dt_s)
         ty = self.pid_y.update(err_fwd, -v_fwd, dt_s)

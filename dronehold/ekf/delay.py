@@ -20,6 +20,14 @@ deterministic. After `reanchor_after` consecutive rejections whose residuals
 agree with each other (the map relocalised somewhere the filter does not
 believe), the position/yaw covariance is reset and the pose accepted: the
 filter re-anchors instead of coasting forever.
+
+Coasting (no visual pose fused for more than COAST_GRACE_S, once vision has
+been fused at all) over an optical flow that the flow check has not verified
+as locked: a dead flow reads ~0 while the drone drifts, and the filter cannot
+tell from navdata alone. Its position variance then grows as if the navdata
+velocity could be off by `flow_unverified_drift_m_s` (a consider term:
+sigma_xy += drift * coast time; the estimate itself is unchanged), so the
+covariance the controller's failsafe reads says how little the coast is worth.
 """
 
 from __future__ import annotations
@@ -42,6 +50,7 @@ FLOW_CHECK_MIN_MOTION_M = 0.1   # windows in which vision saw less motion say no
 FLOW_CHECK_SAMPLES = 45      # median over this many moving windows
 FLOW_UNLOCKED_RATIO = 0.7    # the flow misses more than this share of the motion: no lock
 FLOW_LOCKED_RATIO = 0.4      # ... less than this: locked again
+COAST_GRACE_S = 0.25         # no fused pose for longer than this is a coast (poses come 100-150 ms late)
 
 
 @dataclass
@@ -61,6 +70,7 @@ class NoiseModel:
     reanchor_spread_m: float = 0.3
     command_timeout_s: float = 0.2
     nav_velocity_unlocked_m_s: float = 3.0   # velocity noise while the optical flow has no lock
+    flow_unverified_drift_m_s: float = 0.4   # coasting on an unverified flow: drift it may hide
 
 
 @dataclass
@@ -97,9 +107,11 @@ class _Context:
     altitude_offset_m: float = 0.0   # world z = altitude + offset (moves at floor steps and with vision)
     yaw_offset_deg: float = 0.0      # world yaw = navdata yaw + offset (moves with vision)
     flying: bool = False
+    t_vision: float | None = None    # capture time of the newest fused visual pose (None: never)
 
     def copy(self) -> "_Context":
-        return _Context(self.t, self.altitude_m, self.z_m, self.altitude_offset_m, self.yaw_offset_deg, self.flying)
+        return _Context(self.t, self.altitude_m, self.z_m, self.altitude_offset_m, self.yaw_offset_deg, self.flying,
+                        self.t_vision)
 
 
 @dataclass
@@ -240,6 +252,11 @@ class DelayedFusion:
         """The optical flow misses most of the motion vision sees (no lock)."""
         return self._flow_unlocked
 
+    @property
+    def flow_verified(self) -> bool:
+        """The flow check has enough moving windows and found the flow locked."""
+        return not self._flow_unlocked and len(self._flow_errors) >= FLOW_CHECK_SAMPLES // 2
+
     def _check_flow(self, e: VisionEntry) -> None:
         """Compare the horizontal displacement of the visual poses over ~FLOW_CHECK_WINDOW_S
         with the navdata odometry's. For windows where vision saw the drone move, the
@@ -363,12 +380,30 @@ class DelayedFusion:
                                             sigma_v, n.nav_attitude_deg, n.nav_yaw_deg, n.nav_altitude_m,
                                             use_velocity=use_v)
             self.ekf.update(m)
+            self._coast_variance(e.t)
         x = self.ekf.x
         c = self.ctx
         if c.t is None:
             c.altitude_offset_m = float(x[Z]) - e.altitude_m
             c.yaw_offset_deg = wrap_deg(float(x[YAW]) - e.yaw_deg)
         c.t, c.altitude_m, c.z_m, c.flying = e.t, e.altitude_m, float(x[Z]), e.flying
+
+    def _coast_variance(self, t: float) -> None:
+        """Grow the horizontal position variance while coasting on an unverified flow
+        (see the module docstring): sigma grows by drift * (coast time - grace) in
+        total, i.e. by drift * dt per packet, added to the standard deviation."""
+        c = self.ctx
+        drift = self.noise.flow_unverified_drift_m_s
+        if c.t_vision is None or c.t is None or drift <= 0.0 or self.flow_verified:
+            return
+        coast_s = t - c.t_vision - COAST_GRACE_S
+        dt = min(t - c.t, coast_s)
+        if dt <= 0.0:
+            return
+        P = self.ekf.P
+        for i in (X, Y):
+            sigma = math.sqrt(max(P[i, i], 0.0))
+            P[i, i] = (sigma + drift * dt) ** 2
 
     def _apply_vision(self, e: VisionEntry) -> None:
         m = sensors.visual_measurement(self.ekf.x, e.position_m, e.yaw_deg, e.R_position, self.noise.vision_yaw_deg)
@@ -401,6 +436,7 @@ class DelayedFusion:
                                            self.noise.vision_yaw_deg)
         z_before, yaw_before = float(self.ekf.x[Z]), float(self.ekf.x[YAW])
         self.ekf.update(m)
+        self.ctx.t_vision = e.t if self.ctx.t_vision is None else max(self.ctx.t_vision, e.t)
         # ultrasonic and navdata yaw are relative sensors: move their offsets with the
         # visual correction, or the next navdata would pull the filter back
         x = self.ekf.x
@@ -432,6 +468,11 @@ class DelayedFusion:
         t0, t1 = self._odom_t[i - 1], self._odom_t[i]
         a = (t - t0) / (t1 - t0) if t1 > t0 else 1.0
         return (1 - a) * self._odom_p[i - 1] + a * self._odom_p[i]
+
+    def navdata_at(self, t: float) -> NavEntry | None:
+        """The newest navdata packet at or before t still in the history."""
+        i = bisect.bisect_right(self._snap_t, t) - 1
+        return None if i < 0 else self._snaps[i][3]
 
     def state_at(self, t: float) -> np.ndarray | None:
         """The filter state saved at the newest navdata at or before t."""

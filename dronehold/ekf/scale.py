@@ -52,6 +52,7 @@ class ScaleEstimate:
     confidence: float
     pairs: int
     rejected: int
+    sigma: float = 0.0      # 1-sigma uncertainty of `scale` (metres per map unit)
 
 
 class ScaleEstimator:
@@ -71,13 +72,13 @@ class ScaleEstimator:
         self._last_t = -math.inf
         self._pairs: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=max_pairs)
         self._start: tuple[float, np.ndarray, np.ndarray] | None = None   # t, visual, metric at window start
-        self.estimate = ScaleEstimate(initial, 0.0, 0, 0)
+        self.estimate = ScaleEstimate(initial, 0.0, 0, 0, prior_sigma * initial)
 
     def reset(self) -> None:
         """New map: forget every pair, back to the initial scale."""
         self._pairs.clear()
         self.break_window()
-        self.estimate = ScaleEstimate(self.initial, 0.0, 0, 0)
+        self.estimate = ScaleEstimate(self.initial, 0.0, 0, 0, self.prior_sigma * self.initial)
 
     def break_group(self) -> None:
         """Vision lost for a moment: the samples being averaged are not consecutive any
@@ -153,5 +154,5 @@ class ScaleEstimator:
         lam = (w_data * lam + w_prior * self.initial) / (w_data + w_prior)
         sigma_lam = 1.0 / math.sqrt(w_data + w_prior)
         conf = 1.0 / (1.0 + (sigma_lam / (0.05 * lam)) ** 2)
-        self.estimate = ScaleEstimate(lam, conf, int(np.sum(keep)), int(len(P) - np.sum(keep)))
+        self.estimate = ScaleEstimate(lam, conf, int(np.sum(keep)), int(len(P) - np.sum(keep)), sigma_lam)
         return True

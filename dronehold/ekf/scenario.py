@@ -84,6 +84,9 @@ class Scenario:
     relocalise_shift_m: tuple[float, float, float] = (0.6, -0.4, 0.0)
     true_scale: float = 1.0             # metres per map unit of the generated map
     anchor_yaw_deg: float = 25.0        # rotation of the map frame against the world frame
+    anchor_error_m: tuple[float, float, float] = (0.0, 0.0, 0.0)   # the MapUpdate's anchor is off by this (a wrong map)
+    reanchor_at_s: float | None = None  # a second MapUpdate (same map) arrives then, its anchor off by reanchor_error_m
+    reanchor_error_m: tuple[float, float, float] = (0.0, 0.0, 1.0)
     camera_offset_m: float = 0.2
     commands: bool = True               # send the pilot's commands to the filter
 
@@ -224,7 +227,12 @@ def generate(s: Scenario) -> Flight:
 
     # ---- vision
     anchor = WorldFromMap(1.0, rot_z(s.anchor_yaw_deg * DEG), np.array([0.0, s.camera_offset_m, s.start_altitude_m]))
-    deliveries.append((0.0, MapUpdate(t=0.0, map_id=1, version=1, reset=True, world_from_map=anchor.to_list())))
+    sent = WorldFromMap(anchor.s, anchor.R, anchor.t + np.array(s.anchor_error_m))
+    deliveries.append((0.0, MapUpdate(t=0.0, map_id=1, version=1, reset=True, world_from_map=sent.to_list())))
+    if s.reanchor_at_s is not None:
+        moved = WorldFromMap(anchor.s, anchor.R, anchor.t + np.array(s.reanchor_error_m))
+        deliveries.append((s.reanchor_at_s, MapUpdate(t=s.reanchor_at_s, map_id=1, version=2,
+                                                      world_from_map=moved.to_list())))
     visual_positions = []
     frame = 0
     last_arrival = 0.0

@@ -14,6 +14,12 @@ map_id means a new anchor and a scale reset. A map with no anchor (a mapper
 that sends none) is anchored here at its first pose so that pose agrees with
 the filter. Visual noise grows as tracking gets worse ("bad", few points
 found); while it is "lost" the filter coasts on navdata and the flight model.
+
+Every visual pose is first checked against the ultrasonic altitude
+(`dronehold.ekf.altitude.SonarCheck`): a pose whose height the sonar
+contradicts never reaches the filter (nor its re-anchoring), a new anchor for
+the map in use that would make the world frame jump in z is refused, and a run
+of such poses raises `map_inconsistent` (re-initialise the map).
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ from typing import ClassVar
 import numpy as np
 
 from dronehold.config import Settings
+from dronehold.ekf.altitude import SonarCheck, SonarVerdict
 from dronehold.ekf.delay import DelayedFusion, NavEntry, NoiseModel, VisionEntry
 from dronehold.ekf.model import (DX, DY, DYAW, DZ, PITCH, ROLL, X, Y, YAW, Z, FlightModel,
                                  control_from_command)
@@ -63,8 +70,13 @@ class EkfStage(Stage):
                            e.nav_attitude_sigma_deg, e.nav_yaw_sigma_deg, e.nav_altitude_sigma_m, e.floor_step_m,
                            e.ultrasonic_min_m,
                            e.vision_yaw_sigma_deg, e.vision_gate_sigma, e.vision_reanchor_after,
-                           e.vision_reanchor_spread_m, e.command_timeout_s, e.nav_velocity_unlocked_sigma_m_s)
+                           e.vision_reanchor_spread_m, e.command_timeout_s, e.nav_velocity_unlocked_sigma_m_s,
+                           e.flow_unverified_drift_m_s)
         self.fusion = DelayedFusion(model, noise, e.predict_dt_s, e.history_s)
+        self.sonar = SonarCheck(e.sonar_gate_m, e.sonar_follow_m_s, e.sonar_reinit_after, e.ultrasonic_min_m,
+                                e.ultrasonic_max_m)
+        # (t, map_id, T_map_from_cam, R_zz) of the newest fused pose: a new anchor is checked on it
+        self._last_fused_pose: tuple[float, int, np.ndarray, float] | None = None
         self.scale_estimator = ScaleEstimator(e.scale_window_s, e.scale_sigma_visual, e.scale_sigma_metric_m,
                                               e.scale_z_weight, e.scale_min_motion_m,
                                               prior_sigma=e.scale_prior_sigma)
@@ -116,10 +128,32 @@ class EkfStage(Stage):
                 raise MessageError(f"map_update.world_from_map: {exc}") from None
             if not (math.isfinite(anchor.s) and anchor.s > 0 and np.all(np.isfinite(anchor.t))):
                 raise MessageError("map_update.world_from_map: scale must be positive and values finite")
+            if not self._anchor_consistent(mu.t, mu.map_id, anchor):
+                return
             self._anchors[mu.map_id] = anchor
             self._self_anchored.discard(mu.map_id)
         if mu.map_id != self.map_id and (mu.world_from_map or mu.reset):
             self._new_map(mu.map_id, mu.t)
+
+    def _anchor_consistent(self, t: float, map_id: int, anchor: WorldFromMap) -> bool:
+        """A changed anchor for the map in use: the newest fused pose under it must
+        still agree with the sonar, or the world frame would jump in z."""
+        old = self._anchors.get(map_id)
+        last = self._last_fused_pose
+        if (old is None or map_id != self.map_id or last is None or last[1] != map_id
+                or (abs(old.s - anchor.s) < 1e-9 and np.allclose(old.R, anchor.R) and np.allclose(old.t, anchor.t))):
+            return True
+        t_pose, _, T_map_from_cam, R_zz = last
+        z_new = self._body_position(anchor, T_map_from_cam)[2]
+        z_old = self._body_position(old, T_map_from_cam)[2]
+        verdict = self._sonar_verdict(t_pose, z_new, R_zz, anchor, T_map_from_cam)
+        if verdict.ok:
+            return True
+        self.sonar.anchors_rejected += 1
+        self._event(t, "anchor_rejected",
+                    f"map {map_id}: the new anchor moves the drone from z {z_old:.2f} to {z_new:.2f} m, the sonar says "
+                    f"{verdict.z_sonar_m:.2f} m (bound {verdict.bound_m:.2f} m): kept the old anchor", force=True)
+        return False
 
     def _new_map(self, map_id: int, t: float) -> None:
         if self.map_id is not None:
@@ -148,6 +182,7 @@ class EkfStage(Stage):
         prev_now = self.fusion.t_now
         if not self.fusion.add_navdata(entry):
             return self._take_events()
+        self.sonar.start(nav.altitude_m)     # the first packet: the filter's world z starts at its altitude
         if prev_now is not None:
             self._follow_scale(nav.t - prev_now)
         self._last_nav = nav
@@ -216,9 +251,23 @@ class EkfStage(Stage):
         T_wc = anchor.world_from_map_pose(T_map_from_cam, self.scale)
         position, roll, pitch, yaw = body_from_camera_pose(T_wc, self.settings.camera.offset_m)
         R_pos = self._vision_covariance(vp, anchor)
+        verdict = self._sonar_verdict(vp.t, float(position[2]), float(R_pos[2, 2]), anchor, T_map_from_cam)
+        if not verdict.ok:
+            self.sonar.record(vp.t, verdict)
+            self._event(vp.t, "vision_altitude_rejected",
+                        f"visual pose at z {position[2]:.2f} m, the sonar says {verdict.z_sonar_m:.2f} m "
+                        f"(bound {verdict.bound_m:.2f} m): rejected ({self.sonar.rejected} so far)")
+            if self.sonar.map_suspect:
+                self._event(vp.t, "map_inconsistent",
+                            f"{self.sonar.streak} visual poses in a row put the drone {verdict.residual_m:+.2f} m off the "
+                            f"sonar altitude: map {vp.map_id} or its anchor is wrong, re-initialise the map (init_map)",
+                            force=True)
+            return
         action = self.fusion.add_vision(VisionEntry(vp.t, position, math.degrees(yaw), R_pos))
         if action in ("fuse", "reanchor"):
             self._t_last_fused = vp.t
+            self.sonar.record(vp.t, verdict)
+            self._last_fused_pose = (vp.t, vp.map_id, T_map_from_cam, float(R_pos[2, 2]))
         if action == "reject":
             self._event(vp.t, "vision_gated", f"visual pose rejected by the gate ({self.fusion.counters.vision_rejected} so far)")
         elif action == "reanchor":
@@ -227,6 +276,22 @@ class EkfStage(Stage):
             self.scale_estimator.break_window()
         if self.vision == "good" and action in ("fuse", "reanchor"):
             self._scale_sample(vp.t, anchor, T_map_from_cam, roll, pitch, yaw)
+
+    def _body_position(self, anchor: WorldFromMap, T_map_from_cam: np.ndarray) -> np.ndarray:
+        T_wc = anchor.world_from_map_pose(T_map_from_cam, self.scale)
+        return body_from_camera_pose(T_wc, self.settings.camera.offset_m)[0]
+
+    def _sonar_verdict(self, t: float, z_visual_m: float, R_zz: float, anchor: WorldFromMap,
+                       T_map_from_cam: np.ndarray) -> SonarVerdict:
+        """The pose's height against the sonar reference at its capture time, with the
+        bound of `dronehold.ekf.altitude` (scale uncertainty over the height above
+        the anchor point)."""
+        nav = self.fusion.navdata_at(t)
+        odom = self.fusion.odometry_at(t)
+        dz_map = float((anchor.s * (anchor.R @ T_map_from_cam[:3, 3]))[2])
+        bound = self.sonar.bound(R_zz, dz_map, self.scale_estimator.estimate.sigma, self.scale - self._scale_target)
+        return self.sonar.compare(z_visual_m, None if odom is None else float(odom[2]),
+                                  None if nav is None else nav.altitude_m, bool(nav and nav.flying), bound)
 
     def _vision_covariance(self, vp: VisualPose, anchor: WorldFromMap) -> np.ndarray:
         """R of the visual position: the configured sigmas, times vision_bad_factor for
@@ -313,7 +378,8 @@ class EkfStage(Stage):
         if not force and last is not None and t - last < 2.0:
             return
         self._last_event_t[name] = t
-        severity = "warning" if name in ("vision_reanchor", "self_anchor") else "info"
+        severity = "warning" if name in ("vision_reanchor", "self_anchor", "anchor_rejected", "map_inconsistent",
+                                         "vision_altitude_rejected") else "info"
         self._events.append(Event(t=t, seq=self._next_seq(), source=self.name, kind="info", name=name, text=text,
                                   severity=severity))
 
@@ -333,6 +399,8 @@ class EkfStage(Stage):
             "self_anchored": sorted(self._self_anchored),
             "vision_fused": c.vision_fused, "vision_gated": c.vision_rejected,
             "vision_reanchored": c.vision_reanchored, "floor_steps": c.floor_steps,
+            "vision_altitude_rejected": self.sonar.rejected, "anchors_rejected": self.sonar.anchors_rejected,
+            "flow": "unlocked" if self.fusion.flow_unlocked else "locked" if self.fusion.flow_verified else "unverified",
             "navdata_late": c.navdata_late, "duplicates": self.duplicates, "too_old": c.too_old,
             "navdata_us": round(float(np.median(self._navdata_us)), 1) if self._navdata_us else 0.0,
             "vision_us": round(float(np.median(self._vision_us)), 1) if self._vision_us else 0.0,
