@@ -225,3 +225,48 @@ def test_lockstep_paced_flight_is_deterministic(paced):
     s = Settings().replace(failsafe={"vision_coast_s": 30.0})
     _, _, again, _ = _flight(s)
     assert again == paced[2] and any(c[4] for c in again)
+
+
+# ------------------------------------------------------------------ link IO
+
+def test_link_io_sends_a_send_now_command_and_wakes_its_poller():
+    import select
+    import socket
+    import time
+
+    from dronehold.link.io import LinkIO
+
+    at = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)       # stands in for the drone's AT port
+    at.bind(("127.0.0.1", 0))
+    at.settimeout(5.0)
+    spare = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
+    for sock in spare:
+        sock.bind(("127.0.0.1", 0))
+    video = socket.socket()
+    video.bind(("127.0.0.1", 0))                                  # bound, not listening: refused
+    s = Settings().replace(drone={"host": "127.0.0.1", "at_port": at.getsockname()[1],
+                                  "navdata_port": spare[0].getsockname()[1], "video_port": video.getsockname()[1],
+                                  "control_port": spare[1].getsockname()[1]}, link={"reconnect_s": 0.2})
+    io = LinkIO(s)
+    assert io.wake_fd() == -1
+    io.start()
+    try:
+        fd = io.wake_fd()
+        assert fd >= 0
+        readable, _, _ = select.select([fd], [], [], 5.0)
+        assert readable and io.poll(0.0)                          # the pipe said so, and there were messages
+        t0 = time.monotonic()
+        io.submit(Command(t=t0, kind="move", roll=0.25, frame_t_arrival=t0 - 0.01, send_now=True))
+        deadline = t0 + 5.0
+        seen = False
+        while not seen and time.monotonic() < deadline:
+            data = at.recv(2048)
+            seen = b",1,1048576000,0,0,0" in data                 # flag 1, roll 0.25 as IEEE-754 int
+        assert seen
+        lat = io.stats()["latency_ms"]
+        assert lat["frame_to_at_p50"] >= 10.0 and lat["frame_to_command_p50"] >= 10.0
+    finally:
+        io.stop()
+        for sock in (at, video, *spare):
+            sock.close()
+    assert io.wake_fd() == -1

@@ -248,8 +248,8 @@ def main(argv: list[str] | None = None) -> int:
     print("\n=== long hold figures ===")
     print(f"hold {wall:.0f} s wall; load average {load0[0]:.2f} at the start, {load1[0]:.2f} (1 min) / "
           f"{load1[1]:.2f} (5 min) at the end; {os.cpu_count()} cores")
-    print(f"mission: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in res.items()))
-    print(f"true horizontal drift from the HOLD start, max per minute (m): "
+    print("mission: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in res.items()))
+    print("true horizontal drift from the HOLD start, max per minute (m): "
           + " ".join(f"{m:.3f}" for m in watch.minute_max) + f"  ({watch.samples} truth samples)")
     if watch.minute_max:
         overall = max(watch.minute_max)

@@ -19,13 +19,17 @@ Threads (all poll with short timeouts, so `stop()` returns promptly):
 
 The core is not thread-safe: every call into it holds one lock. Messages
 (Navdata, Frame, LinkBytes, Event) collect in a queue that `poll(timeout_s)`
-drains; inbound ones carry `time.monotonic()` at arrival. Socket trouble is
+drains; inbound ones carry `time.monotonic()` at arrival. `wake_fd()` is a
+pipe that turns readable whenever the queue gets messages, so the link
+process can wait on it and on its ZeroMQ sockets in one poll (a command from
+the bus then never waits for a poll slice). Socket trouble is
 logged, counted and reported as an Event, and never stops the link.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import socket
 import statistics
 import threading
@@ -63,13 +67,23 @@ class LinkIO:
         self.navdata_local_port = 0                  # ephemeral port navdata arrives on (for tests, diagnostics)
         self._navdata_last_t: float | None = None
         self._video_connected = False
+        self._wake_r = self._wake_w = -1             # the wake_fd() pipe (guarded by _cond), open while started
 
     # ------------------------------------------------------------------ public
+
+    def wake_fd(self) -> int:
+        """A file descriptor that is readable while poll() has messages waiting
+        (for a zmq.Poller / select); -1 when the link is not started."""
+        return self._wake_r
 
     def start(self) -> None:
         if self._running.is_set():
             return
         self._running.set()
+        with self._cond:
+            self._wake_r, self._wake_w = os.pipe()
+            os.set_blocking(self._wake_r, False)
+            os.set_blocking(self._wake_w, False)
         self._at_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         for name, target in (("link-send", self._send_loop), ("link-navdata", self._navdata_loop),
                              ("link-video", self._video_loop), ("link-control", self._control_loop)):
@@ -89,6 +103,11 @@ class LinkIO:
         if self._at_sock is not None:
             self._at_sock.close()
             self._at_sock = None
+        with self._cond:                 # a thread that outlived the join must not write to a reused fd
+            for fd in (self._wake_r, self._wake_w):
+                if fd >= 0:
+                    os.close(fd)
+            self._wake_r = self._wake_w = -1
 
     def __enter__(self) -> "LinkIO":
         self.start()
@@ -114,6 +133,11 @@ class LinkIO:
         with self._cond:
             if not self._queue and timeout_s > 0:
                 self._cond.wait(timeout_s)
+            if self._wake_r >= 0:
+                try:
+                    os.read(self._wake_r, 65536)     # emptied with the queue, under the same lock
+                except BlockingIOError:
+                    pass
             out = list(self._queue)
             self._queue.clear()
         return out
@@ -156,6 +180,11 @@ class LinkIO:
             for _ in range(max(0, overflow)):
                 self._queue.popleft()          # nobody polls: keep the newest, count the loss
             self._cond.notify_all()
+            if self._wake_w >= 0:
+                try:
+                    os.write(self._wake_w, b"\x01")
+                except BlockingIOError:
+                    pass                       # full: it is readable already
         if overflow > 0:
             with self._stats_lock:
                 self._counts["queue_dropped"] = self._counts.get("queue_dropped", 0) + overflow

@@ -312,6 +312,12 @@ class LinkRunner(StageRunner):
         self.latency = LatencyMeter() if self._meter_here else own
         self._emergency_ids: deque[str] = deque(maxlen=32)
         self.next_tick = float("inf")     # LinkIO keeps its own send cadence
+        # LinkIO's wake pipe in the same poll as the bus: a bus command is submitted the
+        # moment it arrives (an IO without one is polled in POLL_S slices)
+        wake = getattr(io, "wake_fd", None)
+        self._io_fd = wake() if callable(wake) else -1
+        if self._io_fd >= 0:
+            self.poller.register(self._io_fd, zmq.POLLIN)
 
     def deliver(self, msg: Message) -> None:
         if isinstance(msg, OperatorRequest) and msg.action == "emergency":
@@ -344,9 +350,16 @@ class LinkRunner(StageRunner):
         return info
 
     def step(self, timeout_s: float) -> None:
-        self.publish(self.io.poll(min(timeout_s, self.POLL_S)) or [])
-        for sock, _ in self.poller.poll(0):
-            self.drain(sock)
+        if self._io_fd < 0:
+            self.publish(self.io.poll(min(timeout_s, self.POLL_S)) or [])
+            for sock, _ in self.poller.poll(0):
+                self.drain(sock)
+            return
+        ready = self.poller.poll(int(timeout_s * 1000) + 1 if timeout_s > 0 else 0)
+        for sock, _ in ready:              # commands first: they are what waits
+            if sock != self._io_fd:
+                self.drain(sock)
+        self.publish(self.io.poll(0) or [])
 
     def close(self) -> None:
         try:
