@@ -4,7 +4,8 @@ The mapper (`dronehold.mapper.mapper.MapMaker`) builds a `BAProblem` from its ma
 local (the newest keyframe and its nearest neighbours free, the other keyframes
 that see their points fixed) after each keyframe, global (every keyframe but the
 first free) when idle — and hands it to a `BundleAdjuster`, then writes the
-refined poses and points back. Nothing here knows about messages or images.
+refined poses and points back. `twoview` uses it for the two-view refinement.
+Nothing here knows about messages or images.
 
 Model. Observation k of point p in camera c, in undistorted normalised image
 coordinates x_k (the camera's distortion is removed once, when the observation
@@ -20,12 +21,28 @@ multiplicative, T <- exp(xi) T with xi = (v, w); point updates additive.
 Solver: each iteration linearises, weights by Tukey (iteratively re-weighted
 least squares), and solves the damped normal equations by the Schur complement
 on the point blocks (all 3x3, block diagonal), so the dense system is only
-6 x (free cameras). Accumulations use `np.bincount`, so the cost is linear in
-observations plus quadratic in observations-per-point.
+6 x (free cameras). Jacobians are written out per row (no batched 3x3 products),
+accumulations use `np.bincount`; the residuals of an accepted trial step are
+the next iteration's linearisation point (computed once). Converged when an
+accepted step lowers the robust cost by less than `rel_tol` (relative) or moves
+less than `min_step`, or when no damping finds a downhill step.
 
-Interruptible: `step()` does one iteration (the stage runs global BA one slice
-per tick); `run(should_stop)` checks the callback between iterations and stops
-early (a new keyframe aborts global BA).
+Bounded work (why: the mapper stage must stay responsive to keyframes while a
+global BA of a large map runs). An iteration is a sequence of chunks — residual
+pass, linearisation, point-block inversion, camera-point coupling, Schur
+complement, the dense camera solve, back-substitution, trial residual pass —
+each of at most `slice_units` work units, counted as: 1 per observation in a
+residual, coupling or back-substitution pass, `LINEARISE_UNITS` per observation
+linearised, `POINT_UNITS` per point block inverted, a Schur chunk's observations
+plus its dense-product flops / `GEMM_FLOPS_PER_UNIT`, and (6 n_free)^3 / 3 /
+`SOLVE_FLOPS_PER_UNIT` for the dense solve. `work_slice()` runs whole chunks
+while they fit in `slice_units` (at least one), so a slice never does more than
+`slice_units` units, except a dense solve that alone exceeds it (6 n_free > ~620
+with the defaults, 100+ free keyframes), which then runs alone in its slice;
+between chunks there is only O(observations) bookkeeping (weights, the median
+for sigma). The chunks do not depend on where slices end: sliced and whole runs
+give identical results. `step()` runs one whole iteration; `run(should_stop)`
+checks the callback between iterations.
 """
 
 from __future__ import annotations
@@ -39,8 +56,17 @@ from dronehold.errors import DroneholdError
 from dronehold.geometry import se3_exp
 
 TUKEY_C = 4.6851
-PAIR_CHUNK = 100_000        # observation pairs per Schur-complement accumulation step
 SIGMA_FROM_MEDIAN = 1.4826
+# work units (see the module docstring), calibrated so that one unit is about
+# 0.2-0.3 us of CPU on this 2-core box whatever the phase (measured per phase on
+# the 20- and 40-keyframe room maps, `dronehold bench mapper`)
+SLICE_UNITS = 80_000          # default bound of one `work_slice()`: ~20 ms of CPU
+LINEARISE_UNITS = 4           # an observation's Jacobians and Hessian blocks
+POINT_UNITS = 2               # a point's damped 3x3 inverse
+GEMM_FLOPS_PER_UNIT = 3_000   # Schur-complement products (BLAS-3 on small dense blocks)
+SOLVE_FLOPS_PER_UNIT = 1_000  # the dense camera solve, (6 n_free)^3 / 3 flops
+SCHUR_CHUNK_OBS = 2_000       # free observations per Schur-complement chunk (whole points)
+MAX_DAMPING_TRIES = 8
 
 
 @dataclass
@@ -91,11 +117,14 @@ def tukey_cost(e: np.ndarray, sigma: float) -> float:
 
 
 class BundleAdjuster:
-    """Levenberg-Marquardt over a `BAProblem` (the problem's arrays are copied)."""
+    """Levenberg-Marquardt over a `BAProblem` (the problem's arrays are copied),
+    runnable in bounded slices (`work_slice`), whole iterations (`step`) or to the end (`run`)."""
 
     def __init__(self, problem: BAProblem, max_iterations: int = 20, min_sigma_px: float = 0.4,
-                 min_step: float = 1e-7) -> None:
+                 min_step: float = 1e-7, rel_tol: float = 1e-7, slice_units: int = SLICE_UNITS) -> None:
         problem.validate()
+        if slice_units < 1:
+            raise DroneholdError("BundleAdjuster: slice_units must be at least 1")
         self.T = np.array(problem.T_cam_from_map, float)
         self.X = np.array(problem.points_xyz, float)
         self.cam = np.asarray(problem.obs_cam, np.int64)
@@ -104,195 +133,325 @@ class BundleAdjuster:
         self.fixed = np.asarray(problem.fixed_cams, bool)
         self.f = float(problem.focal_px)
         self.obs_scale = np.ones(len(self.cam)) if problem.obs_scale is None else np.asarray(problem.obs_scale, float)
+        self.fs = self.f / self.obs_scale                  # pixels per normalised unit, per observation
         self.max_iterations = int(max_iterations)
         self.min_sigma_px = float(min_sigma_px)
         self.min_step = float(min_step)
+        self.rel_tol = float(rel_tol)
+        self.slice_units = int(slice_units)
         # free camera numbering for the reduced system
         self.free_index = np.full(len(self.T), -1, np.int64)
         free = np.flatnonzero(~self.fixed)
+        self.free_cams = free
         self.free_index[free] = np.arange(len(free))
         self.n_free = len(free)
         # observations of free cameras: only these carry camera Jacobians
         self.fo = np.flatnonzero(self.free_index[self.cam] >= 0)
         self.fo_cam = self.free_index[self.cam[self.fo]]
         self.fo_pt = self.pt[self.fo]
+        self.to_free = np.full(len(self.cam), -1, np.int64)   # observation -> row in the free-observation arrays
+        self.to_free[self.fo] = np.arange(len(self.fo))
+        # chunk lengths so that each chunk is at most slice_units
+        self.obs_chunk = max(1, self.slice_units)
+        self.lin_chunk = max(1, self.slice_units // LINEARISE_UNITS)
+        self.point_chunk = max(1, self.slice_units // POINT_UNITS)
         self.lam = 1e-3
         self.result = BAResult()
         self.done = len(self.cam) == 0
-        self._sort_by_point()
+        self.slices = 0                 # work_slice() calls that did work
+        self.max_slice_units = 0        # the largest slice so far, in work units
+        self.units_total = 0
+        self.phase = ""                 # what the next chunk does (for figures)
+        self._plan_schur()
+        self._gen = self._iterations() if not self.done else None
+        self._next_units: int | None = None
+        if self.done:
+            self.result.outliers = np.zeros(0, bool)
+
+    # -------------------------------------------------------------- set-up
+    def _plan_schur(self) -> None:
+        """Point chunks for the Schur complement S = Hcc - sum_p W_p Hpp_p^-1 W_p^T.
+        Each chunk's free observations are laid out densely over only the free
+        cameras that chunk touches, so its share is one small dense product
+        (BLAS) instead of one 6x6 product per pair of observations of a point
+        (a point seen by k free keyframes makes k^2 / 2 pairs). Points are
+        ordered by their first free camera, so a chunk holds neighbouring
+        points and touches few cameras."""
+        self.chunks: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, int]] = []
+        if len(self.fo) == 0 or self.n_free == 0:
+            return
+        order = np.lexsort((self.fo_cam, self.fo_pt))          # free observations grouped by point
+        pts = self.fo_pt[order]
+        starts = np.r_[0, np.flatnonzero(np.diff(pts)) + 1]
+        ends = np.r_[starts[1:], len(order)]
+        first_cam = self.fo_cam[order][starts]
+        by_cam = np.argsort(first_cam, kind="stable")
+        # free-observation rows in chunk order, and where each point's rows start
+        counts = (ends - starts)[by_cam]
+        rows = order[np.repeat(starts[by_cam], counts) + np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)]
+        point_start = np.r_[0, np.cumsum(counts)]
+        # cut into runs of whole points of about SCHUR_CHUNK_OBS observations
+        cuts = [0]
+        while cuts[-1] < len(counts):
+            k0 = cuts[-1]
+            k1 = int(np.searchsorted(point_start, point_start[k0] + SCHUR_CHUNK_OBS, side="right")) - 1
+            cuts.append(max(k1, k0 + 1) if k1 < len(counts) else len(counts))
+        pending = [(cuts[i], cuts[i + 1]) for i in range(len(cuts) - 1)]
+        while pending:
+            k0, k1 = pending.pop(0)
+            r = rows[point_start[k0]:point_start[k1]]
+            cams, local_cam = np.unique(self.fo_cam[r], return_inverse=True)
+            n_pts = k1 - k0
+            units = len(r) + int(2 * 3 * n_pts * (6 * len(cams)) ** 2 / GEMM_FLOPS_PER_UNIT)
+            if units > self.slice_units and n_pts > 1:
+                mid = (k0 + k1) // 2                # too much for one slice: halve it
+                pending[:0] = [(k0, mid), (mid, k1)]
+                continue
+            local_pt = np.repeat(np.arange(n_pts), counts[k0:k1])
+            self.chunks.append((r, local_pt, local_cam.astype(np.int64), cams, n_pts, units))
 
     # -------------------------------------------------------------- residuals
-    def _sort_by_point(self) -> None:
-        # observation pairs sharing a point (both cameras free) fill the Schur complement
-        k = np.flatnonzero(self.free_index[self.cam] >= 0)
-        order = k[np.argsort(self.pt[k], kind="stable")]
-        pts = self.pt[order]
-        if len(order) == 0:
-            self.pair_a = self.pair_b = self.pair_block = np.zeros(0, np.int64)
-            return
-        starts = np.r_[0, np.flatnonzero(np.diff(pts)) + 1]
-        counts = np.diff(np.r_[starts, len(order)])
-        group_start = np.repeat(starts, counts)           # for each sorted obs, its group's start
-        group_count = np.repeat(counts, counts)
-        a = np.repeat(np.arange(len(order)), group_count)
-        offs = np.arange(len(a)) - np.repeat(np.cumsum(group_count) - group_count, group_count)
-        b = np.repeat(group_start, group_count) + offs
-        pa, pb = order[a], order[b]
-        # S is symmetric: keep the upper block triangle (a point has one observation per
-        # camera, so equal cameras means the same observation), sorted by block
-        fa, fb = self.free_index[self.cam[pa]], self.free_index[self.cam[pb]]
-        upper = fa <= fb
-        pa, pb, fa, fb = pa[upper], pb[upper], fa[upper], fb[upper]
-        blk = fa * self.n_free + fb
-        srt = np.argsort(blk, kind="stable")
-        to_free = np.full(len(self.cam), -1, np.int64)
-        to_free[self.fo] = np.arange(len(self.fo))
-        self.pair_a, self.pair_b, self.pair_block = to_free[pa[srt]], to_free[pb[srt]], blk[srt]
-
-    def _residuals(self, T: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Camera-frame points P (M,3), residuals r (M,2) in pixels, valid (in front) mask."""
-        R = T[self.cam, :3, :3]
-        P = np.einsum("mij,mj->mi", R, X[self.pt], optimize=True) + T[self.cam, :3, 3]
+    def _residuals_range(self, T: np.ndarray, X: np.ndarray, s: slice) -> tuple[np.ndarray, np.ndarray]:
+        """Camera-frame points P (n,3) and residuals r (n,2, pixels) of observations s;
+        a point behind the camera gets a huge residual (an outlier for Tukey)."""
+        cam, pt = self.cam[s], self.pt[s]
+        Xp = X[pt]
+        R = T[cam, :3, :3]
+        P = (R @ Xp[:, :, None])[:, :, 0] + T[cam, :3, 3]
         z = P[:, 2]
         valid = z > 1e-6
         zs = np.where(valid, z, 1.0)
-        proj = P[:, :2] / zs[:, None]
-        r = (self.f / self.obs_scale)[:, None] * (proj - self.xy)
-        r[~valid] = 1e6     # behind the camera: an outlier for Tukey
-        return P, r, valid
+        r = self.fs[s, None] * (P[:, :2] / zs[:, None] - self.xy[s])
+        r[~valid] = 1e6
+        return P, r
+
+    def _residual_pass(self, T: np.ndarray, X: np.ndarray):
+        """Generator: residuals of every observation in chunks; returns (P, r)."""
+        M = len(self.cam)
+        P = np.empty((M, 3))
+        r = np.empty((M, 2))
+        for k0, k1 in _ranges(M, self.obs_chunk):
+            self.phase = "residuals"
+            yield k1 - k0
+            P[k0:k1], r[k0:k1] = self._residuals_range(T, X, slice(k0, k1))
+        return P, r
+
+    def _robust(self, P: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+        """(residual norms, valid, sigma, Tukey weights) at a linearisation point."""
+        e = np.sqrt(r[:, 0] ** 2 + r[:, 1] ** 2)
+        valid = P[:, 2] > 1e-6
+        sigma = self._sigma(e[valid]) if valid.any() else self.min_sigma_px
+        return e, valid, sigma, tukey_weights(e, sigma) * valid
 
     def _sigma(self, e: np.ndarray) -> float:
         return max(SIGMA_FROM_MEDIAN * float(np.median(e)), self.min_sigma_px)
 
     def residual_rms_px(self) -> float:
         """RMS of all residuals in front of the cameras (no robust weighting)."""
-        _, r, valid = self._residuals(self.T, self.X)
+        if len(self.cam) == 0:
+            return 0.0
+        P, r = self._residuals_range(self.T, self.X, slice(None))
+        valid = P[:, 2] > 1e-6
         return float(np.sqrt(np.mean(np.sum(r[valid] ** 2, axis=1)))) if valid.any() else 0.0
 
-    # -------------------------------------------------------------- one iteration
-    def step(self) -> bool:
-        """One LM iteration (re-linearise, re-weight, solve; retry with more damping
-        until the robust cost drops). Returns False once converged or out of iterations."""
-        if self.done:
-            return False
-        Np, M = len(self.X), len(self.cam)
-        P, r, valid = self._residuals(self.T, self.X)
-        e = np.linalg.norm(r, axis=1)
-        sigma = self._sigma(e[valid]) if valid.any() else self.min_sigma_px
-        w = tukey_weights(e, sigma) * valid
-        cost0 = tukey_cost(e, sigma)
-        if self.result.iterations == 0:
-            self.result.initial_cost = cost0
-            self.result.initial_rms_px = float(np.sqrt(np.mean(e[w > 0] ** 2))) if (w > 0).any() else 0.0
-
-        # Jacobians (M,2,3) of r wrt P, then wrt camera twist and point
-        z = np.where(valid, P[:, 2], 1.0)
-        x, y = P[:, 0] / z, P[:, 1] / z
-        g = (self.f / self.obs_scale) / z
-        Jproj = np.zeros((M, 2, 3))
-        Jproj[:, 0, 0] = g
-        Jproj[:, 0, 2] = -g * x
-        Jproj[:, 1, 1] = g
-        Jproj[:, 1, 2] = -g * y
-        Jp = Jproj @ self.T[self.cam, :3, :3]                           # (M,2,3)
-        wJp = Jp * w[:, None, None]
-        Hpp = _bincount_blocks(self.pt, np.einsum("mai,maj->mij", wJp, Jp, optimize=True), Np)
-        bp = _bincount_blocks(self.pt, np.einsum("mai,ma->mi", wJp, r, optimize=True), Np)
-        # camera parts, free observations only: dP/dxi = [I, -[P]x]
-        fo = self.fo
-        Pf = P[fo]
-        Pskew = np.zeros((len(fo), 3, 3))
-        Pskew[:, 0, 1], Pskew[:, 0, 2] = -Pf[:, 2], Pf[:, 1]
-        Pskew[:, 1, 0], Pskew[:, 1, 2] = Pf[:, 2], -Pf[:, 0]
-        Pskew[:, 2, 0], Pskew[:, 2, 1] = -Pf[:, 1], Pf[:, 0]
-        Jc = np.concatenate([Jproj[fo], -Jproj[fo] @ Pskew], axis=2)    # (Mf,2,6)
-        wJc = Jc * w[fo, None, None]
-        nf = self.n_free
-        Hcc = _bincount_blocks(self.fo_cam, np.einsum("mai,maj->mij", wJc, Jc, optimize=True), nf)
-        bc = _bincount_blocks(self.fo_cam, np.einsum("mai,ma->mi", wJc, r[fo], optimize=True), nf)
-        Wm = np.einsum("mai,maj->mij", wJc, Jp[fo], optimize=True)      # (Mf,6,3)
-
-        accepted = False
-        for _ in range(8):
-            dc, dp = self._solve(Hcc, bc, Hpp, bp, Wm)
-            if dc is None:
+    # -------------------------------------------------------------- the iterations, as chunks
+    def _iterations(self):
+        """Generator of the whole optimisation: yields the work units of the chunk it
+        is about to do; `_advance` does that chunk on the next resume."""
+        Np, M, nf = len(self.X), len(self.cam), self.n_free
+        P, r = yield from self._residual_pass(self.T, self.X)
+        while True:
+            e, valid, sigma, w = self._robust(P, r)
+            cost0 = tukey_cost(e, sigma)
+            if self.result.iterations == 0:
+                self.result.initial_cost = cost0
+                self.result.initial_rms_px = float(np.sqrt(np.mean(e[w > 0] ** 2))) if (w > 0).any() else 0.0
+            # linearise: Hessian blocks of the points (Hpp, bp) and free cameras (Hcc, bc),
+            # and the camera-point coupling W of each free observation
+            Hpp = np.zeros((Np, 3, 3))
+            bp = np.zeros((Np, 3))
+            Hcc = np.zeros((nf, 6, 6))
+            bc = np.zeros((nf, 6))
+            Wm = np.zeros((len(self.fo), 6, 3))
+            for k0, k1 in _ranges(M, self.lin_chunk):
+                self.phase = "linearise"
+                yield LINEARISE_UNITS * (k1 - k0)
+                self._linearise(slice(k0, k1), P[k0:k1], r[k0:k1], w[k0:k1], Hpp, bp, Hcc, bc, Wm)
+            accepted = False
+            for _ in range(MAX_DAMPING_TRIES):
+                dc, dp = yield from self._solve(Hcc, bc, Hpp, bp, Wm)
+                if dc is None:
+                    self.lam *= 10.0
+                    continue
+                T_new = self.T.copy()
+                for k, c in enumerate(self.free_cams):
+                    T_new[c] = se3_exp(dc[k]) @ self.T[c]
+                X_new = self.X + dp
+                P_new, r_new = yield from self._residual_pass(T_new, X_new)
+                cost_new = tukey_cost(np.sqrt(r_new[:, 0] ** 2 + r_new[:, 1] ** 2), sigma)
+                if cost_new < cost0:
+                    step_norm = float(np.sqrt(np.sum(dc ** 2) + np.sum(dp ** 2)))
+                    self.T, self.X, P, r = T_new, X_new, P_new, r_new
+                    self.lam = max(self.lam * 0.1, 1e-9)
+                    accepted = True
+                    if step_norm < self.min_step or (cost0 - cost_new) < self.rel_tol * max(cost0, 1e-12):
+                        self.result.converged = True
+                    break
                 self.lam *= 10.0
-                continue
-            T_new = self.T.copy()
-            for k, c in enumerate(np.flatnonzero(~self.fixed)):
-                T_new[c] = se3_exp(dc[k]) @ self.T[c]
-            X_new = self.X + dp
-            _, r_new, valid_new = self._residuals(T_new, X_new)
-            cost_new = tukey_cost(np.linalg.norm(r_new, axis=1), sigma)
-            if cost_new < cost0:
-                step_norm = float(np.sqrt(np.sum(dc ** 2) + np.sum(dp ** 2)))
-                self.T, self.X = T_new, X_new
-                self.lam = max(self.lam * 0.1, 1e-9)
-                accepted = True
-                if step_norm < self.min_step or (cost0 - cost_new) < 1e-7 * max(cost0, 1e-12):
-                    self.result.converged = True
-                break
-            self.lam *= 10.0
-        self.result.iterations += 1
-        if not accepted:
-            self.result.converged = True   # no downhill step at this damping: at a minimum
-        if self.result.converged or self.result.iterations >= self.max_iterations:
-            self._finish()
-        return not self.done
+            self.result.iterations += 1
+            if not accepted:
+                self.result.converged = True   # no downhill step at this damping: at a minimum
+            if self.result.converged or self.result.iterations >= self.max_iterations:
+                self._finish(P, r)
+                return
+
+    def _linearise(self, s: slice, P, r, w, Hpp, bp, Hcc, bc, Wm) -> None:
+        """Adds observations s to the normal equations. (Batched `@` on the small
+        blocks: several times faster than einsum for 2x3 / 6x3 matrices.)"""
+        valid = P[:, 2] > 1e-6
+        z = np.where(valid, P[:, 2], 1.0)
+        g = self.fs[s] / z
+        # d r / d P (camera frame), rows g (1, 0, -x) and g (0, 1, -y)
+        n = len(z)
+        U = np.zeros((n, 2, 3))
+        U[:, 0, 0] = U[:, 1, 1] = g
+        U[:, 0, 2] = -g * P[:, 0] / z
+        U[:, 1, 2] = -g * P[:, 1] / z
+        Jp = U @ self.T[self.cam[s], :3, :3]                    # d r / d X (n,2,3)
+        wJpT = Jp.transpose(0, 2, 1) * w[:, None, None]         # (n,3,2)
+        pt = self.pt[s]
+        Hpp += _bincount_blocks(pt, wJpT @ Jp, len(Hpp))
+        bp += _bincount_blocks(pt, (wJpT @ r[:, :, None])[:, :, 0], len(bp))
+        rows = self.to_free[s]
+        f = rows >= 0
+        if not f.any():
+            return
+        # camera twist (v, w): d P / d xi = [I, -[P]x], so a row u of U becomes (u, P x u)
+        Uf = U[f]
+        Jc = np.concatenate([Uf, np.cross(P[f, None, :], Uf)], axis=2)   # (nf,2,6)
+        wJcT = Jc.transpose(0, 2, 1) * w[f, None, None]                  # (nf,6,2)
+        fc = self.free_index[self.cam[s][f]]
+        Hcc += _bincount_blocks(fc, wJcT @ Jc, len(Hcc))
+        bc += _bincount_blocks(fc, (wJcT @ r[f, :, None])[:, :, 0], len(bc))
+        Wm[rows[f]] = wJcT @ Jp[f]
 
     def _solve(self, Hcc, bc, Hpp, bp, Wm):
+        """Generator: the damped step (dc (n_free,6), dp (Np,3)) by the Schur complement,
+        or (None, None) when the system is singular at this damping."""
         # Marquardt damping: lam scales each diagonal entry (the blocks mix metres and radians)
         lam = self.lam
+        Np, nf, Mf = len(self.X), self.n_free, len(self.fo)
         eye3 = np.eye(3)
-        Hpp_d = Hpp + (lam + 1e-9) * Hpp * eye3 + 1e-12 * eye3
-        try:
-            Hpp_inv = np.linalg.inv(Hpp_d)
-        except np.linalg.LinAlgError:
-            return None, None
-        nf = self.n_free
-        dp_rhs = -bp
+        Hpp_inv = np.empty((Np, 3, 3))
+        for k0, k1 in _ranges(Np, self.point_chunk):
+            self.phase = "points"
+            yield POINT_UNITS * (k1 - k0)
+            H = Hpp[k0:k1]
+            try:
+                Hpp_inv[k0:k1] = np.linalg.inv(H + (lam + 1e-9) * H * eye3 + 1e-12 * eye3)
+            except np.linalg.LinAlgError:
+                return None, None
         if nf == 0:
-            return np.zeros((0, 6)), np.einsum("pij,pj->pi", Hpp_inv, dp_rhs, optimize=True)
-        Y = np.einsum("mij,mjk->mik", Wm, Hpp_inv[self.fo_pt], optimize=True)  # (Mf,6,3) W Hpp^-1
+            return np.zeros((0, 6)), -(Hpp_inv @ bp[:, :, None])[:, :, 0]
+        # Y = W Hpp^-1 per free observation, and the reduced right-hand side
+        # -bc + sum W Hpp^-1 bp
+        Y = np.empty((Mf, 6, 3))
+        rhs = -bc.copy()
+        for k0, k1 in _ranges(Mf, self.obs_chunk):
+            self.phase = "coupling"
+            yield k1 - k0
+            Y[k0:k1] = Wm[k0:k1] @ Hpp_inv[self.fo_pt[k0:k1]]
+            corr = (Y[k0:k1] @ bp[self.fo_pt[k0:k1], :, None])[:, :, 0]
+            rhs += _bincount_blocks(self.fo_cam[k0:k1], corr, nf)
+        S4 = np.zeros((nf, nf, 6, 6))         # block (i, j): rows of camera i, columns of camera j
+        for rows, local_pt, local_cam, cams, n_pts, units in self.chunks:
+            self.phase = "schur"
+            yield units
+            nt = len(cams)
+            Yc = np.zeros((n_pts, 3, nt, 6))
+            Wc = np.zeros((n_pts, 3, nt, 6))
+            Yc[local_pt, :, local_cam, :] = Y[rows].transpose(0, 2, 1)
+            Wc[local_pt, :, local_cam, :] = Wm[rows].transpose(0, 2, 1)
+            Sl = Yc.reshape(3 * n_pts, 6 * nt).T @ Wc.reshape(3 * n_pts, 6 * nt)
+            S4[np.ix_(cams, cams)] -= Sl.reshape(nt, 6, nt, 6).transpose(0, 2, 1, 3)
+        self.phase = "solve"
+        yield max(1, int((6 * nf) ** 3 / 3 / SOLVE_FLOPS_PER_UNIT))
         eye6 = np.eye(6)
-        S4 = np.zeros((nf * nf, 6, 6))        # block (i, j) at i * nf + j, upper triangle
-        # in chunks: a point seen by many keyframes makes many pairs (memory ~ pairs x 36);
-        # the pairs are sorted by block, so each chunk sums its runs with reduceat
-        for k0 in range(0, len(self.pair_a), PAIR_CHUNK):
-            a, b = self.pair_a[k0:k0 + PAIR_CHUNK], self.pair_b[k0:k0 + PAIR_CHUNK]
-            blk = self.pair_block[k0:k0 + PAIR_CHUNK]
-            blocks = np.einsum("nij,nkj->nik", Y[a], Wm[b], optimize=True)  # (pairs,6,6)
-            runs = np.r_[0, np.flatnonzero(np.diff(blk)) + 1]
-            S4[blk[runs]] -= np.add.reduceat(blocks, runs, axis=0)
-        S4 = S4.reshape(nf, nf, 6, 6)
         S4[np.arange(nf), np.arange(nf)] += Hcc + (lam + 1e-9) * Hcc * eye6 + 1e-12 * eye6
-        iu, ju = np.triu_indices(nf, 1)
-        S4[ju, iu] = S4[iu, ju].transpose(0, 2, 1)
         S = S4.transpose(0, 2, 1, 3).reshape(6 * nf, 6 * nf)
-        rhs = -bc.reshape(-1)
-        corr = np.einsum("mij,mj->mi", Y, bp[self.fo_pt], optimize=True)  # W Hpp^-1 bp
-        rhs += _bincount_blocks(self.fo_cam, corr, nf).reshape(-1)
         try:
-            dc = np.linalg.solve(S, rhs).reshape(nf, 6)
+            dc = np.linalg.solve(S, rhs.reshape(-1)).reshape(nf, 6)
         except np.linalg.LinAlgError:
             return None, None
         if not np.all(np.isfinite(dc)):
             return None, None
         # back-substitute the points: Hpp dp = -bp - W^T dc
-        wt_dc = np.einsum("mij,mi->mj", Wm, dc[self.fo_cam], optimize=True)
-        rhs_p = dp_rhs - _bincount_blocks(self.fo_pt, wt_dc, len(self.X))
-        dp = np.einsum("pij,pj->pi", Hpp_inv, rhs_p, optimize=True)
+        rhs_p = -bp.copy()
+        for k0, k1 in _ranges(Mf, self.obs_chunk):
+            self.phase = "back"
+            yield k1 - k0
+            wt_dc = (dc[self.fo_cam[k0:k1], None, :] @ Wm[k0:k1])[:, 0, :]
+            rhs_p -= _bincount_blocks(self.fo_pt[k0:k1], wt_dc, Np)
+        dp = np.empty((Np, 3))
+        for k0, k1 in _ranges(Np, self.obs_chunk):
+            self.phase = "back"
+            yield k1 - k0
+            dp[k0:k1] = (Hpp_inv[k0:k1] @ rhs_p[k0:k1, :, None])[:, :, 0]
         return dc, dp
 
-    def _finish(self) -> None:
+    def _finish(self, P: np.ndarray | None = None, r: np.ndarray | None = None) -> None:
         self.done = True
-        P, r, valid = self._residuals(self.T, self.X)
-        e = np.linalg.norm(r, axis=1)
-        sigma = self._sigma(e[valid]) if valid.any() else self.min_sigma_px
-        w = tukey_weights(e, sigma) * valid
+        self._gen = None
+        if len(self.cam) == 0:
+            self.result.outliers = np.zeros(0, bool)
+            return
+        if P is None or r is None:
+            P, r = self._residuals_range(self.T, self.X, slice(None))
+        e, valid, sigma, w = self._robust(P, r)
         self.result.final_cost = tukey_cost(e, sigma)
         self.result.final_rms_px = float(np.sqrt(np.mean(e[w > 0] ** 2))) if (w > 0).any() else 0.0
         self.result.outliers = w <= 0
+
+    # -------------------------------------------------------------- driving
+    def _advance(self) -> int:
+        """Does the next chunk; returns its work units (0 when finished)."""
+        if self.done or self._gen is None:
+            return 0
+        if self._next_units is None:          # first call: run up to the first chunk's announcement
+            self._next_units = next(self._gen)
+        units = self._next_units
+        try:
+            self._next_units = next(self._gen)
+        except StopIteration:
+            self._next_units = None
+            self.done = True
+        return units
+
+    def work_slice(self) -> bool:
+        """Whole chunks while they fit in `slice_units` (at least one chunk).
+        Returns False once the adjustment has finished."""
+        if self.done:
+            return False
+        used = 0
+        while not self.done:
+            if self._next_units is None:
+                self._next_units = next(self._gen)
+            if used and used + self._next_units > self.slice_units:
+                break
+            used += self._advance()
+        self.slices += 1
+        self.units_total += used
+        self.max_slice_units = max(self.max_slice_units, used)
+        return not self.done
+
+    def step(self) -> bool:
+        """One whole LM iteration (re-linearise, re-weight, solve; retry with more
+        damping until the robust cost drops). Returns False once converged or out
+        of iterations."""
+        it = self.result.iterations
+        while not self.done and self.result.iterations == it:
+            self.units_total += self._advance()
+        return not self.done
 
     def run(self, should_stop: Callable[[], bool] | None = None) -> BAResult:
         """Iterate until converged, out of iterations, or `should_stop()` says so."""
@@ -304,6 +463,12 @@ class BundleAdjuster:
         if not self.done:
             self._finish()
         return self.result
+
+
+def _ranges(n: int, chunk: int):
+    """(start, end) of consecutive chunks of range(n)."""
+    for k0 in range(0, n, chunk):
+        yield k0, min(n, k0 + chunk)
 
 
 def _bincount_blocks(index: np.ndarray, blocks: np.ndarray, n: int) -> np.ndarray:

@@ -45,6 +45,10 @@ AUTO_DISTANCE_MARGIN = 0.8
 # of new observations that is worth another global BA
 REFINE_NEIGHBOURS = 3
 REFINE_MIN_NEW = 20
+# bundle adjustment stops when an accepted step lowers the robust cost by less than
+# this fraction: on the room maps the cost is flat to 1e-3 after ~7 iterations and
+# further iterations only slide weakly constrained points along their rays
+BA_REL_TOL = 1e-3
 
 
 @dataclass
@@ -322,7 +326,7 @@ class MapMaker:
 
     def _run_ba(self, free_kfs: list[int], fixed_extra: list[int] = ()) -> BAResult:
         prob, kf_ids, point_ids = self._problem(free_kfs, fixed_extra=list(fixed_extra))
-        ba = BundleAdjuster(prob, self.ms.ba_iterations)
+        ba = BundleAdjuster(prob, self.ms.ba_iterations, rel_tol=BA_REL_TOL)
         res = ba.run()
         self._apply(ba, kf_ids, point_ids)
         return res
@@ -333,15 +337,16 @@ class MapMaker:
             return
         ids = sorted(m.keyframes)
         prob, kf_ids, point_ids = self._problem(ids[1:], point_ids=sorted(m.points), fixed_extra=[ids[0]])
-        self._global = (BundleAdjuster(prob, self.ms.ba_iterations), kf_ids, point_ids)
+        self._global = (BundleAdjuster(prob, self.ms.ba_iterations, rel_tol=BA_REL_TOL), kf_ids, point_ids)
 
     def global_ba_step(self) -> bool:
-        """One iteration of the running global BA; applies it when finished.
+        """One bounded slice (`BundleAdjuster.work_slice`: at most `ba.SLICE_UNITS`
+        work units) of the running global BA; applies it when finished.
         Returns True while it is still running."""
         if self._global is None:
             return False
         ba, kf_ids, point_ids = self._global
-        if ba.step():
+        if ba.work_slice():
             return True
         self._apply(ba, kf_ids, point_ids)
         self._cull(point_ids)
