@@ -104,8 +104,9 @@ def test_initialise_add_keyframes_and_global_ba(renderer, tmp_path):
         np.testing.assert_allclose(replica.keyframes[kid].T_map_from_cam, kf.T_map_from_cam)
 
     # idle refinement: older keyframes gain observations of newer points, each pair tried once
+    # (at most REFINE_MAX_POINTS searched per call: a few calls per keyframe)
     n_obs = m.n_observations()
-    added = sum(st.maker.refine_step() for _ in range(len(m.keyframes)))
+    added = sum(st.maker.refine_step() for _ in range(10 * len(m.keyframes)))
     assert added > 20 and m.n_observations() == n_obs + added
     assert sum(st.maker.refine_step() for _ in range(len(m.keyframes))) == 0
     st.maker.global_dirty = False

@@ -45,6 +45,9 @@ AUTO_DISTANCE_MARGIN = 0.8
 # of new observations that is worth another global BA
 REFINE_NEIGHBOURS = 3
 REFINE_MIN_NEW = 20
+# idle refinement searches at most this many points per call (one stage tick):
+# ~0.1 ms each, so a tick stays ~30 ms
+REFINE_MAX_POINTS = 300
 # bundle adjustment stops when an accepted step lowers the robust cost by less than
 # this fraction: on the room maps the cost is flat to 1e-3 after ~7 iterations and
 # further iterations only slide weakly constrained points along their rays
@@ -133,6 +136,8 @@ class MapMaker:
         self.last_keyframe_t: float | None = None   # capture time of the last keyframe added here
         self._refine_tried: dict[int, set[int]] = {}  # keyframe id -> points already searched in it when idle
         self._refine_cursor = -1                        # index (in id order) of the keyframe refined last
+        self._refine_more = False                       # that keyframe has candidates left for the next call
+        self._refine_found = 0                          # observations added since the last global BA was asked for
 
     # ------------------------------------------------------------------ helpers
     def _new_map(self) -> Map:
@@ -146,6 +151,8 @@ class MapMaker:
 
     def reset(self) -> None:
         self._refine_tried = {}
+        self._refine_more = False
+        self._refine_found = 0
         self.map = None
         self._global = None
         self.last_keyframe_t = None
@@ -357,17 +364,22 @@ class MapMaker:
     def refine_step(self) -> int:
         """Idle data association (PTAM's "refine"): re-find, in one keyframe (round
         robin), the points its nearest keyframes see and it does not, each
-        (keyframe, point) pair tried once. More observations per point make the
-        next global BA stiffer. Returns the observations added."""
+        (keyframe, point) pair tried once, at most `REFINE_MAX_POINTS` per call (a
+        keyframe with more stays the current one for the next calls: one call is
+        one stage tick). More observations per point make the next global BA
+        stiffer. Returns the observations added."""
         m = self.map
         if m is None or len(m.keyframes) < 3:
             return 0
         ids = sorted(m.keyframes)
-        self._refine_cursor = (self._refine_cursor + 1) % len(ids)
-        kf = m.keyframes[ids[self._refine_cursor]]
+        if not self._refine_more:
+            self._refine_cursor = (self._refine_cursor + 1) % len(ids)
+        kf = m.keyframes[ids[self._refine_cursor % len(ids)]]
         tried = self._refine_tried.setdefault(kf.id, set())
         neighbours = m.nearest_keyframes(kf.T_map_from_cam, REFINE_NEIGHBOURS, exclude=(kf.id,))
         candidates = sorted(set().union(*(m.keyframes[i].points for i in neighbours)) - kf.points - tried)
+        self._refine_more = len(candidates) > REFINE_MAX_POINTS
+        candidates = candidates[:REFINE_MAX_POINTS]
         if not candidates:
             return 0
         tried.update(candidates)
@@ -375,8 +387,10 @@ class MapMaker:
         xy = self.camera.unproject(found.uv)[:, :2] if len(found.uv) else np.zeros((0, 2))
         for pid, uv, lv, xy_k in zip(found.point_ids, found.uv, found.level, xy):
             m.add_observation(int(pid), kf.id, uv, int(lv), xy_k)
-        if len(found.point_ids) >= REFINE_MIN_NEW:
+        self._refine_found += len(found.point_ids)
+        if self._refine_found >= REFINE_MIN_NEW:
             self.global_dirty = True
+            self._refine_found = 0
         return len(found.point_ids)
 
     @property
@@ -395,20 +409,27 @@ class MapMaker:
         self.delta.removed_points.add(pid)
 
     def _cull(self, point_ids: list[int]) -> None:
+        """Drops points with too few observations, without their source keyframe's,
+        missed too often, or behind a keyframe that observes them (vectorised over
+        all their observations: the global BA culls every point of the map)."""
         m = self.map
         assert m is not None
-        depth_row = {k: kf.T_cam_from_map[2] for k, kf in m.keyframes.items()}   # z of a map point in each camera
-        for pid in point_ids:
-            pt = m.points.get(pid)
-            if pt is None:
-                continue
-            bad = len(pt.obs) < MIN_OBSERVATIONS or pt.source_kf not in pt.obs
-            bad |= pt.n_missed >= MAX_MISSES and pt.n_found < 0.5 * pt.n_missed
-            if not bad:
-                for kid in pt.obs:
-                    row = depth_row[kid]
-                    if row[:3] @ pt.xyz + row[3] <= 0:
-                        bad = True
-                        break
-            if bad:
-                self._remove_point(pid)
+        pts = [pt for pt in (m.points.get(pid) for pid in point_ids) if pt is not None]
+        if not pts:
+            return
+        n_obs = np.array([len(pt.obs) for pt in pts])
+        bad = n_obs < MIN_OBSERVATIONS
+        bad |= np.array([pt.source_kf not in pt.obs for pt in pts])
+        n_missed = np.array([pt.n_missed for pt in pts])
+        bad |= (n_missed >= MAX_MISSES) & (np.array([pt.n_found for pt in pts]) < 0.5 * n_missed)
+        # depth of every point in every keyframe that observes it
+        kf_ids = np.fromiter((k for pt in pts for k in pt.obs), np.int64, count=int(n_obs.sum()))
+        row_of = {k: i for i, k in enumerate(m.keyframes)}
+        depth_rows = np.array([kf.T_cam_from_map[2] for kf in m.keyframes.values()])   # z of a map point in each camera
+        rows = depth_rows[np.array([row_of[k] for k in kf_ids.tolist()], np.int64)]
+        X = np.array([pt.xyz for pt in pts])
+        owner = np.repeat(np.arange(len(pts)), n_obs)
+        z = np.sum(rows[:, :3] * X[owner], axis=1) + rows[:, 3]
+        bad |= np.bincount(owner, z <= 0, minlength=len(pts)) > 0
+        for k in np.flatnonzero(bad):
+            self._remove_point(pts[k].id)
