@@ -408,7 +408,7 @@ class Tracker:
                 if kf is None:
                     continue
                 Ls = int(rp.level[ss[0]])
-                img = kf.pyramid.levels[Ls].image
+                img = kf.pyramid.levels[Ls].image_f32      # made once per keyframe level
                 self._tpl[ss] = warp_patches(img, to_level(rp.uv[ss], Ls), M[sel], PATCH_SIZE, TEMPLATE_BORDER)
             self._tpl_M[s_todo] = M[todo]
             self._tpl_level[s_todo] = level[todo]

@@ -31,26 +31,6 @@ def patch_offsets(size: int = PATCH_SIZE, border: int = 0) -> np.ndarray:
     return np.stack([ox, oy], axis=-1)
 
 
-def sample_bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear samples of `image` at float positions (any matching shapes);
-    positions outside are clamped to the border."""
-    h, w = image.shape
-    x = np.clip(np.asarray(x, np.float32), 0.0, w - 1.001)
-    y = np.clip(np.asarray(y, np.float32), 0.0, h - 1.001)
-    x0 = x.astype(np.int32)
-    y0 = y.astype(np.int32)
-    fx, fy = x - x0, y - y0
-    flat = image.reshape(-1)
-    i00 = y0 * w + x0
-    a = flat[i00].astype(np.float32)
-    b = flat[i00 + 1].astype(np.float32)
-    c = flat[i00 + w].astype(np.float32)
-    d = flat[i00 + w + 1].astype(np.float32)
-    top = a + (b - a) * fx
-    bot = c + (d - c) * fx
-    return top + (bot - top) * fy
-
-
 def extract_patches(image: np.ndarray, centres: np.ndarray, size: int = PATCH_SIZE) -> np.ndarray:
     """(N, size*size) float32 patches at integer centres (N, 2) x, y, which must be at
     least size/2 + 1 pixels inside the image (FAST corners from `pyramid` are)."""
@@ -76,9 +56,15 @@ def warp_patches(image: np.ndarray, centres: np.ndarray, warps: np.ndarray, size
     A = np.asarray(warps, np.float32).reshape(-1, 2, 2)
     if len(c) != len(A):
         raise DroneholdError(f"{len(c)} centres but {len(A)} warps")
-    o = patch_offsets(size, border)                              # (K, K, 2)
-    pos = c[:, None, None, :] + np.einsum("nij,abj->nabi", A, o)  # (N, K, K, 2)
-    return sample_bilinear(image, pos[..., 0], pos[..., 1])
+    k = size + 2 * border
+    if len(c) == 0:
+        return np.zeros((0, k, k), np.float32)
+    o = _offsets_flat(size, border)                              # (K*K, 2)
+    # sample positions written out per warp entry (an einsum over (N, 2, 2) x (K, K, 2)
+    # cost ~15x more), one remap row per patch as in `sample_patches`
+    mx = c[:, 0, None] + A[:, 0, 0, None] * o[None, :, 0] + A[:, 0, 1, None] * o[None, :, 1]
+    my = c[:, 1, None] + A[:, 1, 0, None] * o[None, :, 0] + A[:, 1, 1, None] * o[None, :, 1]
+    return _remap_rows(image, mx, my).reshape(len(c), k, k)
 
 
 def zero_mean(patches: np.ndarray) -> np.ndarray:
@@ -107,24 +93,28 @@ def sample_patches(image: np.ndarray, centres: np.ndarray, size: int = PATCH_SIZ
     if n == 0:
         return np.zeros((0, size * size), np.float32)
     o = _offsets_flat(size)
-    # one map row per patch: remap's cost is mostly per output row, so (N, S*S) maps
-    # sample ~3x faster than (N*S, S); rows are limited to < 32767 per call
-    mx = c[:, 0, None] + o[None, :, 0]
-    my = c[:, 1, None] + o[None, :, 1]
+    return _remap_rows(image, c[:, 0, None] + o[None, :, 0], c[:, 1, None] + o[None, :, 1])
+
+
+def _remap_rows(image: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
+    """Bilinear samples of `image` at float32 maps (N, P), one map row per patch:
+    remap's cost is mostly per output row, so (N, S*S) maps sample ~3x faster than
+    (N*S, S); rows are limited to < 32767 per call. Outside the image the border repeats."""
     img = image if image.dtype == np.float32 else image.astype(np.float32)
+    n = len(mx)
     if n < REMAP_MAX_ROWS:
         return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return np.concatenate([cv2.remap(img, mx[i:i + REMAP_MAX_ROWS], my[i:i + REMAP_MAX_ROWS], cv2.INTER_LINEAR,
                                      borderMode=cv2.BORDER_REPLICATE) for i in range(0, n, REMAP_MAX_ROWS)])
 
 
-_OFFSETS: dict[int, np.ndarray] = {}
+_OFFSETS: dict[tuple[int, int], np.ndarray] = {}
 
 
-def _offsets_flat(size: int) -> np.ndarray:
-    if size not in _OFFSETS:
-        _OFFSETS[size] = patch_offsets(size).reshape(-1, 2)
-    return _OFFSETS[size]
+def _offsets_flat(size: int, border: int = 0) -> np.ndarray:
+    if (size, border) not in _OFFSETS:
+        _OFFSETS[size, border] = patch_offsets(size, border).reshape(-1, 2)
+    return _OFFSETS[size, border]
 
 
 def refinement_rows(templates: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
