@@ -54,6 +54,19 @@ def find_points(camera: Camera, m: Map, kf: MapKeyframe, point_ids: list[int],
     uv = np.full((len(ids), 2), np.nan)
     uv[front] = camera.project(Xc[front])
     levels = np.array([q.level for q in pts], np.int64)
+    src_of = np.array([q.source_kf for q in pts], np.int64)
+    uv_of = np.array([q.uv for q in pts], float)
+    # affine warps source -> this keyframe, for every point at once (one batched
+    # unprojection instead of one per source keyframe and level)
+    A_inv = np.tile(np.eye(2), (len(ids), 1, 1))
+    f_idx = np.flatnonzero(front)
+    if len(f_idx):
+        T_src = np.array([m.keyframes[int(k)].T_map_from_cam for k in src_of[f_idx]])
+        du, dv = patch_plane_steps(camera, uv_of[f_idx], T_src, X[f_idx])
+        A = affine_warps(camera, T, X[f_idx], du, dv)
+        det = np.linalg.det(A)
+        A_inv[f_idx] = np.linalg.inv(np.where(np.abs(det)[:, None, None] > 1e-9, A, np.eye(2)))
+    max_ssd = p.max_ssd_per_pixel * PATCH_SIZE * PATCH_SIZE
     found_ids, found_uv, found_lv, missed = [], [], [], []
     for L in np.unique(levels):
         if L >= len(kf.pyramid):
@@ -69,44 +82,14 @@ def find_points(camera: Camera, m: Map, kf: MapKeyframe, point_ids: list[int],
         if len(sel) == 0:
             continue
         # reference patches warped into this keyframe's view
-        warps = np.empty((len(sel), 2, 2))
         templates = np.empty((len(sel), PATCH_SIZE + 2, PATCH_SIZE + 2), np.float32)
-        src_of = np.array([pts[i].source_kf for i in sel], np.int64)
-        uv_of = np.array([pts[i].uv for i in sel], float)
-        for src in np.unique(src_of):
-            group = np.flatnonzero(src_of == src)
+        for src in np.unique(src_of[sel]):
+            group = np.flatnonzero(src_of[sel] == src)
             skf = m.keyframes[int(src)]
-            uv_src = uv_of[group]
-            du, dv = patch_plane_steps(camera, uv_src, skf.T_map_from_cam, X[sel[group]])
-            A = affine_warps(camera, T, X[sel[group]], du, dv)               # source -> this keyframe
-            det = np.linalg.det(A)
-            A_inv = np.linalg.inv(np.where(np.abs(det)[:, None, None] > 1e-9, A, np.eye(2)))
-            warps[group] = A_inv
-            templates[group] = warp_patches(skf.pyramid.levels[L].image, to_level(uv_src, int(L)), A_inv, border=1)
-        tmpl_inner = templates[:, 1:-1, 1:-1].reshape(len(sel), -1)
-        # dense search: every integer position within the radius of the prediction
-        # (map points need not sit on this keyframe's FAST corners)
-        r = int(np.ceil(p.radius_px))
-        g = np.arange(-r, r + 1)
-        gx, gy = np.meshgrid(g, g)
-        inside_r = gx ** 2 + gy ** 2 <= p.radius_px ** 2
-        grid = np.stack([gx[inside_r], gy[inside_r]], axis=-1)                 # (G,2)
-        centres = np.round(pred).astype(np.int64)[:, None, :] + grid[None]     # (N,G,2)
-        half = PATCH_SIZE // 2
-        centres[..., 0] = np.clip(centres[..., 0], half, w - half)
-        centres[..., 1] = np.clip(centres[..., 1], half, h - half)
-        o = np.arange(-half, half)
-        idx = (centres[..., 1, None, None] + o[None, None, :, None]) * w + (centres[..., 0, None, None] + o[None, None, None, :])
-        cand = img.reshape(-1)[idx.reshape(len(sel), len(grid), -1)].astype(np.float32)   # (N,G,64)
-        cand -= cand.mean(axis=-1, keepdims=True)
-        t0 = tmpl_inner - tmpl_inner.mean(axis=-1, keepdims=True)
-        ssd = ((cand - t0[:, None, :]) ** 2).sum(-1)                              # (N,G)
-        k_best = np.argmin(ssd, axis=1)
-        max_ssd = p.max_ssd_per_pixel * PATCH_SIZE * PATCH_SIZE
-        ok_best = ssd[np.arange(len(sel)), k_best] < max_ssd
-        best_pos = centres[np.arange(len(sel)), k_best].astype(float)
-        best = np.where(ok_best, 0, -1)
-        has = best >= 0
+            templates[group] = warp_patches(skf.pyramid.levels[L].image, to_level(uv_of[sel[group]], int(L)),
+                                            A_inv[sel[group]], border=1)
+        ssd, best_pos = _window_search(img, templates[:, 1:-1, 1:-1], pred, p.radius_px)
+        has = ssd < max_ssd
         missed.extend(ids[sel[~has]].tolist())
         if not has.any():
             continue
@@ -121,3 +104,49 @@ def find_points(camera: Camera, m: Map, kf: MapKeyframe, point_ids: list[int],
         return Found(empty.point_ids, empty.uv, empty.level, np.array(missed, np.int64))
     return Found(np.array(found_ids, np.int64), np.concatenate(found_uv), np.array(found_lv, np.int64),
                  np.array(missed, np.int64))
+
+
+def _window_search(img: np.ndarray, templates: np.ndarray, pred: np.ndarray, radius_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Dense zero-mean SSD search: for each template (N, S, S), every integer patch
+    centre within radius_px of the prediction (map points need not sit on this
+    keyframe's FAST corners). Returns the best score (N,) and its centre (N, 2).
+
+    One (2r + S)^2 window per point instead of an S x S patch per candidate position
+    (1/12 of the pixels for r = 4), with ZMSSD = sum (c - t0)^2 - (sum c)^2 / S^2
+    (t0 the zero-mean template): the window sums come from its integral image and
+    the cross term from a strided view of the window."""
+    S = templates.shape[-1]
+    half = S // 2
+    h, w = img.shape
+    r = int(np.ceil(radius_px))
+    W = 2 * r + S
+    centre = np.round(pred).astype(np.int64)
+    # window top-left so that its candidate centres are centre - r .. centre + r, kept
+    # inside the image (a clipped window still holds the in-image candidates)
+    x0 = np.clip(centre[:, 0] - r - half, 0, w - W)
+    y0 = np.clip(centre[:, 1] - r - half, 0, h - W)
+    windows = np.lib.stride_tricks.sliding_window_view(img, (W, W))[y0, x0].astype(np.float64)   # (N,W,W)
+    t0 = templates.reshape(len(templates), -1).astype(np.float64)
+    t0 = (t0 - t0.mean(axis=1, keepdims=True)).reshape(-1, S, S)
+    n_pos = W - S + 1
+    ii = np.zeros((len(windows), W + 1, W + 1))
+    ii[:, 1:, 1:] = windows.cumsum(1).cumsum(2)
+    ii2 = np.zeros((len(windows), W + 1, W + 1))
+    ii2[:, 1:, 1:] = (windows * windows).cumsum(1).cumsum(2)
+
+    def box(a):
+        return a[:, S:, S:] - a[:, :n_pos, S:] - a[:, S:, :n_pos] + a[:, :n_pos, :n_pos]
+
+    sum_c, sum_c2 = box(ii), box(ii2)                                          # (N, n_pos, n_pos)
+    views = np.lib.stride_tricks.sliding_window_view(windows, (S, S), axis=(1, 2))   # (N, n_pos, n_pos, S, S)
+    cross = np.einsum("nabij,nij->nab", views, t0)
+    ssd = sum_c2 - 2.0 * cross + (t0 * t0).sum(axis=(1, 2))[:, None, None] - sum_c * sum_c / (S * S)
+    # only candidate centres within the radius of the prediction
+    cy = y0[:, None] + half + np.arange(n_pos)[None, :]                        # (N, n_pos) centre rows
+    cx = x0[:, None] + half + np.arange(n_pos)[None, :]
+    d2 = (cy - centre[:, 1:2])[:, :, None] ** 2 + (cx - centre[:, 0:1])[:, None, :] ** 2
+    ssd = np.where(d2 <= radius_px ** 2, ssd, np.inf).reshape(len(windows), -1)
+    k = np.argmin(ssd, axis=1)
+    best = ssd[np.arange(len(windows)), k]
+    pos = np.stack([cx[np.arange(len(windows)), k % n_pos], cy[np.arange(len(windows)), k // n_pos]], axis=1).astype(float)
+    return best, pos

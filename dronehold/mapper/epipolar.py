@@ -87,8 +87,10 @@ def search_new_points(camera: Camera, kf_new: MapKeyframe, kf_ref: MapKeyframe, 
         # skip corners where the keyframe already has a point on this level
         if np.any(existing_level == L):
             ex_L = to_level(existing[existing_level == L], L)
-            d2 = ((cn[:, None, :] - ex_L[None, :, :]) ** 2).sum(-1)
-            cn = cn[d2.min(axis=1) > p.exclusion_radius_px ** 2]
+            # per coordinate: a reduction over a length-2 axis is slow in numpy
+            dx = cn[:, 0, None] - ex_L[None, :, 0]
+            dy = cn[:, 1, None] - ex_L[None, :, 1]
+            cn = cn[~(dx * dx + dy * dy <= p.exclusion_radius_px ** 2).any(axis=1)]
         if len(cn) > p.max_candidates_per_level:
             # spread the tries over the image instead of taking the first in raster order
             step = len(cn) / p.max_candidates_per_level
@@ -103,14 +105,17 @@ def search_new_points(camera: Camera, kf_new: MapKeyframe, kf_ref: MapKeyframe, 
         okz = (A[:, 2] > 1e-6) & (B[:, 2] > 1e-6)
         a = A[:, :2] / np.where(okz, A[:, 2], 1.0)[:, None]
         b = B[:, :2] / np.where(okz, B[:, 2], 1.0)[:, None]
-        seg = b - a
-        seg_len2 = np.maximum((seg ** 2).sum(-1), 1e-18)
-        # (N, M) distance of every reference corner to every segment, in level pixels
-        rel = ref_xy[None, :, :] - a[:, None, :]
-        s = np.clip((rel * seg[:, None, :]).sum(-1) / seg_len2[:, None], 0.0, 1.0)
-        closest = a[:, None, :] + s[..., None] * seg[:, None, :]
-        dist_px = np.linalg.norm(ref_xy[None] - closest, axis=-1) * focal / scale
-        near = (dist_px < p.line_tolerance_px) & okz[:, None]
+        # distance of every reference corner to every segment (N, M), per coordinate
+        # (no (N, M, 2) temporaries, no square root: compared squared, in level pixels)
+        sx, sy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
+        seg_len2 = np.maximum(sx * sx + sy * sy, 1e-18)
+        rx = ref_xy[None, :, 0] - a[:, 0, None]
+        ry = ref_xy[None, :, 1] - a[:, 1, None]
+        s = np.clip((rx * sx[:, None] + ry * sy[:, None]) / seg_len2[:, None], 0.0, 1.0)
+        rx -= s * sx[:, None]
+        ry -= s * sy[:, None]
+        tol = p.line_tolerance_px * scale / focal                         # normalised units
+        near = (rx * rx + ry * ry < tol * tol) & okz[:, None]
         ci, ri = np.nonzero(near)
         if len(ci) == 0:
             continue
@@ -127,14 +132,13 @@ def search_new_points(camera: Camera, kf_new: MapKeyframe, kf_ref: MapKeyframe, 
         ok = np.ones(len(best_idx), bool)
         max_ssd = p.max_ssd_per_pixel * PATCH_SIZE * PATCH_SIZE
         ok &= ssd[best_idx] < max_ssd
-        ends = np.r_[best_idx[1:], len(ci)]
-        for k, (b0, e0) in enumerate(zip(best_idx, ends)):
-            if not ok[k] or e0 - b0 < 2:
-                continue
-            d_best = np.linalg.norm(cr[ri[b0 + 1:e0]] - cr[ri[b0]], axis=1)
-            rivals = ssd[b0 + 1:e0][d_best > 3.0]
-            if len(rivals) and ssd[b0] > p.ambiguity_ratio * rivals[0]:
-                ok[k] = False
+        # the best distinct rival: the lowest score of the group's other corners more
+        # than 3 px from the best one (groups are contiguous and sorted by score)
+        group = np.cumsum(first) - 1
+        d_best = np.linalg.norm(cr[ri] - cr[ri[best_idx]][group], axis=1)
+        rival_ssd = np.where(~first & (d_best > 3.0), ssd, np.inf)
+        best_rival = np.minimum.reduceat(rival_ssd, best_idx)
+        ok &= ~(ssd[best_idx] > p.ambiguity_ratio * best_rival)
         cand = ci[best_idx][ok]
         match = ri[best_idx][ok]
         if len(cand) == 0:
