@@ -103,3 +103,14 @@ def test_bad_truth_endpoints_are_clear_errors(endpoint, words):
 def test_bad_truth_rate_is_a_clear_error():
     with pytest.raises(DroneholdError, match="truth rate"):
         _server(truth_hz=0.0)
+
+
+def test_dronehold_sim_takes_the_endpoint_from_the_config(tmp_path):
+    from dronehold.sim import cli
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[sim]\ntruth_endpoint = "tcp://10.9.8.7:5600"\ntruth_hz = 25.0\n')
+    ports = ["--at-port", "0", "--navdata-port", "0", "--video-port", "0", "--control-port", "0"]
+    with pytest.raises(DroneholdError, match="sim.truth_endpoint tcp://10.9.8.7:5600"):
+        cli.main(["--config", str(cfg), "--seconds", "0.2", *ports])
+    with pytest.raises(DroneholdError, match="truth rate"):      # the command line wins over the file
+        cli.main(["--config", str(cfg), "--truth-endpoint", "", "--truth-hz", "0", "--seconds", "0.2", *ports])
