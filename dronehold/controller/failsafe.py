@@ -149,7 +149,7 @@ class Failsafes:
         else:
             self.uncertain = False
         if self.uncertain:
-            on["position_uncertain"] = (f"position sigma {sigma:.2f} m (> {s.max_position_sigma_m} m, resumes below "
+            on["position_uncertain"] = (f"position sigma {sigma:.3f} m (> {s.max_position_sigma_m} m, resumes below "
                                         f"{s.resume_position_sigma_m} m with vision): not steering on the estimate")
         if self.last_navdata_t is not None:
             silent_s = now - self.last_navdata_t
