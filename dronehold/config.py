@@ -174,6 +174,7 @@ class MapperSettings:
     max_keyframes: int = setting(200, min=3)
     local_ba_keyframes: int = setting(5, min=2, max=50)
     ba_iterations: int = setting(20, min=1, max=200)
+    ba_slice_units: int = setting(80000, min=1000, doc="work units (~0.25 us of CPU each) of global BA per mapper tick (mapper/ba.py)")
     map_file: str = setting("", doc="load this map at start and save to it at shutdown")
 
 
