@@ -268,9 +268,7 @@ class Lockstep:
                                      msgs_out=s.msgs_out, dropped=s.dropped))
         elif kind == "truth":
             tr = self.truth()
-            self._emit(tr.replace(t=now) if isinstance(tr, Truth) else Truth(t=now, position_m=list(map(float, tr.position_m)),
-                             velocity_m_s=list(map(float, tr.velocity_m_s)),
-                             roll=float(tr.roll), pitch=float(tr.pitch), yaw=float(tr.yaw)))
+            self._emit((tr if isinstance(tr, Truth) else tr.to_message()).replace(t=now))
         self._drain()
 
     def _emit(self, msg: Message) -> None:

@@ -404,7 +404,7 @@ class SimServer:
         """The drone's true state now as a `Truth` message on the host monotonic clock (see the module doc)."""
         tr = self.drone.truth()
         self._truth_seq += 1
-        return tr.to_message(self._truth_seq).replace(t=self._t0 + tr.t, sim_t=tr.t, flying=bool(tr.flying))
+        return tr.to_message(self._truth_seq).replace(t=self._t0 + tr.t)
 
     def _publish_truth(self) -> None:
         if self._zmq_pub is None and self._truth_fh is None:
