@@ -85,7 +85,7 @@ class Truth:
     def to_message(self, seq: int = 0) -> messages.Truth:
         return messages.Truth(t=self.t, seq=seq, position_m=[float(x) for x in self.position_m],
                               velocity_m_s=[float(x) for x in self.velocity_m_s],
-                              roll=self.roll, pitch=self.pitch, yaw=self.yaw)
+                              roll=self.roll, pitch=self.pitch, yaw=self.yaw, sim_t=self.t, flying=bool(self.flying))
 
     def to_dict(self) -> dict:
         return {"t": self.t, "x": float(self.position_m[0]), "y": float(self.position_m[1]),
