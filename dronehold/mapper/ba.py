@@ -160,6 +160,7 @@ class BundleAdjuster:
         self.done = len(self.cam) == 0
         self.slices = 0                 # work_slice() calls that did work
         self.max_slice_units = 0        # the largest slice so far, in work units
+        self.last_slice_units = 0
         self.units_total = 0
         self.phase = ""                 # what the next chunk does (for figures)
         self._plan_schur()
@@ -440,6 +441,7 @@ class BundleAdjuster:
                 break
             used += self._advance()
         self.slices += 1
+        self.last_slice_units = used
         self.units_total += used
         self.max_slice_units = max(self.max_slice_units, used)
         return not self.done

@@ -133,6 +133,7 @@ class MapMaker:
         self.refine_params = AssociationParams(radius_px=2.0, max_ssd_per_pixel=0.5 * settings.tracker.max_ssd_per_pixel)
         self._global: tuple[BundleAdjuster, list[int], list[int]] | None = None
         self.global_dirty = False   # keyframes were added since the last completed global BA
+        self.last_global_slice_units = 0   # work units of the last global-BA slice (figures, tests)
         self.last_keyframe_t: float | None = None   # capture time of the last keyframe added here
         self._refine_tried: dict[int, set[int]] = {}  # keyframe id -> points already searched in it when idle
         self._refine_cursor = -1                        # index (in id order) of the keyframe refined last
@@ -344,16 +345,19 @@ class MapMaker:
             return
         ids = sorted(m.keyframes)
         prob, kf_ids, point_ids = self._problem(ids[1:], point_ids=sorted(m.points), fixed_extra=[ids[0]])
-        self._global = (BundleAdjuster(prob, self.ms.ba_iterations, rel_tol=BA_REL_TOL), kf_ids, point_ids)
+        self._global = (BundleAdjuster(prob, self.ms.ba_iterations, rel_tol=BA_REL_TOL, slice_units=self.ms.ba_slice_units),
+                        kf_ids, point_ids)
 
     def global_ba_step(self) -> bool:
-        """One bounded slice (`BundleAdjuster.work_slice`: at most `ba.SLICE_UNITS`
-        work units) of the running global BA; applies it when finished.
-        Returns True while it is still running."""
+        """One bounded slice (`BundleAdjuster.work_slice`: at most `[mapper]
+        ba_slice_units` work units) of the running global BA; applies it when
+        finished. Returns True while it is still running."""
         if self._global is None:
             return False
         ba, kf_ids, point_ids = self._global
-        if ba.work_slice():
+        running = ba.work_slice()
+        self.last_global_slice_units = ba.last_slice_units
+        if running:
             return True
         self._apply(ba, kf_ids, point_ids)
         self._cull(point_ids)

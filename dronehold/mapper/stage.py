@@ -6,9 +6,11 @@ the current map), `Event` (only the tracker's "init_lost"/"init_timeout": the he
 first init keyframe is then dropped). Outputs: `MapUpdate` (to the tracker's map replica) and
 `Event`s. All mapping logic is in `MapMaker`; this class only translates
 messages, keeps the initialisation handshake and slices the idle work over
-`tick()` calls: global bundle adjustment (one Levenberg-Marquardt iteration per
-tick, abandoned when a keyframe arrives), else one keyframe's data-association
-refinement per tick.
+`tick()` calls: global bundle adjustment (one bounded slice per tick, at most
+`[mapper] ba_slice_units` work units, ~20 ms of CPU: see `mapper/ba.py`; a
+keyframe handed in between ticks drops it unapplied, is added at once, and the
+global BA starts again on a later tick), else one data-association refinement
+step (at most `mapper.REFINE_MAX_POINTS` points) per tick.
 
 Initialisation: the first "init" keyframe is held; the second one runs the
 two-view initialisation. Success: `MapUpdate(reset=True)` with the whole map and
