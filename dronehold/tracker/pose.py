@@ -27,7 +27,13 @@ from dronehold.geometry import se3_exp
 from dronehold.tracker.mestimator import tukey_sigma, tukey_weights
 
 MIN_POINTS = 6
-CONVERGED_PX = 0.05        # stop when a step moves the image less than this (noise: >= 0.4 px)
+# stop when a step moves the image less than this (noise: >= 0.4 px). Measured against
+# the fully converged IRLS optimum (60 iterations): 0.05 px leaves the pose within 0.25
+# sigma of it on the tracker bench (0.15 sigma with 0.02 px) for 2.9 instead of 3.6
+# iterations, and 5.3 instead of 6.0 iterations on a replayed flight (median 0.03 sigma).
+# A test on the RMS image motion of the step instead stops 1-2 iterations earlier but
+# several sigma away along the weak translation/rotation direction: not used.
+CONVERGED_PX = 0.05
 
 
 @dataclass
