@@ -1,0 +1,190 @@
+"""Bounded mapper work: global BA in slices of counted work units gives the whole run's
+result, no slice exceeds its bound, a keyframe interrupts a running global BA, idle
+refinement is capped per call, and the fast window search equals a brute-force one."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dronehold.camera import Camera
+from dronehold.config import Settings
+from dronehold.errors import DroneholdError
+from dronehold.geometry import invert
+from dronehold.mapper import mapper as mapper_module
+from dronehold.mapper.associate import _window_search
+from dronehold.mapper.ba import SOLVE_FLOPS_PER_UNIT, BundleAdjuster
+from dronehold.mapper.stage import MapperStage, pose16
+from dronehold.mapper.synthetic import ba_problem, hover_pose
+from dronehold.messages import Keyframe
+
+REPO = Path(__file__).resolve().parent.parent
+SETTINGS = Settings()
+CAM = Camera.from_settings(SETTINGS.camera)
+
+
+def _sliced(problem, slice_units, max_iterations=10):
+    ba = BundleAdjuster(problem, max_iterations, rel_tol=1e-3, slice_units=slice_units)
+    units = []
+    while ba.work_slice():
+        units.append(ba.last_slice_units)
+    units.append(ba.last_slice_units)
+    return ba, units
+
+
+def test_sliced_global_ba_matches_the_whole_run():
+    syn = ba_problem(n_cams=12, n_points=600, noise_px=0.3, seed=11)
+    whole = BundleAdjuster(syn.problem, 10, rel_tol=1e-3, slice_units=3000)
+    whole.run()
+    # slices of the same chunks, only paused in between -> the same numbers
+    ba, units = _sliced(syn.problem, slice_units=3000)
+    assert len(units) > 5 * ba.result.iterations          # really sliced
+    np.testing.assert_array_equal(ba.X, whole.X)
+    np.testing.assert_array_equal(ba.T, whole.T)
+    assert ba.result.iterations == whole.result.iterations
+    assert ba.result.final_cost == whole.result.final_cost
+    # and a different chunking (one chunk per phase) agrees to rounding
+    big = BundleAdjuster(syn.problem, 10, rel_tol=1e-3, slice_units=10 ** 9)
+    big.run()
+    np.testing.assert_allclose(big.X, whole.X, atol=1e-9)
+    np.testing.assert_allclose(big.T, whole.T, atol=1e-9)
+    assert whole.result.final_rms_px < 0.5 < whole.result.initial_rms_px
+
+
+def test_no_slice_exceeds_the_work_bound():
+    syn = ba_problem(n_cams=10, n_points=500, seed=12)
+    for bound in (2000, 7000, 40000):
+        ba, units = _sliced(syn.problem, slice_units=bound)
+        assert max(units) <= bound and ba.max_slice_units <= bound
+        assert sum(units) == ba.units_total
+        # slices are filled: on average more than half the bound, except the last
+        if len(units) > 2:
+            assert np.mean(units[:-1]) > 0.5 * bound
+
+
+def test_a_dense_solve_over_the_bound_runs_alone_in_its_slice():
+    syn = ba_problem(n_cams=30, n_points=300, seed=13)
+    solve_units = int((6 * 29) ** 3 / 3 / SOLVE_FLOPS_PER_UNIT)
+    bound = solve_units // 2
+    ba, units = _sliced(syn.problem, slice_units=bound, max_iterations=2)
+    over = [u for u in units if u > bound]
+    assert over and all(u == solve_units for u in over)
+
+
+def test_bad_slice_bound_is_a_clear_error():
+    syn = ba_problem(n_cams=3, n_points=20, seed=5)
+    with pytest.raises(DroneholdError, match="slice_units"):
+        BundleAdjuster(syn.problem, slice_units=0)
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    from dronehold.sim.render import Renderer
+    from dronehold.sim.scene import Scene
+
+    return Renderer(Scene.load(REPO / "etc" / "scenes" / "room.toml"), CAM)
+
+
+def _kf(img, t, reason, T_map_from_cam=None, n=0):
+    return Keyframe(t=t, frame_number=n, reason=reason, width=img.shape[1], height=img.shape[0], image=img.tobytes(),
+                    T_map_from_cam=pose16(T_map_from_cam) if T_map_from_cam is not None else [], quality="good")
+
+
+def test_keyframe_interrupts_sliced_global_ba_and_it_restarts(renderer):
+    bound = 5000
+    st = MapperStage(SETTINGS.replace(mapper={"ba_slice_units": bound}), CAM)
+    T_w_c1 = hover_pose(0.0)
+    st.handle(_kf(renderer.render(T_w_c1, noise_seed=1), 1.0, "init"))
+    st.handle(_kf(renderer.render(hover_pose(0.1), noise_seed=2), 2.0, "init"))
+    for i, x in enumerate([0.2, 0.3]):
+        T_map = invert(T_w_c1) @ hover_pose(x)
+        st.handle(_kf(renderer.render(hover_pose(x), noise_seed=3 + i), 3.0 + i, "user", T_map))
+    m = st.maker.map
+    assert st.maker.global_dirty
+    st.tick(10.0)                                   # starts the global BA
+    assert st.maker.global_ba_running
+    for k in range(3):                              # a few slices, each within the bound
+        st.tick(10.05 + 0.05 * k)
+        assert st.maker.global_ba_running
+        assert 0 < st.maker.last_global_slice_units <= bound
+    runs = st.counts["global_ba_runs"]
+    interrupted = st.maker._global[0]
+    # a keyframe between ticks: added at once, the running global BA dropped unapplied
+    T_map = invert(T_w_c1) @ hover_pose(0.4)
+    out = st.handle(_kf(renderer.render(hover_pose(0.4), noise_seed=7), 11.0, "user", T_map))
+    assert any(getattr(msg, "name", "") == "keyframe_added" for msg in out)
+    assert len(m.keyframes) == 5 and not st.maker.global_ba_running and st.maker.global_dirty
+    assert not interrupted.done and st.counts["global_ba_runs"] == runs
+    # later ticks start a new one over the 5 keyframes and finish it, slice by slice
+    ticks = 0
+    started = False
+    while st.counts["global_ba_runs"] == runs and ticks < 2000:
+        st.tick(12.0 + 0.05 * ticks)
+        ticks += 1
+        started |= st.maker.global_ba_running
+        if st.maker.global_ba_running:
+            assert st.maker.last_global_slice_units <= bound
+    assert started and st.counts["global_ba_runs"] == runs + 1 and ticks > 10
+    assert st.maker._global is None and len(m.keyframes) == 5
+
+
+def test_refinement_searches_at_most_its_cap_per_call(renderer, monkeypatch):
+    st = MapperStage(SETTINGS, CAM)
+    T_w_c1 = hover_pose(0.0)
+    st.handle(_kf(renderer.render(T_w_c1, noise_seed=1), 1.0, "init"))
+    st.handle(_kf(renderer.render(hover_pose(0.1), noise_seed=2), 2.0, "init"))
+    for i, (x, z) in enumerate([(0.25, 1.0), (0.0, 1.2), (0.25, 1.2)]):
+        T_map = invert(T_w_c1) @ hover_pose(x, z_m=z)
+        st.handle(_kf(renderer.render(hover_pose(x, z_m=z), noise_seed=3 + i), 3.0 + i, "user", T_map))
+    searched = []
+    real = mapper_module.find_points
+
+    def counting(camera, m, kf, point_ids, params=None):
+        searched.append(len(point_ids))
+        return real(camera, m, kf, point_ids, params)
+
+    monkeypatch.setattr(mapper_module, "find_points", counting)
+    added = sum(st.maker.refine_step() for _ in range(40))
+    assert searched and max(searched) <= mapper_module.REFINE_MAX_POINTS
+    assert max(searched) == mapper_module.REFINE_MAX_POINTS      # the cap was needed here
+    assert added > 0
+
+
+def _brute_force(img, templates, pred, radius_px):
+    S = templates.shape[-1]
+    half = S // 2
+    h, w = img.shape
+    r = int(np.ceil(radius_px))
+    best, pos = [], []
+    for t, p in zip(templates.astype(np.float64), pred):
+        c = np.round(p).astype(int)
+        t0 = t - t.mean()
+        scores = {}
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                x, y = c[0] + dx, c[1] + dy
+                if dx * dx + dy * dy > radius_px ** 2 or x - half < 0 or y - half < 0 or x + half > w or y + half > h:
+                    continue
+                patch = img[y - half:y + half, x - half:x + half].astype(np.float64)
+                scores[(x, y)] = float(((patch - patch.mean() - t0) ** 2).sum())
+        k = min(scores, key=scores.get)
+        best.append(scores[k])
+        pos.append(k)
+    return np.array(best), np.array(pos, float)
+
+
+def test_window_search_equals_brute_force_zmssd():
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 256, (60, 80)).astype(np.uint8)
+    # templates cut from the image (with noise) at known places, predictions off by a few px,
+    # some close to the border (the window is clipped there)
+    true = np.array([[20, 20], [40, 30], [70, 50], [10, 52], [7, 7], [74, 9]])
+    templates = np.array([img[y - 4:y + 4, x - 4:x + 4] for x, y in true], np.float32)
+    templates += rng.normal(0, 3, templates.shape).astype(np.float32)
+    pred = true + rng.uniform(-2.5, 2.5, true.shape)
+    best, pos = _window_search(img, templates, pred, 4.0)
+    best_ref, pos_ref = _brute_force(img, templates, pred, 4.0)
+    np.testing.assert_allclose(best, best_ref, rtol=1e-9, atol=1e-6)
+    np.testing.assert_array_equal(pos, pos_ref)
+    inner = np.all((true >= 9) & (true <= np.array([80, 60]) - 9), axis=1)
+    np.testing.assert_array_equal(pos[inner], true[inner])
