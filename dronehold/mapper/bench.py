@@ -1,26 +1,155 @@
-"""Bundle-adjustment timings on synthetic maps (figures, never assertions).
+"""`dronehold bench mapper`: what the mapper costs, in CPU time (figures, never assertions).
 
-`local_ba_timings(sizes)` is what `dronehold bench tracker` prints as the local
-BA cost: for a map of N keyframes (a sideways path, ~1000 points in view of each
-keyframe, each point seen by ~6 neighbouring keyframes, 0.5 px noise, slightly
-perturbed start), the time of one local bundle adjustment as the mapper runs it
-after a keyframe (the newest keyframe and its 4 nearest free, every other
-keyframe that sees their points fixed, up to `[mapper] ba_iterations`).
-`python -m dronehold.mapper.bench` also prints global BA times.
+Room maps (the simulator's rendered room, `etc/scenes/room.toml`): the two-view
+initialisation (10 cm slide), then "user" keyframes at the true poses along a
+lawnmower path (rows of 9 positions 20 cm apart, rows 20-40 cm apart in height,
+a few degrees of yaw), as many as the largest size asked for. At each size N:
+
+- keyframe insertion: the next 3 keyframes of the path added to a copy of the
+  N-keyframe map, CPU ms by step (`MapMaker.add_keyframe`'s laps: pyramid,
+  refind, epipolar, local_ba, cull), median over the 3, and local BA iterations;
+- global BA: one whole Levenberg-Marquardt iteration (what one tick used to do),
+  then the global BA as `MapperStage` runs it, one slice per `tick()` — ticks
+  needed, the longest tick (CPU ms and work units, `[mapper] ba_slice_units`),
+  the first (problem set-up) and last (apply, cull, MapUpdate) ticks, the total —
+  and the map's reprojection RMS before and after; then idle refinement ticks
+  (the longest).
+
+`local_ba_timings(sizes)` (synthetic maps, also printed by `dronehold bench
+tracker`): one local bundle adjustment as the mapper runs it after a keyframe
+(5 free keyframes, ~1000 points in view of each, ~6 observations per point, the
+rest fixed). CPU times are process time: other flights share this machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 
 from dronehold.geometry import invert, se3_exp
 from dronehold.mapper.ba import BAProblem, BundleAdjuster
 
+NEXT_KEYFRAMES = 3            # insertions measured per map size
+REFINE_TICKS_PER_KEYFRAME = 2
+MAX_SIZE = 60                 # the lawnmower path's 63 positions, minus the measured insertions
 
+
+def _cpu_ms(t0: float) -> float:
+    return (time.process_time() - t0) * 1e3
+
+
+# ----------------------------------------------------------------------------- room maps
+def lawnmower_path(n: int) -> list[tuple[float, float, float]]:
+    """(x m, height m, yaw deg) of n keyframe positions in front of the room's far wall."""
+    out = []
+    xs = np.arange(-0.8, 0.81, 0.2)
+    for j, z in enumerate([1.0, 1.2, 0.8, 1.4, 0.7, 1.1, 0.9]):
+        for x in (xs if j % 2 == 0 else xs[::-1]):
+            out.append((float(x), z, 4.0 * float(np.sin(3 * x))))
+    if n > len(out):
+        raise ValueError(f"the lawnmower path has {len(out)} positions, {n} asked for")
+    return out[:n]
+
+
+def _map_rms_px(maker) -> float:
+    m = maker.map
+    prob, _, _ = maker._problem(sorted(m.keyframes), point_ids=sorted(m.points))
+    return BundleAdjuster(prob).residual_rms_px()
+
+
+def room_costs(sizes=(5, 10, 20), seed: int = 0) -> dict:
+    """{"insertion": {N: {...}}, "global_ba": {N: {...}}} on the room (see the module docstring)."""
+    from dronehold.camera import Camera
+    from dronehold.config import Settings
+    from dronehold.mapper.mapper import MapMaker
+    from dronehold.mapper.stage import MapperStage
+    from dronehold.mapper.synthetic import hover_pose
+    from dronehold.sim.render import Renderer
+    from dronehold.sim.scene import Scene
+
+    settings = Settings()
+    cam = Camera.from_settings(settings.camera)
+    renderer = Renderer(Scene.load(Path(__file__).resolve().parents[2] / "etc" / "scenes" / "room.toml"), cam)
+    sizes = sorted({int(n) for n in sizes})
+    path = lawnmower_path(max(sizes) + NEXT_KEYFRAMES)
+    T_w_c1 = hover_pose(0.0)
+
+    def view(k: int) -> tuple[np.ndarray, np.ndarray]:
+        x, z, yaw = path[k]
+        P = hover_pose(x, 0.0, z, yaw)
+        return renderer.render(P, noise_seed=seed * 1000 + 10 + k), invert(T_w_c1) @ P
+
+    maker = MapMaker(cam, settings)
+    maker.initialise(renderer.render(T_w_c1, noise_seed=seed * 1000 + 1),
+                     renderer.render(hover_pose(0.1), noise_seed=seed * 1000 + 2), 0.0, 0.1)
+    out: dict = {"insertion": {}, "global_ba": {}}
+    k = 1                                     # path[0] is the first init view
+    while True:
+        n = len(maker.map.keyframes)
+        if n in sizes:
+            out["insertion"][n] = _insertion(copy.deepcopy(maker), [view(j) for j in range(k, k + NEXT_KEYFRAMES)])
+            out["global_ba"][n] = _global(copy.deepcopy(maker), MapperStage, settings, cam)
+        if n >= max(sizes):
+            break
+        img, T = view(k)
+        maker.add_keyframe(img, T, 1.0 + k, k)
+        k += 1
+    return out
+
+
+def _insertion(maker, views) -> dict:
+    laps, totals, its = [], [], []
+    for j, (img, T) in enumerate(views):
+        t0 = time.process_time()
+        rep = maker.add_keyframe(img, T, 100.0 + j, 10_000 + j)
+        totals.append(_cpu_ms(t0))
+        laps.append(rep.timings_ms)
+        its.append(rep.ba.iterations if rep.ba is not None else 0)
+    res = {"total_ms": round(float(np.median(totals)), 1)}
+    for step in laps[0]:
+        res[step + "_ms"] = round(float(np.median([lap[step] for lap in laps])), 1)
+    res["local_ba_iterations"] = int(np.median(its))
+    return res
+
+
+def _global(maker, stage_cls, settings, cam) -> dict:
+    m = maker.map
+    ids = sorted(m.keyframes)
+    prob, _, _ = maker._problem(ids[1:], point_ids=sorted(m.points), fixed_extra=[ids[0]])
+    t0 = time.process_time()
+    BundleAdjuster(prob).step()
+    one_iteration = _cpu_ms(t0)
+    rms_before = _map_rms_px(maker)
+    st = stage_cls(settings, cam)
+    st.maker = maker
+    maker.global_dirty = True
+    ticks, units = [], []
+    runs = st.counts["global_ba_runs"]
+    while st.counts["global_ba_runs"] == runs and len(ticks) < 100_000:
+        t0 = time.process_time()
+        st.tick(0.05 * len(ticks))
+        ticks.append(_cpu_ms(t0))
+        units.append(maker.last_global_slice_units)
+    rms_after = _map_rms_px(maker)
+    refine = []
+    for j in range(REFINE_TICKS_PER_KEYFRAME * len(m.keyframes)):
+        t0 = time.process_time()
+        st.tick(1000.0 + 0.05 * j)
+        refine.append(_cpu_ms(t0))
+    return {"one_iteration_ms": round(one_iteration, 1), "ticks": len(ticks), "longest_tick_ms": round(max(ticks), 1),
+            "first_tick_ms": round(ticks[0], 1), "last_tick_ms": round(ticks[-1], 1), "total_ms": round(sum(ticks), 1),
+            "largest_slice_units": int(max(units)), "slice_units": int(settings.mapper.ba_slice_units),
+            "observations": int(len(prob.obs_cam)), "points": int(len(prob.points_xyz)),
+            "rms_before_px": round(rms_before, 3), "rms_after_px": round(rms_after, 3),
+            "longest_refine_tick_ms": round(max(refine), 1) if refine else 0.0}
+
+
+# ----------------------------------------------------------------------------- synthetic local BA
 def _map_problem(n_kf: int, free_last: int | None, seed: int = 0, points_per_kf: int = 170,
                  iterations_noise: float = 0.01) -> BAProblem:
     rng = np.random.default_rng(seed)
@@ -62,35 +191,57 @@ def _map_problem(n_kf: int, free_last: int | None, seed: int = 0, points_per_kf:
 
 
 def _time_ba(prob: BAProblem, iterations: int, repeats: int) -> tuple[float, int, int]:
+    from dronehold.mapper.mapper import BA_REL_TOL
+
     times = []
     its = 0
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        res = BundleAdjuster(prob, iterations).run()
-        times.append((time.perf_counter() - t0) * 1e3)
+        t0 = time.process_time()
+        res = BundleAdjuster(prob, iterations, rel_tol=BA_REL_TOL).run()
+        times.append(_cpu_ms(t0))
         its = res.iterations
     return float(np.median(times)), its, len(prob.obs_cam)
 
 
 def local_ba_timings(sizes=(5, 10, 20), iterations: int = 20, repeats: int = 3) -> dict:
-    """{N keyframes: ms} for one local BA (5 free keyframes) on an N-keyframe synthetic map."""
+    """{N keyframes: CPU ms} for one local BA (5 free keyframes) on an N-keyframe synthetic map,
+    with the mapper's convergence rule."""
     return {int(n): round(_time_ba(_map_problem(int(n), min(5, int(n))), iterations, repeats)[0], 1) for n in sizes}
 
 
-def global_ba_timings(sizes=(5, 10, 20, 40), iterations: int = 20, repeats: int = 1) -> dict:
-    return {int(n): round(_time_ba(_map_problem(int(n), None), iterations, repeats)[0], 1) for n in sizes}
+# ----------------------------------------------------------------------------- CLI
+def _sizes(text: str) -> list[int]:
+    try:
+        sizes = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--sizes takes comma-separated keyframe counts, not {text!r}") from None
+    if not sizes or min(sizes) < 3 or max(sizes) > MAX_SIZE:
+        raise argparse.ArgumentTypeError(f"--sizes must be between 3 (global BA needs 3 keyframes) and {MAX_SIZE}")
+    return sizes
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m dronehold.mapper.bench", description=__doc__.splitlines()[0])
-    ap.add_argument("--json", action="store_true")
+    ap = argparse.ArgumentParser(prog="dronehold bench mapper", description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    ap.add_argument("--sizes", type=_sizes, default=[5, 10, 20], help="map sizes in keyframes (default 5,10,20)")
     args = ap.parse_args(argv)
-    out = {"local_ba_ms": local_ba_timings(), "global_ba_ms": global_ba_timings()}
+    out = room_costs(args.sizes)
+    out["local_ba_synthetic_ms"] = local_ba_timings(args.sizes)
     if args.json:
         print(json.dumps(out))
-    else:
-        for key, table in out.items():
-            print(key + ": " + ", ".join(f"{n} keyframes {ms:.0f} ms" for n, ms in table.items()))
+        return 0
+    print("keyframe insertion, room (CPU ms, median of 3 insertions):")
+    for n, r in out["insertion"].items():
+        steps = "  ".join(f"{k[:-3]} {v:.0f}" for k, v in r.items() if k.endswith("_ms") and k != "total_ms")
+        print(f"  {n:3d} keyframes: {r['total_ms']:5.0f} ms  ({steps}; local BA {r['local_ba_iterations']} iterations)")
+    print("global BA, room, one slice per mapper tick (CPU ms):")
+    for n, r in out["global_ba"].items():
+        print(f"  {n:3d} keyframes ({r['observations']} observations): one LM iteration {r['one_iteration_ms']:.0f} ms; "
+              f"sliced: {r['ticks']} ticks, longest {r['longest_tick_ms']:.0f} ms (first {r['first_tick_ms']:.0f}, "
+              f"last {r['last_tick_ms']:.0f}), {r['largest_slice_units']}/{r['slice_units']} units, total {r['total_ms']:.0f} ms; "
+              f"RMS {r['rms_before_px']:.3f} -> {r['rms_after_px']:.3f} px; longest refinement tick {r['longest_refine_tick_ms']:.0f} ms")
+    print("local BA, synthetic (5 free keyframes): " + ", ".join(
+        f"{n} keyframes {ms:.0f} ms" for n, ms in out["local_ba_synthetic_ms"].items()))
     return 0
 
 
