@@ -124,6 +124,7 @@ class Tracker:
         self._rows_W = np.zeros((0, 4, PATCH_SIZE * PATCH_SIZE), np.float32)
         self._rows_kt = np.zeros((0, 2), np.float32)
         self._rows_et = np.zeros(0, np.float32)
+        self._rows_t = np.zeros((0, PATCH_SIZE * PATCH_SIZE), np.float32)   # W[:, 2] kept contiguous (gathered per pair)
 
     # ------------------------------------------------------------------ public
     def reset(self) -> None:
@@ -392,6 +393,7 @@ class Tracker:
             et = np.zeros(cap, np.float32)
             W[:n_old], kt[:n_old], et[:n_old] = self._rows_W[:n_old], self._rows_kt[:n_old], self._rows_et[:n_old]
             self._rows_W, self._rows_kt, self._rows_et = W, kt, et
+            self._rows_t = np.ascontiguousarray(W[:, 2])
             self._cache_key = key
         dM = np.abs(self._tpl_M[slots] - M).reshape(len(slots), 4)
         # max over the four entries by element-wise calls (an axis-1 max over 4 columns is slow)
@@ -414,6 +416,7 @@ class Tracker:
             self._tpl_level[s_todo] = level[todo]
             self._tpl_ok[s_todo] = True
             self._rows_W[s_todo], self._rows_kt[s_todo], self._rows_et[s_todo] = refinement_rows(self._tpl[s_todo])
+            self._rows_t[s_todo] = self._rows_W[s_todo, 2]
 
     def _search(self, pyr: Pyramid, proj: _Projection, idx: np.ndarray, radius0_px: float):
         """Patch search for proj[idx]: returns (slots, level-0 uv, level, zmssd, predicted
@@ -440,7 +443,7 @@ class Tracker:
         # buffers (fresh multi-MB temporaries cost page faults every frame)
         s_p = slots[pts[pi]]
         A, B = self._pair_buffers(len(pi))
-        np.take(self._rows_W[:, 2], s_p, axis=0, out=A)
+        np.take(self._rows_t, s_p, axis=0, out=A)
         np.take(table.raw, ci, axis=0, out=B)         # t is zero-mean: t.c = t.zm(c)
         ssd = self._rows_et[s_p] + table.energy[ci] - 2.0 * np.einsum("ij,ij->i", A, B)
         # pairs come grouped by point (pi ascending): the best corner of each group is
