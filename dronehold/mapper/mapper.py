@@ -292,24 +292,26 @@ class MapMaker:
         free = set(free_kfs)
         if point_ids is None:
             point_ids = sorted(set().union(*(m.keyframes[i].points for i in free)))
-        kf_ids = sorted(free.union(*(m.points[p].obs.keys() for p in point_ids)).union(fixed_extra))
-        kf_index = {k: i for i, k in enumerate(kf_ids)}
+        # observations flattened point by point (one pass over the dicts, no per-observation appends)
+        obs_dicts = [m.points[p].obs for p in point_ids]
+        counts = np.fromiter((len(o) for o in obs_dicts), np.int64, count=len(obs_dicts))
+        total = int(counts.sum())
+        obs_kf = np.fromiter((k for o in obs_dicts for k in o), np.int64, count=total)
+        obs = [ob for o in obs_dicts for ob in o.values()]
+        kf_ids = sorted(free.union(np.unique(obs_kf).tolist()).union(fixed_extra))
         # the first keyframe never moves: it is the gauge, and the world anchor is defined by it
         first = min(m.keyframes)
         fixed = np.array([k not in free or k in fixed_extra or k == first for k in kf_ids], bool)
         if not fixed.any():
             fixed[0] = True
-        cams, pts, xy, scale = [], [], [], []
-        for j, pid in enumerate(point_ids):
-            for kid, ob in m.points[pid].obs.items():
-                cams.append(kf_index[kid])
-                pts.append(j)
-                xy.append(ob.xy)
-                scale.append(2.0 ** ob.level)
+        kf_index = np.full(max(kf_ids) + 1, -1, np.int64)
+        kf_index[kf_ids] = np.arange(len(kf_ids))
+        xy = np.concatenate([ob.xy for ob in obs]).reshape(-1, 2) if obs else np.zeros((0, 2))
+        level = np.fromiter((ob.level for ob in obs), np.int64, count=total)
         prob = BAProblem(np.array([m.keyframes[k].T_cam_from_map for k in kf_ids]),
                          np.array([m.points[p].xyz for p in point_ids]).reshape(-1, 3),
-                         np.array(cams, np.int64), np.array(pts, np.int64), np.array(xy).reshape(-1, 2), fixed,
-                         focal_px=self.camera.fx, obs_scale=np.array(scale))
+                         kf_index[obs_kf], np.repeat(np.arange(len(point_ids), dtype=np.int64), counts), xy, fixed,
+                         focal_px=self.camera.fx, obs_scale=2.0 ** level)
         return prob, kf_ids, list(point_ids)
 
     def _apply(self, ba: BundleAdjuster, kf_ids: list[int], point_ids: list[int]) -> None:
