@@ -21,8 +21,8 @@ For every frame (`Tracker.track`):
 Patch search (`_search`) is vectorised over all pyramid levels at once: each
 point's 8x8 template is warped from its source keyframe by the local affine
 change (cached with its sub-pixel refinement rows while the warp barely
-changes), every level's FAST corners are bucketed in one grid numbering, all
-(point, corner) pairs within the level's search radius are scored by zero-mean
+changes), every level's FAST corners are sorted by one (level, row, x) key, all
+(point, corner) pairs within the level's search radius (`_pairs_within`) are scored by zero-mean
 SSD in one pass, the best per point is kept under `max_ssd_per_pixel`, and all
 of those are refined to sub-pixel accuracy in one call on the pyramid's atlas
 image (per-level numpy calls used to be most of the cost). Called by
@@ -514,40 +514,53 @@ def _corner_table(pyr: Pyramid) -> _CornerTable:
 
 def _pairs_within(pred: np.ndarray, pred_level: np.ndarray, table: _CornerTable, radius_L: np.ndarray):
     """All (prediction index, corner index) pairs on the same level closer than that
-    level's radius, vectorised with one uniform grid per level (cell size = radius,
-    3x3 neighbour cells per prediction), all levels' grids numbered in one range.
-    Pairs come sorted by prediction index."""
+    level's radius, sorted by prediction index.
+
+    Row sweep: every level is cut into rows one radius high and the corners are sorted
+    by one integer key (level, row, x). A prediction's disc lies within its own row and
+    the two beside it, and in each of those the corners within +-radius in x are one
+    contiguous run of the sorted keys; with the predictions sorted by the same key,
+    the run ends come from `searchsorted` on sorted queries (5x faster than unsorted
+    ones). Only a 2r x 3r box of candidates per prediction is distance-tested."""
     n_lv = len(table.width)
-    cell_L = np.maximum(np.asarray(radius_L, float)[:n_lv], 1.0)
-    ncx_L = (table.width // cell_L).astype(np.int64) + 1
-    ncy_L = (table.height // cell_L).astype(np.int64) + 1
-    base_L = np.concatenate([[0], np.cumsum(ncx_L * ncy_L)[:-1]])
-    n_cells = int((ncx_L * ncy_L).sum())
+    row_h = np.maximum(np.asarray(radius_L, float)[:n_lv], 1.0)
+    n_rows = (table.height // row_h).astype(np.int64) + 1            # rows holding pixels
+    row_base = np.concatenate([[0], np.cumsum(n_rows + 2)[:-1]])     # + an empty row each side
+    # key = (row_base + row + 1) * stride + x + pad: x +- radius never reaches the next row
+    pad = int(np.ceil(row_h.max())) + 2
+    stride = int(table.width.max()) + 2 * pad + 2
     cl = table.level
-    cell_c = cell_L[cl]
-    cid = base_L[cl] + (table.xy[:, 1] // cell_c).astype(np.int64) * ncx_L[cl] + (table.xy[:, 0] // cell_c).astype(np.int64)
-    order = np.argsort(cid, kind="stable")
-    per_cell = np.bincount(cid, minlength=n_cells)
-    cell_start = np.cumsum(per_cell) - per_cell
+    key_c = (row_base[cl] + (table.xy[:, 1] // row_h[cl]).astype(np.int64) + 1) * stride \
+        + table.xy[:, 0].astype(np.int64) + pad
+    order_c = np.argsort(key_c)
+    key_c = key_c[order_c]
     n = len(pred)
-    cell_p = cell_L[pred_level]
-    px = np.floor(pred[:, 0] / cell_p).astype(np.int64)
-    py = np.floor(pred[:, 1] / cell_p).astype(np.int64)
-    d = np.array([-1, 0, 1])
-    qx = (px[:, None, None] + d[None, None, :] + 0 * d[None, :, None]).reshape(n, 9)
-    qy = (py[:, None, None] + d[None, :, None] + 0 * d[None, None, :]).reshape(n, 9)
-    ncx_p, ncy_p = ncx_L[pred_level][:, None], ncy_L[pred_level][:, None]
-    valid = (qx >= 0) & (qy >= 0) & (qx < ncx_p) & (qy < ncy_p)
-    q = np.where(valid, base_L[pred_level][:, None] + qy * ncx_p + qx, 0).ravel()
-    counts = np.where(valid.ravel(), per_cell[q], 0)
+    if n == 0 or len(key_c) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    r = np.asarray(radius_L, float)[pred_level]
+    px, py = pred[:, 0].astype(float), pred[:, 1].astype(float)
+    rows_p = n_rows[pred_level]
+    row_p = np.clip(np.floor(py / row_h[pred_level]).astype(np.int64), -1, rows_p)
+    x_lo = np.clip(np.ceil(px - r), 1 - pad, stride - 2 * pad).astype(np.int64)
+    x_hi = np.clip(np.floor(px + r), 1 - pad, stride - 2 * pad).astype(np.int64)
+    base_p = row_base[pred_level] + 1
+    order_p = np.argsort((base_p + row_p) * stride + x_lo)           # queries in key order
+    base_p, row_p, rows_p, x_lo, x_hi = base_p[order_p], row_p[order_p], rows_p[order_p], x_lo[order_p], x_hi[order_p]
+    lo, hi = [], []
+    for d_row in (-1, 0, 1):
+        row_key = (base_p + np.clip(row_p + d_row, -1, rows_p)) * stride + pad
+        lo.append(np.searchsorted(key_c, row_key + x_lo, "left"))
+        hi.append(np.searchsorted(key_c, row_key + x_hi, "right"))
+    lo, hi = np.stack(lo, axis=1).ravel(), np.stack(hi, axis=1).ravel()
+    counts = np.maximum(hi - lo, 0)
     total = int(counts.sum())
     if total == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    owners = np.repeat(np.arange(n), 9)
-    rep_owner = np.repeat(owners, counts)
-    base = np.repeat(cell_start[q] - (np.cumsum(counts) - counts), counts)
-    ci = order[base + np.arange(total)]
-    dd = table.xy[ci] - pred[rep_owner]
-    r = np.asarray(radius_L, np.float32)[pred_level]
-    near = np.einsum("ij,ij->i", dd, dd) <= (r * r)[rep_owner]
-    return rep_owner[near], ci[near]
+    owner = np.repeat(np.repeat(order_p, 3), counts)                 # original prediction index
+    ci = order_c[np.repeat(lo - (np.cumsum(counts) - counts), counts) + np.arange(total)]
+    dx = table.xy[ci, 0] - pred[owner, 0]
+    dy = table.xy[ci, 1] - pred[owner, 1]
+    r32 = r.astype(np.float32)
+    near = np.flatnonzero(dx * dx + dy * dy <= (r32 * r32)[owner])
+    near = near[np.argsort(owner[near], kind="stable")]
+    return owner[near], ci[near]
