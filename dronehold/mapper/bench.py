@@ -12,8 +12,9 @@ a few degrees of yaw), as many as the largest size asked for. At each size N:
   then the global BA as `MapperStage` runs it, one slice per `tick()` — ticks
   needed, the longest tick (CPU ms and work units, `[mapper] ba_slice_units`),
   the first (problem set-up) and last (apply, cull, MapUpdate) ticks, the total —
-  and the map's reprojection RMS before and after; then idle refinement ticks
-  (the longest).
+  and the map's quality before and after: reprojection RMS and the keyframes'
+  RMS distance from their true positions; then idle refinement ticks (the
+  longest).
 
 `local_ba_timings(sizes)` (synthetic maps, also printed by `dronehold bench
 tracker`): one local bundle adjustment as the mapper runs it after a keyframe
@@ -87,19 +88,29 @@ def room_costs(sizes=(5, 10, 20), seed: int = 0) -> dict:
     maker = MapMaker(cam, settings)
     maker.initialise(renderer.render(T_w_c1, noise_seed=seed * 1000 + 1),
                      renderer.render(hover_pose(0.1), noise_seed=seed * 1000 + 2), 0.0, 0.1)
+    # true keyframe poses in the map frame (keyframe 1's camera; the init baseline is the true 10 cm)
+    truth = {1: np.eye(4), 2: invert(T_w_c1) @ hover_pose(0.1)}
     out: dict = {"insertion": {}, "global_ba": {}}
     k = 1                                     # path[0] is the first init view
     while True:
         n = len(maker.map.keyframes)
         if n in sizes:
             out["insertion"][n] = _insertion(copy.deepcopy(maker), [view(j) for j in range(k, k + NEXT_KEYFRAMES)])
-            out["global_ba"][n] = _global(copy.deepcopy(maker), MapperStage, settings, cam)
+            out["global_ba"][n] = _global(copy.deepcopy(maker), MapperStage, settings, cam, truth)
         if n >= max(sizes):
             break
         img, T = view(k)
-        maker.add_keyframe(img, T, 1.0 + k, k)
+        truth[maker.add_keyframe(img, T, 1.0 + k, k).kf_id] = T
         k += 1
     return out
+
+
+def _keyframe_error_mm(maker, truth: dict) -> float:
+    """RMS distance of the keyframe centres from the truth (no alignment: the map's
+    gauge is keyframe 1 and its scale the true init baseline)."""
+    m = maker.map
+    d = [np.linalg.norm(kf.centre - truth[k][:3, 3]) for k, kf in m.keyframes.items() if k in truth]
+    return float(np.sqrt(np.mean(np.square(d)))) * 1e3
 
 
 def _insertion(maker, views) -> dict:
@@ -117,7 +128,7 @@ def _insertion(maker, views) -> dict:
     return res
 
 
-def _global(maker, stage_cls, settings, cam) -> dict:
+def _global(maker, stage_cls, settings, cam, truth: dict) -> dict:
     m = maker.map
     ids = sorted(m.keyframes)
     prob, _, _ = maker._problem(ids[1:], point_ids=sorted(m.points), fixed_extra=[ids[0]])
@@ -125,6 +136,7 @@ def _global(maker, stage_cls, settings, cam) -> dict:
     BundleAdjuster(prob).step()
     one_iteration = _cpu_ms(t0)
     rms_before = _map_rms_px(maker)
+    err_before = _keyframe_error_mm(maker, truth)
     st = stage_cls(settings, cam)
     st.maker = maker
     maker.global_dirty = True
@@ -136,6 +148,7 @@ def _global(maker, stage_cls, settings, cam) -> dict:
         ticks.append(_cpu_ms(t0))
         units.append(maker.last_global_slice_units)
     rms_after = _map_rms_px(maker)
+    err_after = _keyframe_error_mm(maker, truth)
     refine = []
     for j in range(REFINE_TICKS_PER_KEYFRAME * len(m.keyframes)):
         t0 = time.process_time()
@@ -146,6 +159,7 @@ def _global(maker, stage_cls, settings, cam) -> dict:
             "largest_slice_units": int(max(units)), "slice_units": int(settings.mapper.ba_slice_units),
             "observations": int(len(prob.obs_cam)), "points": int(len(prob.points_xyz)),
             "rms_before_px": round(rms_before, 3), "rms_after_px": round(rms_after, 3),
+            "keyframe_error_before_mm": round(err_before, 2), "keyframe_error_after_mm": round(err_after, 2),
             "longest_refine_tick_ms": round(max(refine), 1) if refine else 0.0}
 
 
@@ -239,7 +253,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {n:3d} keyframes ({r['observations']} observations): one LM iteration {r['one_iteration_ms']:.0f} ms; "
               f"sliced: {r['ticks']} ticks, longest {r['longest_tick_ms']:.0f} ms (first {r['first_tick_ms']:.0f}, "
               f"last {r['last_tick_ms']:.0f}), {r['largest_slice_units']}/{r['slice_units']} units, total {r['total_ms']:.0f} ms; "
-              f"RMS {r['rms_before_px']:.3f} -> {r['rms_after_px']:.3f} px; longest refinement tick {r['longest_refine_tick_ms']:.0f} ms")
+              f"RMS {r['rms_before_px']:.3f} -> {r['rms_after_px']:.3f} px, keyframes off by "
+              f"{r['keyframe_error_before_mm']:.1f} -> {r['keyframe_error_after_mm']:.1f} mm; longest refinement tick {r['longest_refine_tick_ms']:.0f} ms")
     print("local BA, synthetic (5 free keyframes): " + ", ".join(
         f"{n} keyframes {ms:.0f} ms" for n, ms in out["local_ba_synthetic_ms"].items()))
     return 0
