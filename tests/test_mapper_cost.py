@@ -188,3 +188,39 @@ def test_window_search_equals_brute_force_zmssd():
     np.testing.assert_array_equal(pos, pos_ref)
     inner = np.all((true >= 9) & (true <= np.array([80, 60]) - 9), axis=1)
     np.testing.assert_array_equal(pos[inner], true[inner])
+
+
+def test_vectorised_cull_drops_exactly_the_bad_points():
+    from dronehold.mapper.map import Map
+    from dronehold.mapper.mapper import MAX_MISSES, MapMaker
+
+    rng = np.random.default_rng(4)
+    img = rng.integers(0, 256, (CAM.height, CAM.width)).astype(np.uint8)
+    maker = MapMaker(CAM, SETTINGS)
+    m = maker.map = Map(CAM)
+    k1 = m.add_keyframe(img, np.eye(4)).id
+    T_side = np.eye(4)
+    T_side[0, 3] = -0.1
+    k2 = m.add_keyframe(img, T_side.copy()).id
+    T_side[0, 3] = 0.1
+    k3 = m.add_keyframe(img, T_side).id
+    uv = np.array([320.0, 180.0])
+
+    def point(xyz, kfs, source):
+        p = m.add_point(np.array(xyz, float), source, 0, uv)
+        for k in kfs:
+            m.add_observation(p.id, k, uv, 0)
+        return p
+
+    good = point([0.0, 0.0, 3.0], [k1, k3], k1)
+    lonely = point([0.0, 0.0, 3.0], [k1], k1)                          # one observation
+    orphan = point([0.0, 0.0, 3.0], [k3, k2], k1)                      # its source keyframe lost it
+    behind = point([0.0, 0.0, -3.0], [k1, k3], k1)                     # behind the cameras
+    missed = point([0.0, 0.0, 3.0], [k1, k3], k1)
+    missed.n_missed, missed.n_found = MAX_MISSES, 1
+    kept_missed = point([0.0, 0.0, 3.0], [k1, k3], k1)
+    kept_missed.n_missed, kept_missed.n_found = MAX_MISSES, MAX_MISSES
+    maker._cull([good.id, lonely.id, orphan.id, behind.id, missed.id, kept_missed.id, 999])
+    assert set(m.points) == {good.id, kept_missed.id}
+    assert maker.delta.removed_points == {lonely.id, orphan.id, behind.id, missed.id}
+    assert all(p not in m.keyframes[k].points for k in (k1, k2, k3) for p in maker.delta.removed_points)
