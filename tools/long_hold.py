@@ -242,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     daemon_pid = stack.daemon.pid
     by_name: dict[str, float] = {}
     for pid, c in used.items():
-        name = "supervisor" if pid == daemon_pid else pids.get(pid, f"other pid {pid}")
+        name = "supervisor" if pid == daemon_pid else pids.get(pid, "other")   # other: e.g. multiprocessing's resource tracker
         by_name[name] = by_name.get(name, 0.0) + c
     total = sum(by_name.values())
     print("\n=== long hold figures ===")
