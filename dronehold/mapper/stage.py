@@ -57,6 +57,7 @@ from dronehold.vision.pyramid import as_gray_image
 STATE_HISTORY_S = 5.0           # how much EKF history to keep for anchoring
 STATE_MATCH_S = 0.5             # a State further than this from keyframe 1 is not used
 INIT_REQUEST_GRACE_S = 1.0
+EKF_BASELINE_RANGE = (0.5, 4.0)  # the EKF's init baseline is used within this x the assumed one
 # tracker events after which a held first init keyframe is stale
 TRACKER_INIT_ABANDONED = ("init_lost", "init_timeout")
 
@@ -188,7 +189,8 @@ class MapperStage(Stage):
                 return out
             first, self.pending_init = self.pending_init, None
             try:
-                rep = self.maker.initialise(self._image(first), img, first.t, kf.t, first.frame_number, kf.frame_number)
+                rep = self.maker.initialise(self._image(first), img, first.t, kf.t, first.frame_number, kf.frame_number,
+                                            baseline_m=self._ekf_baseline(first.t, kf.t))
             except InitError as exc:
                 self.counts["init_failures"] += 1
                 return [self._event(kf.t, "error", "init_failed", f"map initialisation failed: {exc}", "warning")]
@@ -226,6 +228,24 @@ class MapperStage(Stage):
                 self._event(kf.t, "keyframe", "keyframe_added",
                             f"keyframe {rep.kf_id} added ({kf.reason}): {rep.n_found} points re-found, {rep.n_new} new; "
                             f"map {len(m.keyframes)} keyframes, {len(m.points)} points")]
+
+    def _ekf_baseline(self, t1: float, t2: float) -> float | None:
+        """How far the camera moved between the init keyframes by the EKF (tum_ardrone's metric
+        init), or None (then the assumed init_baseline_m): the operator's "~10 cm" need not be
+        10 cm, and a far scene needs a longer move. Before the map the EKF has only navdata and
+        drifts, so a figure far from the assumed one (outside EKF_BASELINE_RANGE x) is not used."""
+        def nearest(t: float, states) -> State | None:
+            best = min(states, key=lambda s: abs(s.t - t), default=None)
+            return best if best is not None and abs(best.t - t) <= STATE_MATCH_S else None
+        a, b = nearest(t1, [*self.init_states, *self.states]), nearest(t2, self.states)
+        if a is None or b is None or a is b:
+            return None
+        c = [T_world_from_cam(np.array([s.x, s.y, s.z]), math.radians(s.roll_deg), math.radians(s.pitch_deg),
+                              math.radians(s.yaw_deg), self.settings.camera.offset_m)[:3, 3] for s in (a, b)]
+        d = float(np.linalg.norm(c[1] - c[0]))
+        lo, hi = EKF_BASELINE_RANGE
+        assumed = self.settings.mapper.init_baseline_m
+        return d if lo * assumed <= d <= hi * assumed else None
 
     def _anchor(self, t: float) -> WorldFromMap | None:
         """The EKF's camera pose at time t as the map's world anchor: identity when no
@@ -265,7 +285,8 @@ class MapperStage(Stage):
         m = self.maker.map
         return {"map_id": self.maker.map_id, "keyframes": len(m.keyframes) if m else 0, "points": len(m.points) if m else 0,
                 "waiting_for_init": self.pending_init is not None, "global_ba": self.maker.global_ba_running,
-                "ba_rms_px": round(self.last_ba_rms_px, 3), "last_keyframe_ms": self.last_keyframe_ms, **self.counts}
+                "ba_rms_px": round(self.last_ba_rms_px, 3), "last_keyframe_ms": self.last_keyframe_ms,
+                "global_ba_slice_units": self.maker.last_global_slice_units, **self.counts}
 
     def close(self) -> None:
         if self.map_path is not None and self.maker.map is not None:
