@@ -165,12 +165,16 @@ class MapMaker:
 
     # ------------------------------------------------------------------ initialisation
     def initialise(self, img1: np.ndarray, img2: np.ndarray, t1: float = 0.0, t2: float = 0.0,
-                   frame1: int = 0, frame2: int = 0) -> InitReport:
-        """A new map from two views (raises twoview.InitError with the reason)."""
+                   frame1: int = 0, frame2: int = 0, baseline_m: float | None = None) -> InitReport:
+        """A new map from two views (raises twoview.InitError with the reason). The distance
+        between the two cameras is `baseline_m` when known (the stage measures it with the
+        EKF), else the assumed `[mapper] init_baseline_m`: it fixes the map's scale."""
+        if baseline_m is None or not np.isfinite(baseline_m) or baseline_m <= 0:
+            baseline_m = self.ms.init_baseline_m
         m = self._new_map()
         kf1 = m.add_keyframe(img1, np.eye(4), t1, frame1)
         corners = spread_corners(kf1, self.twoview_params.max_corners)
-        res = initialise_two_view(self.camera, img1, img2, self.ms.init_baseline_m, self.twoview_params, corners1=corners)
+        res = initialise_two_view(self.camera, img1, img2, baseline_m, self.twoview_params, corners1=corners)
         kf2 = m.add_keyframe(img2, invert(res.T_cam2_from_cam1), t2, frame2)
         xy1 = self.camera.unproject(res.uv1)[:, :2]
         xy2 = self.camera.unproject(res.uv2)[:, :2]
@@ -188,7 +192,7 @@ class MapMaker:
         ba = self._run_ba(free_kfs=[kf2.id], fixed_extra=[kf1.id])
         # the assumed baseline fixes the scale: BA may have let it drift
         c2 = m.keyframes[kf2.id].centre
-        s = self.ms.init_baseline_m / max(float(np.linalg.norm(c2)), 1e-12)
+        s = baseline_m / max(float(np.linalg.norm(c2)), 1e-12)
         m.keyframes[kf2.id].T_map_from_cam[:3, 3] *= s
         for pt in m.points.values():
             pt.xyz *= s
@@ -352,15 +356,17 @@ class MapMaker:
 
     def global_ba_step(self) -> bool:
         """One bounded slice (`BundleAdjuster.work_slice`: at most `[mapper]
-        ba_slice_units` work units) of the running global BA; applies it when
-        finished. Returns True while it is still running."""
+        ba_slice_units` work units) of the running global BA; the call after the
+        last slice applies the result and culls (a step of its own, so that it
+        does not add to a slice). Returns True while it is still running."""
         if self._global is None:
             return False
         ba, kf_ids, point_ids = self._global
-        running = ba.work_slice()
-        self.last_global_slice_units = ba.last_slice_units
-        if running:
+        if not ba.done:
+            ba.work_slice()
+            self.last_global_slice_units = ba.last_slice_units
             return True
+        self.last_global_slice_units = 0
         self._apply(ba, kf_ids, point_ids)
         self._cull(point_ids)
         self._global = None
