@@ -1,7 +1,13 @@
 """The seed's experiment in lockstep, in every shipped scene: take off, initialise
 the map, HOLD, push 20 cm, and the drone must be back near the hold point 20 s
 later (measured on the simulator's ground truth). The bound is the seed's
-result (8 cm); the real figures are in the README and `dronehold bench hold`."""
+result (8 cm); the real figures are in the README and `dronehold bench hold`.
+
+The same flight scores the visual SLAM (issue 5): the tracker's camera path of the
+last map, from its initialisation to the end, Sim(3)-aligned to the true camera
+path, must have an ATE <= 1 % of the path length, and in the texture-rich room no
+frame may be "lost" while holding. A pose paired with the truth of a neighbouring
+frame must score clearly worse (the pairing by frame number is what is measured)."""
 
 from __future__ import annotations
 
@@ -9,7 +15,7 @@ import pytest
 
 from dronehold.config import SCENES_DIR, Settings
 from dronehold.errors import DroneholdError
-from dronehold.runtime.bench_hold import figures, PROFILES, run_experiment
+from dronehold.runtime.bench_hold import figures, PROFILES, run_experiment, vision_figures
 
 SCENES = sorted(SCENES_DIR.glob("*.toml"))
 
@@ -35,6 +41,13 @@ def test_hold_after_push_within_seed_result(scene_file):
     assert fig["init_ok"], result["events"]["dronehold"]
     assert fig["dev_20s_m"] is not None and fig["dev_20s_m"] < 0.08, fig
     assert fig["vision_lost_s"] < 2.0, fig
+    # vision vs truth on the same flight
+    assert fig["vision_frames"] > 500, fig
+    assert fig["vision_ate_pct"] is not None and fig["vision_ate_pct"] <= 1.0, fig
+    if scene_file.stem == "room":
+        assert fig["vision_lost_frames"] == 0, fig
+    off = vision_figures(traces[0], frame_offset=10)          # a third of a second late
+    assert off["vision_ate_m"] > 1.5 * fig["vision_ate_m"], (off, fig)
 
 
 def test_bad_arguments_are_clear_errors():

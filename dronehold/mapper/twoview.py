@@ -136,6 +136,106 @@ def _refine(T21: np.ndarray, X1: np.ndarray, xy1: np.ndarray, xy2: np.ndarray, i
     return T
 
 
+def _relative_pose(xy1: np.ndarray, xy2: np.ndarray, focal: float, p: TwoViewParams) -> tuple[np.ndarray, np.ndarray]:
+    """T_cam2_from_cam1 with a unit translation and the RANSAC inlier mask, by the
+    5-point algorithm on normalised correspondences; InitError when nothing fits."""
+    E, mask = cv2.findEssentialMat(xy1, xy2, np.eye(3), method=cv2.RANSAC, prob=0.999,
+                                   threshold=p.ransac_threshold_px / focal)
+    if E is None or E.shape != (3, 3):
+        raise InitError("degenerate", "no essential matrix fits the matches (degenerate motion or scene)")
+    inl = mask.ravel().astype(bool)
+    n_inl = int(inl.sum())
+    if n_inl < p.min_inliers or n_inl < p.min_inlier_ratio * len(xy1):
+        raise InitError("degenerate", f"only {n_inl} of {len(xy1)} matches fit one relative pose; "
+                        "the scene moved or the matches are unreliable")
+    _, R, t, _ = cv2.recoverPose(E, xy1[inl], xy2[inl], np.eye(3))
+    T21 = np.eye(4)
+    T21[:3, :3] = R
+    T21[:3, 3] = t.ravel() / max(np.linalg.norm(t), 1e-12)
+    return T21, inl
+
+
+def _reprojection_px(T21: np.ndarray, xy1: np.ndarray, xy2: np.ndarray, focal: float) -> np.ndarray:
+    """Per-correspondence reprojection error (pixels, the worse of the two views) after
+    triangulating under T21; inf behind either camera."""
+    X1 = triangulate(T21, xy1, xy2)
+    X2 = X1 @ T21[:3, :3].T + T21[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e1 = focal * np.linalg.norm(X1[:, :2] / X1[:, 2:3] - xy1, axis=1)
+        e2 = focal * np.linalg.norm(X2[:, :2] / X2[:, 2:3] - xy2, axis=1)
+    e = np.maximum(e1, e2)
+    e[~((X1[:, 2] > 0) & (X2[:, 2] > 0)) | ~np.isfinite(e)] = np.inf
+    return e
+
+
+def _translation_for(R: np.ndarray, xy1: np.ndarray, xy2: np.ndarray) -> np.ndarray | None:
+    """T_cam2_from_cam1 with the given rotation and the unit translation that best satisfies
+    the epipolar constraint x2 . (t x R x1) = t . (R x1 x x2) = 0 (linear least squares),
+    signed so that most points are in front."""
+    h1 = np.c_[xy1, np.ones(len(xy1))] @ R.T
+    h2 = np.c_[xy2, np.ones(len(xy2))]
+    _, _, Vt = np.linalg.svd(np.cross(h1, h2), full_matrices=False)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = Vt[-1]
+    X1 = triangulate(T, xy1, xy2)
+    if np.count_nonzero(X1[:, 2] > 0) < len(X1) / 2:
+        T[:3, 3] = -T[:3, 3]
+    return T if np.all(np.isfinite(T)) else None
+
+
+def _best_pose(xy1: np.ndarray, xy2: np.ndarray, focal: float, p: TwoViewParams) -> tuple[np.ndarray, np.ndarray]:
+    """The refined relative pose (unit translation) and the RANSAC inliers. At the seed's
+    small baselines the 5-point solution confuses a rotation with a sideways translation
+    (same image motion to first order) and the two-view BA stays in that valley, which
+    under-estimates the parallax (a 10 cm move at 9 m read as 0.2 deg instead of 0.6).
+    Two more starts are refined: the rotation-free solution (a drone moved sideways barely
+    rotates) and the 5-point rotation with its best translation; the one that reprojects
+    best (median over the inliers) is kept."""
+    T5, inl = _relative_pose(xy1, xy2, focal, p)
+    starts = [T5]
+    for R in (np.eye(3), T5[:3, :3]):
+        T = _translation_for(R, xy1[inl], xy2[inl])
+        if T is not None:
+            starts.append(T)
+    best, best_err = T5, np.inf
+    for T in starts:
+        T = _refine(T, triangulate(T, xy1, xy2), xy1, xy2, inl, focal, 1.0)
+        err = float(np.median(_reprojection_px(T, xy1[inl], xy2[inl], focal)))
+        if err < best_err:
+            best, best_err = T, err
+    return best, inl
+
+
+def views_parallax_deg(camera: Camera, uv1: np.ndarray, uv2: np.ndarray, params: TwoViewParams | None = None) -> float:
+    """Median triangulation angle (deg) of the correspondences (pixels) under the relative pose
+    the 5-point algorithm finds: what `initialise_two_view` checks against `min_parallax_deg`,
+    without its refinement (the angle does not depend on the unknown scale). 0.0 when the
+    views are practically the same or no pose fits. The tracker uses it to pick the second
+    init keyframe: pixel flow alone mixes rotation (no parallax) with translation, and the
+    translation a given angle needs grows with the scene's depth."""
+    p = params or TwoViewParams()
+    uv1 = np.asarray(uv1, float).reshape(-1, 2)
+    uv2 = np.asarray(uv2, float).reshape(-1, 2)
+    if len(uv1) < p.min_matches or len(uv1) != len(uv2):
+        return 0.0
+    if float(np.median(np.linalg.norm(uv2 - uv1, axis=1))) < p.min_median_flow_px:
+        return 0.0
+    xy1 = camera.unproject(uv1)[:, :2]
+    xy2 = camera.unproject(uv2)[:, :2]
+    focal = 0.5 * (camera.fx + abs(camera.fy))
+    try:
+        T21, inl = _best_pose(xy1, xy2, focal, p)
+    except InitError:
+        return 0.0
+    X1 = triangulate(T21, xy1[inl], xy2[inl])
+    X2 = X1 @ T21[:3, :3].T + T21[:3, 3]
+    front = np.isfinite(X1).all(axis=1) & (X1[:, 2] > 0) & (X2[:, 2] > 0)
+    if front.sum() < p.min_inliers:
+        return 0.0
+    return float(np.median(parallax_deg(X1[front], T21)))
+
+
 def initialise_two_view(camera: Camera, img1: np.ndarray | None, img2: np.ndarray | None, baseline_m: float,
                         params: TwoViewParams | None = None,
                         matches: tuple[np.ndarray, np.ndarray] | None = None,
@@ -167,22 +267,9 @@ def initialise_two_view(camera: Camera, img1: np.ndarray | None, img2: np.ndarra
     xy1 = camera.unproject(uv1)[:, :2]
     xy2 = camera.unproject(uv2)[:, :2]
     focal = 0.5 * (camera.fx + abs(camera.fy))
-    E, mask = cv2.findEssentialMat(xy1, xy2, np.eye(3), method=cv2.RANSAC, prob=0.999,
-                                   threshold=p.ransac_threshold_px / focal)
-    if E is None or E.shape != (3, 3):
-        raise InitError("degenerate", "no essential matrix fits the matches (degenerate motion or scene)")
-    inl = mask.ravel().astype(bool)
+    T21, inl = _best_pose(xy1, xy2, focal, p)
     n_inl = int(inl.sum())
-    if n_inl < p.min_inliers or n_inl < p.min_inlier_ratio * n_matches:
-        raise InitError("degenerate", f"only {n_inl} of {n_matches} matches fit one relative pose; "
-                        "the scene moved or the matches are unreliable")
-    _, R, t, pose_mask = cv2.recoverPose(E, xy1[inl], xy2[inl], np.eye(3))
-    T21 = np.eye(4)
-    T21[:3, :3] = R
-    T21[:3, 3] = t.ravel() / max(np.linalg.norm(t), 1e-12) * baseline_m
-
-    X1 = triangulate(T21, xy1, xy2)
-    T21 = _refine(T21, X1, xy1, xy2, inl, focal, baseline_m)
+    T21[:3, 3] *= baseline_m
     X1 = triangulate(T21, xy1, xy2)
     X2 = X1 @ T21[:3, :3].T + T21[:3, 3]
     ang = parallax_deg(X1, T21)

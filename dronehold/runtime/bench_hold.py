@@ -2,8 +2,9 @@
 the simulator's ground truth, with two baselines flown from the same start.
 
 One flight: take off, initialise the map the seed's way (first keyframe, fly
-~10 cm to the right with GOTO, second keyframe; the mapper's auto-init may take
-it first), fly back to add keyframes, hover, press HOLD (X), hold, push the
+~10 cm to the right with GOTO, second keyframe; the tracker's auto-init may take
+it first; up to 3 such steps while there is no map), fly back to add keyframes,
+hover, press HOLD (X), hold, push the
 drone (`SimDrone.push`, 0.2 m to the right by default), keep holding. Measured
 on the simulator's truth, relative to where the drone was when HOLD was pressed
 (the seed's plumb bob):
@@ -64,6 +65,7 @@ OCCLUSION_AT_S = 4.0            # occlusion profile: covered from hold + 4 s ...
 OCCLUSION_S = 2.0               # ... for 2 s
 TAKEOFF_TIMEOUT_S = 10.0
 INIT_STEP_M = 0.10              # the seed's initial translation, to the right
+INIT_STEPS = 3                  # ... repeated while there is no map (a far scene needs more than 10 cm)
 INIT_ATTEMPTS = 3
 NAVDATA_STAGES = ("dronehold.ekf.stage:EkfStage", "dronehold.controller.stage:ControllerStage",
                   "dronehold.api.stage:ApiStage")
@@ -208,25 +210,37 @@ def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: 
     if not _run_until(rt, rt.now + TAKEOFF_TIMEOUT_S, lambda: ctl.flying):
         raise DroneholdError(f"bench hold ({variant}): the drone did not take off within {TAKEOFF_TIMEOUT_S} s")
     _run_until(rt, rt.now + 2.0)
-    # the seed's map initialisation: keyframe, ~10 cm sideways, keyframe (retried
-    # from where the drone is, alternating right and left, if the mapper refuses)
+    # the seed's map initialisation: keyframe, ~10 cm sideways, keyframe. The tracker
+    # holds a requested second keyframe until the view has parallax enough for the
+    # mapper; while there is no map, another 10 cm step (a far scene needs more, and
+    # before the map the estimate drifts with the wind). Retried from where the drone
+    # is, alternating right and left, if the mapper refuses.
+    flown_m = 0.0
     for attempt in range(INIT_ATTEMPTS if camera else 1):
         p = watch.predicted
         if p is None:
             raise DroneholdError(f"bench hold ({variant}): no state estimate after take-off")
         rt.request("init_map")
         step_m = INIT_STEP_M if attempt % 2 == 0 else -INIT_STEP_M
-        _goto(rt, watch, p.x + step_m, p.y, p.z, p.yaw_deg)
+        flown_m = 0.0
+        for _ in range(INIT_STEPS if camera else 1):
+            p = watch.predicted
+            _goto(rt, watch, p.x + step_m, p.y, p.z, p.yaw_deg)
+            flown_m += step_m
+            if not camera:
+                break
+            if not vision_ok():
+                rt.request("keyframe")
+            if _run_until(rt, rt.now + 1.5, vision_ok):
+                break
         if not camera:
             break
-        if not vision_ok():
-            rt.request("keyframe")
         trace.init_ok = _run_until(rt, rt.now + 4.0, vision_ok)
         if trace.init_ok:
             break
     # fly back over the start to add keyframes, then hover without HOLD
     p = watch.predicted
-    _goto(rt, watch, p.x - INIT_STEP_M, p.y, p.z, p.yaw_deg)
+    _goto(rt, watch, p.x - flown_m, p.y, p.z, p.yaw_deg)
     rt.request("hold", on=False)
     _run_until(rt, rt.now + 2.0)
 

@@ -12,7 +12,14 @@ Initialisation (no map yet): "init_map" sends the current frame as
 `Keyframe(reason="init")` and starts following corners with KLT optical flow.
 The second init keyframe goes out on the next "init_map"/"keyframe" request
 (the seed's flow: move ~10 cm right, press again) or, with [mapper] auto_init,
-when the tracked corners moved AUTO_INIT_PARALLAX_PX on median. Then the stage
+when the tracked corners moved AUTO_INIT_PARALLAX_PX on median. A requested second
+keyframe waits (up to INIT_ARMED_S) until the corners' triangulation angle
+(`twoview.views_parallax_deg`, every INIT_ANGLE_PERIOD_S) reaches INIT_REQUEST_MIN_DEG,
+twice what the mapper's initialisation requires: 10 cm is plenty at 3 m and
+marginal at 10 m (a small angle also leaves the two-view structure distorted), and a
+drifting drone may not have moved the 10 cm it was told to; sent too early, the
+mapper refuses it and the first keyframe is lost with it. The metric scale then
+comes from the EKF's displacement between the two keyframes (the mapper). Then the stage
 waits for the mapper's `MapUpdate(reset=True)`; the mapper's "init_failed"
 event (or INIT_TIMEOUT_S without a map) returns it to waiting.
 
@@ -35,6 +42,7 @@ from dronehold.camera import Camera, camera_from_settings_or_file
 from dronehold.config import Settings
 from dronehold.errors import DroneholdError, MessageError
 from dronehold.geometry import T_world_from_cam, invert, wrap_deg
+from dronehold.mapper.twoview import TwoViewParams, views_parallax_deg
 from dronehold.messages import Event, Frame, Keyframe, MapUpdate, Message, OperatorRequest, State, VisualPose
 from dronehold.stage import Stage
 from dronehold.tracker.replica import MapReplica
@@ -44,6 +52,10 @@ from dronehold.vision.pyramid import as_gray_image, build_pyramid
 STATE_HISTORY_S = 2.0           # EKF states kept for priors
 STATE_MATCH_S = 0.3             # a prior needs a State within this of the frame time
 AUTO_INIT_PARALLAX_PX = 20.0    # median corner motion that triggers the second init keyframe
+# a requested second init keyframe waits for this median triangulation angle (twice the mapper's minimum)
+INIT_REQUEST_MIN_DEG = 2.0 * TwoViewParams().min_parallax_deg
+INIT_ARMED_S = 8.0              # ... but no longer than this: then it goes, and the mapper says why not
+INIT_ANGLE_PERIOD_S = 0.25      # the angle costs a 5-point RANSAC and two-view BAs: not every frame
 INIT_MIN_TRACKS = 30            # fewer KLT tracks than this: the init keyframe is no longer followed
 INIT_TIMEOUT_S = 10.0           # waiting longer than this for the mapper's first map: start over
 PENDING_KEYFRAME_S = 3.0        # a sent keyframe counts as "in the map" for the distance rule this long
@@ -73,6 +85,9 @@ class TrackerStage(Stage):
         self.init_phase = "idle"
         self.init_t = 0.0
         self.init_parallax_px = 0.0           # median KLT motion since the first init keyframe
+        self.init_parallax_deg = 0.0          # their median triangulation angle (last check)
+        self.init_angle_t = -math.inf         # when it was last checked
+        self.init_requested_t: float | None = None   # when the pending second-keyframe request came
         self.init_tracks = 0
         self.init_start_requested = False
         self.init_second_requested = False
@@ -161,6 +176,7 @@ class TrackerStage(Stage):
             self._start_klt(image)
             self.init_phase = "following"
             self.init_t = frame.t
+            self.init_parallax_deg, self.init_requested_t = 0.0, None
         elif self.init_phase == "following":
             out += self._follow_init(frame, image)
         elif self.init_phase == "waiting" and frame.t - self.init_t > INIT_TIMEOUT_S:
@@ -258,9 +274,20 @@ class TrackerStage(Stage):
                 parallax = float(np.median(np.linalg.norm(self._klt_pts - self._klt_ref, axis=1)))
         n_tracks = 0 if self._klt_pts is None else len(self._klt_pts)
         self.init_parallax_px, self.init_tracks = parallax, n_tracks
-        auto = (self.settings.mapper.auto_init and n_tracks >= INIT_MIN_TRACKS and parallax >= AUTO_INIT_PARALLAX_PX)
-        if self.init_second_requested or auto:
+        auto = self.settings.mapper.auto_init and n_tracks >= INIT_MIN_TRACKS and parallax >= AUTO_INIT_PARALLAX_PX
+        requested = self.init_second_requested
+        if requested and not auto and n_tracks >= INIT_MIN_TRACKS:
+            if self.init_requested_t is None:
+                self.init_requested_t = frame.t
+                self.init_angle_t = -math.inf
+            if frame.t - self.init_angle_t >= INIT_ANGLE_PERIOD_S:
+                self.init_angle_t = frame.t
+                self.init_parallax_deg = views_parallax_deg(self.camera, self._klt_ref, self._klt_pts)
+            if self.init_parallax_deg < INIT_REQUEST_MIN_DEG and frame.t - self.init_requested_t < INIT_ARMED_S:
+                requested = False              # not yet: the view has too little parallax for the mapper
+        if requested or auto:
             self.init_second_requested = False
+            self.init_requested_t = None
             out.append(self._keyframe(frame, "init", None))
             self.init_phase = "waiting"
             self.init_t = frame.t
@@ -304,4 +331,5 @@ class TrackerStage(Stage):
         ms = sorted(self._ms)
         return {**self.counts, **self.replica.info(), "init_phase": self.init_phase, "quality": self.last_quality,
                 "init_parallax_px": round(self.init_parallax_px, 1), "init_tracks": self.init_tracks,
+                "init_parallax_deg": round(self.init_parallax_deg, 2),
                 "track_ms_median": round(ms[len(ms) // 2], 2) if ms else 0.0}
