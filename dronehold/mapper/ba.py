@@ -21,9 +21,14 @@ multiplicative, T <- exp(xi) T with xi = (v, w); point updates additive.
 Solver: each iteration linearises, weights by Tukey (iteratively re-weighted
 least squares), and solves the damped normal equations by the Schur complement
 on the point blocks (all 3x3, block diagonal), so the dense system is only
-6 x (free cameras). Jacobians are written out per row (no batched 3x3 products),
-accumulations use `np.bincount`; the residuals of an accepted trial step are
-the next iteration's linearisation point (computed once). Converged when an
+6 x (free cameras). Its point part, sum_p W_p Hpp_p^-1 W_p^T, is one dense
+product per chunk of neighbouring points over only the cameras that chunk
+sees (`_plan_schur`), not a 6x6 product per pair of observations of a point.
+Jacobians and Hessian blocks are batched small-matrix products (`@`: several
+times faster than einsum for 2x3 / 6x3 blocks), accumulations use
+`np.bincount`; the Jacobians serve every damping retry of an iteration, and the
+residuals of an accepted trial step are the next iteration's linearisation
+point (computed once). Converged when an
 accepted step lowers the robust cost by less than `rel_tol` (relative) or moves
 less than `min_step`, or when no damping finds a downhill step.
 
@@ -177,7 +182,8 @@ class BundleAdjuster:
         (BLAS) instead of one 6x6 product per pair of observations of a point
         (a point seen by k free keyframes makes k^2 / 2 pairs). Points are
         ordered by their first free camera, so a chunk holds neighbouring
-        points and touches few cameras."""
+        points and touches few cameras. Assumes at most one observation of a
+        point per camera (the map keys observations by keyframe)."""
         self.chunks: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, int]] = []
         if len(self.fo) == 0 or self.n_free == 0:
             return
