@@ -9,7 +9,7 @@ index switched off (every point projected) for contrast, the 1k map with the
 fixed full fine radius (adaptive_fine_radius off), and the 1k map with
 fine_points = 500 (half the fine-stage search) for the cost/accuracy trade. Figures: median and
 p95 CPU ms per frame (thread CPU time, so other load on the machine does
-not inflate it; the wall-clock median is printed beside it), split into pyramid+FAST, projection, patch search and pose;
+not inflate it; the wall-clock median is printed beside it), split into pyramid+FAST, projection, patch search and pose (median and p95 each);
 found/searched; position error against the true poses; median fine search
 radius. Single-threaded (OpenCV
 threads off). Local bundle-adjustment time for 5/10/20 keyframes comes from the
@@ -123,6 +123,7 @@ def run_case(camera, settings, update, images, poses, use_index: bool = True) ->
         "projected_candidates": int(med(cand)),
         "ms_median": med(total), "ms_p95": p95(total), "wall_ms_median": med(wall[3:]),
         "steps_ms_median": {k: med(v) for k, v in per_step.items()},
+        "steps_ms_p95": {k: p95(v) for k, v in per_step.items()},
         "found_median": int(med(found)), "searched_median": int(med(searched)),
         "position_error_cm_median": 100 * med(err), "position_error_cm_max": 100 * max(err) if err else float("nan"),
         "fine_radius_px_median": med(radius), "full_radius_retries": tracker.adaptive_retries,
@@ -176,13 +177,13 @@ def main(argv: list[str]) -> int:
         print(json.dumps(result, indent=2))
         return 0
     print(f"tracker, {result['image']}, {len(images)} hover frames of the room scene, one core")
-    print("CPU ms per frame (median, p95, wall-clock median), median CPU ms by step")
+    print("CPU ms per frame (median, p95, wall-clock median), CPU ms by step (median/p95)")
     print(f"{'map':<13}{'points':>7}{'kfs':>5}{'proj':>6}{'median':>8}{'p95':>7}{'wall':>7}  "
           + "".join(f"{k:>11}" for k in STEPS) + f"{'found/srch':>12}{'err cm':>8}{'radius':>8}")
     for name, c in cases.items():
         print(f"{name:<13}{c['map_points']:>7}{c['keyframes']:>5}{c['projected_candidates']:>6}"
               f"{c['ms_median']:>8.1f}{c['ms_p95']:>7.1f}{c['wall_ms_median']:>7.1f}  "
-              + "".join(f"{c['steps_ms_median'][k]:>11.2f}" for k in STEPS)
+              + "".join(f"{c['steps_ms_median'][k]:>6.2f}/{c['steps_ms_p95'][k]:<4.1f}" for k in STEPS)
               + f"{c['found_median']:>6}/{c['searched_median']:<5}{c['position_error_cm_median']:>8.2f}"
               f"{c['fine_radius_px_median']:>8.1f}")
     ba = result["local_ba"]
