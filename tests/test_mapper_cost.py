@@ -90,8 +90,7 @@ def _kf(img, t, reason, T_map_from_cam=None, n=0):
                     T_map_from_cam=pose16(T_map_from_cam) if T_map_from_cam is not None else [], quality="good")
 
 
-def test_keyframe_interrupts_sliced_global_ba_and_it_restarts(renderer):
-    bound = 5000
+def _four_keyframe_stage(renderer, bound):
     st = MapperStage(SETTINGS.replace(mapper={"ba_slice_units": bound}), CAM)
     T_w_c1 = hover_pose(0.0)
     st.handle(_kf(renderer.render(T_w_c1, noise_seed=1), 1.0, "init"))
@@ -99,6 +98,12 @@ def test_keyframe_interrupts_sliced_global_ba_and_it_restarts(renderer):
     for i, x in enumerate([0.2, 0.3]):
         T_map = invert(T_w_c1) @ hover_pose(x)
         st.handle(_kf(renderer.render(hover_pose(x), noise_seed=3 + i), 3.0 + i, "user", T_map))
+    return st, T_w_c1
+
+
+def test_keyframe_interrupts_sliced_global_ba_and_it_restarts(renderer):
+    bound = 5000
+    st, T_w_c1 = _four_keyframe_stage(renderer, bound)
     m = st.maker.map
     assert st.maker.global_dirty
     st.tick(10.0)                                   # starts the global BA
@@ -126,6 +131,24 @@ def test_keyframe_interrupts_sliced_global_ba_and_it_restarts(renderer):
             assert st.maker.last_global_slice_units <= bound
     assert started and st.counts["global_ba_runs"] == runs + 1 and ticks > 10
     assert st.maker._global is None and len(m.keyframes) == 5
+
+
+def test_a_finished_global_ba_is_applied_before_a_new_keyframe(renderer, monkeypatch):
+    st, T_w_c1 = _four_keyframe_stage(renderer, 20000)
+    st.tick(10.0)
+    ticks = 0
+    while not st.maker._global[0].done and ticks < 500:   # slices only: the apply is the next tick's
+        st.tick(10.05 + 0.05 * ticks)
+        ticks += 1
+    finished = st.maker._global[0]
+    assert finished.done and st.maker.global_ba_running
+    applied = []
+    real = st.maker._apply
+    monkeypatch.setattr(st.maker, "_apply", lambda ba, kf_ids, point_ids: applied.append(ba) or real(ba, kf_ids, point_ids))
+    T_map = invert(T_w_c1) @ hover_pose(0.4)
+    st.handle(_kf(renderer.render(hover_pose(0.4), noise_seed=7), 11.0, "user", T_map))
+    assert applied[0] is finished and not st.maker.global_ba_running
+    assert len(st.maker.map.keyframes) == 5 and st.maker.global_dirty
 
 
 def test_refinement_searches_at_most_its_cap_per_call(renderer, monkeypatch):

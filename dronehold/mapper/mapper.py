@@ -410,7 +410,11 @@ class MapMaker:
         return self._global is not None
 
     def abort_global_ba(self) -> None:
-        """A new keyframe changes the problem: drop the running global BA unapplied."""
+        """A new keyframe changes the problem: drop the running global BA unapplied
+        (one past its last slice is applied first: the map has not changed since it
+        started, so its result still holds)."""
+        if self._global is not None and self._global[0].done:
+            self.global_ba_step()
         self._global = None
 
     # ------------------------------------------------------------------ culling
