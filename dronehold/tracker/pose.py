@@ -28,12 +28,13 @@ from dronehold.tracker.mestimator import tukey_sigma, tukey_weights
 
 MIN_POINTS = 6
 # stop when a step moves the image less than this (noise: >= 0.4 px). Measured against
-# the fully converged IRLS optimum (60 iterations): 0.05 px leaves the pose within 0.25
-# sigma of it on the tracker bench (0.15 sigma with 0.02 px) for 2.9 instead of 3.6
-# iterations, and 5.3 instead of 6.0 iterations on a replayed flight (median 0.03 sigma).
-# A test on the RMS image motion of the step instead stops 1-2 iterations earlier but
-# several sigma away along the weak translation/rotation direction: not used.
-CONVERGED_PX = 0.05
+# the fully converged IRLS optimum (60 iterations): 0.02 px leaves the pose within 0.15
+# sigma of it on the tracker bench (3.6 iterations). 0.05 px saved 0.7 iterations
+# (~0.1 ms bench, ~0.35 ms on a replayed flight) within 0.25 sigma, but moved
+# `dronehold vo`'s room ATE from 0.60 to 0.64 cm, so it stays 0.02. A test on the RMS
+# image motion of the step stops 1-2 iterations earlier still, but several sigma away
+# along the weak translation/rotation direction: not used.
+CONVERGED_PX = 0.02
 
 
 @dataclass
