@@ -106,10 +106,18 @@ def test_keyframe_interrupts_sliced_global_ba_and_it_restarts(renderer):
     st, T_w_c1 = _four_keyframe_stage(renderer, bound)
     m = st.maker.map
     assert st.maker.global_dirty
-    st.tick(10.0)                                   # starts the global BA
-    assert st.maker.global_ba_running
+    st.tick(10.0)                                   # starts the global BA: its set-up runs on the next ticks
+    assert st.maker.global_ba_running and st.maker._global is None
+    setup_ticks = 0
+    while st.maker._global is None and setup_ticks < 50:
+        st.tick(10.05 + 0.05 * setup_ticks)
+        setup_ticks += 1
+        assert st.maker.global_ba_running
+    # (the set-up gathers GLOBAL_SETUP_POINTS points per tick, then sets up the adjuster)
+    n_points = len(m.points)
+    assert setup_ticks == -(-n_points // mapper_module.GLOBAL_SETUP_POINTS) + 1
     for k in range(3):                              # a few slices, each within the bound
-        st.tick(10.05 + 0.05 * k)
+        st.tick(11.0 + 0.05 * k)
         assert st.maker.global_ba_running
         assert 0 < st.maker.last_global_slice_units <= bound
     runs = st.counts["global_ba_runs"]
@@ -137,7 +145,7 @@ def test_a_finished_global_ba_is_applied_before_a_new_keyframe(renderer, monkeyp
     st, T_w_c1 = _four_keyframe_stage(renderer, 20000)
     st.tick(10.0)
     ticks = 0
-    while not st.maker._global[0].done and ticks < 500:   # slices only: the apply is the next tick's
+    while (st.maker._global is None or not st.maker._global[0].done) and ticks < 500:   # the apply is the next tick's
         st.tick(10.05 + 0.05 * ticks)
         ticks += 1
     finished = st.maker._global[0]

@@ -9,9 +9,10 @@ a few degrees of yaw), as many as the largest size asked for. At each size N:
   N-keyframe map, CPU ms by step (`MapMaker.add_keyframe`'s laps: pyramid,
   refind, epipolar, local_ba, cull), median over the 3, and local BA iterations;
 - global BA: one whole Levenberg-Marquardt iteration (what one tick used to do),
-  then the global BA as `MapperStage` runs it, one slice per `tick()` — ticks
-  needed, the longest tick (CPU ms and work units, `[mapper] ba_slice_units`),
-  the first (problem set-up) and last (apply, cull, MapUpdate) ticks, the total —
+  then the global BA as `MapperStage` runs it, one step per `tick()` — ticks
+  needed, the longest tick (CPU ms; work units of the largest slice, `[mapper]
+  ba_slice_units`), the set-up ticks (gathering the problem) and the last one
+  (apply, cull, MapUpdate), the total —
   and the map's quality before and after: reprojection RMS and the keyframes'
   RMS distance from their true positions; then idle refinement ticks (the
   longest).
@@ -140,13 +141,16 @@ def _global(maker, stage_cls, settings, cam, truth: dict) -> dict:
     st = stage_cls(settings, cam)
     st.maker = maker
     maker.global_dirty = True
-    ticks, units = [], []
+    ticks, units, setup = [], [], []
     runs = st.counts["global_ba_runs"]
     while st.counts["global_ba_runs"] == runs and len(ticks) < 100_000:
+        in_setup = maker._global is None          # the start and the problem's set-up
         t0 = time.process_time()
         st.tick(0.05 * len(ticks))
         ticks.append(_cpu_ms(t0))
         units.append(maker.last_global_slice_units)
+        if in_setup:
+            setup.append(ticks[-1])
     rms_after = _map_rms_px(maker)
     err_after = _keyframe_error_mm(maker, truth)
     refine = []
@@ -155,7 +159,8 @@ def _global(maker, stage_cls, settings, cam, truth: dict) -> dict:
         st.tick(1000.0 + 0.05 * j)
         refine.append(_cpu_ms(t0))
     return {"one_iteration_ms": round(one_iteration, 1), "ticks": len(ticks), "longest_tick_ms": round(max(ticks), 1),
-            "first_tick_ms": round(ticks[0], 1), "last_tick_ms": round(ticks[-1], 1), "total_ms": round(sum(ticks), 1),
+            "setup_ticks": len(setup), "longest_setup_tick_ms": round(max(setup), 1), "last_tick_ms": round(ticks[-1], 1),
+            "total_ms": round(sum(ticks), 1),
             "largest_slice_units": int(max(units)), "slice_units": int(settings.mapper.ba_slice_units),
             "observations": int(len(prob.obs_cam)), "points": int(len(prob.points_xyz)),
             "rms_before_px": round(rms_before, 3), "rms_after_px": round(rms_after, 3),
@@ -251,8 +256,9 @@ def main(argv: list[str] | None = None) -> int:
     print("global BA, room, one slice per mapper tick (CPU ms):")
     for n, r in out["global_ba"].items():
         print(f"  {n:3d} keyframes ({r['observations']} observations): one LM iteration {r['one_iteration_ms']:.0f} ms; "
-              f"sliced: {r['ticks']} ticks, longest {r['longest_tick_ms']:.0f} ms (first {r['first_tick_ms']:.0f}, "
-              f"last {r['last_tick_ms']:.0f}), {r['largest_slice_units']}/{r['slice_units']} units, total {r['total_ms']:.0f} ms; "
+              f"sliced: {r['ticks']} ticks, longest {r['longest_tick_ms']:.0f} ms (set-up {r['setup_ticks']} ticks, longest "
+              f"{r['longest_setup_tick_ms']:.0f}; apply {r['last_tick_ms']:.0f}), {r['largest_slice_units']}/{r['slice_units']} "
+              f"units, total {r['total_ms']:.0f} ms; "
               f"RMS {r['rms_before_px']:.3f} -> {r['rms_after_px']:.3f} px, keyframes off by "
               f"{r['keyframe_error_before_mm']:.1f} -> {r['keyframe_error_after_mm']:.1f} mm; longest refinement tick {r['longest_refine_tick_ms']:.0f} ms")
     print("local BA, synthetic (5 free keyframes): " + ", ".join(

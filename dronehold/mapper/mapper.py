@@ -48,6 +48,9 @@ REFINE_MIN_NEW = 20
 # idle refinement searches at most this many points per call (one stage tick):
 # ~0.1 ms each, so a tick stays ~30 ms
 REFINE_MAX_POINTS = 300
+# the global BA's problem is gathered over ticks, this many points per tick
+# (~12 observations each at 40-60 keyframes: ~8 ms)
+GLOBAL_SETUP_POINTS = 1000
 # bundle adjustment stops when an accepted step lowers the robust cost by less than
 # this fraction: on the room maps the cost is flat to 1e-3 after ~7 iterations and
 # further iterations only slide weakly constrained points along their rays
@@ -132,6 +135,7 @@ class MapMaker:
         # idle refinement searches views further from the patch source: stricter, tighter
         self.refine_params = AssociationParams(radius_px=2.0, max_ssd_per_pixel=0.5 * settings.tracker.max_ssd_per_pixel)
         self._global: tuple[BundleAdjuster, list[int], list[int]] | None = None
+        self._global_setup = None   # generator building the next global BA, one step per call
         self.global_dirty = False   # keyframes were added since the last completed global BA
         self.last_global_slice_units = 0   # work units of the last global-BA slice (figures, tests)
         self.last_keyframe_t: float | None = None   # capture time of the last keyframe added here
@@ -156,6 +160,7 @@ class MapMaker:
         self._refine_found = 0
         self.map = None
         self._global = None
+        self._global_setup = None
         self.last_keyframe_t = None
         self.delta = Delta()
 
@@ -198,6 +203,7 @@ class MapMaker:
             pt.xyz *= s
         self._cull(list(m.points))
         self._global = None
+        self._global_setup = None
         self.global_dirty = True
         self.last_keyframe_t = t2
         self.delta = Delta(reset=True)
@@ -291,18 +297,42 @@ class MapMaker:
     # ------------------------------------------------------------------ bundle adjustment
     def _problem(self, free_kfs: list[int], point_ids: list[int] | None = None,
                  fixed_extra: list[int] = ()) -> tuple[BAProblem, list[int], list[int]]:
+        gen = self._problem_steps(free_kfs, point_ids, fixed_extra)
+        while True:
+            try:
+                next(gen)
+            except StopIteration as done:
+                return done.value
+
+    def _problem_steps(self, free_kfs: list[int], point_ids: list[int] | None = None,
+                       fixed_extra: list[int] = (), chunk_points: int | None = None):
+        """Generator building the BA problem of `free_kfs` (the points they see, or
+        `point_ids`); yields after each `chunk_points` points (the global BA's
+        set-up is sliced over ticks too) and returns (problem, kf_ids, point_ids)."""
         m = self.map
         assert m is not None
         free = set(free_kfs)
         if point_ids is None:
             point_ids = sorted(set().union(*(m.keyframes[i].points for i in free)))
-        # observations flattened point by point (one pass over the dicts, no per-observation appends)
-        obs_dicts = [m.points[p].obs for p in point_ids]
-        counts = np.fromiter((len(o) for o in obs_dicts), np.int64, count=len(obs_dicts))
-        total = int(counts.sum())
-        obs_kf = np.fromiter((k for o in obs_dicts for k in o), np.int64, count=total)
-        obs = [ob for o in obs_dicts for ob in o.values()]
-        kf_ids = sorted(free.union(np.unique(obs_kf).tolist()).union(fixed_extra))
+        point_ids = list(point_ids)
+        step = chunk_points or max(1, len(point_ids))
+        counts, obs_kf, xy, level, xyz = [], [], [], [], []
+        for k0 in range(0, len(point_ids), step):
+            # observations flattened point by point (one pass over the dicts, no per-observation appends)
+            pts = [m.points[p] for p in point_ids[k0:k0 + step]]
+            c = np.fromiter((len(q.obs) for q in pts), np.int64, count=len(pts))
+            total = int(c.sum())
+            obs = [ob for q in pts for ob in q.obs.values()]
+            counts.append(c)
+            obs_kf.append(np.fromiter((k for q in pts for k in q.obs), np.int64, count=total))
+            xy.append(np.concatenate([ob.xy for ob in obs]).reshape(-1, 2) if obs else np.zeros((0, 2)))
+            level.append(np.fromiter((ob.level for ob in obs), np.int64, count=total))
+            xyz.append(np.array([q.xyz for q in pts]).reshape(-1, 3))
+            if k0 + step < len(point_ids):
+                yield
+        cat = (lambda parts, empty: np.concatenate(parts) if parts else empty)
+        counts_a, obs_kf_a = cat(counts, np.zeros(0, np.int64)), cat(obs_kf, np.zeros(0, np.int64))
+        kf_ids = sorted(free.union(np.unique(obs_kf_a).tolist()).union(fixed_extra))
         # the first keyframe never moves: it is the gauge, and the world anchor is defined by it
         first = min(m.keyframes)
         fixed = np.array([k not in free or k in fixed_extra or k == first for k in kf_ids], bool)
@@ -310,13 +340,11 @@ class MapMaker:
             fixed[0] = True
         kf_index = np.full(max(kf_ids) + 1, -1, np.int64)
         kf_index[kf_ids] = np.arange(len(kf_ids))
-        xy = np.concatenate([ob.xy for ob in obs]).reshape(-1, 2) if obs else np.zeros((0, 2))
-        level = np.fromiter((ob.level for ob in obs), np.int64, count=total)
-        prob = BAProblem(np.array([m.keyframes[k].T_cam_from_map for k in kf_ids]),
-                         np.array([m.points[p].xyz for p in point_ids]).reshape(-1, 3),
-                         kf_index[obs_kf], np.repeat(np.arange(len(point_ids), dtype=np.int64), counts), xy, fixed,
-                         focal_px=self.camera.fx, obs_scale=2.0 ** level)
-        return prob, kf_ids, list(point_ids)
+        prob = BAProblem(np.array([m.keyframes[k].T_cam_from_map for k in kf_ids]), cat(xyz, np.zeros((0, 3))),
+                         kf_index[obs_kf_a], np.repeat(np.arange(len(point_ids), dtype=np.int64), counts_a),
+                         cat(xy, np.zeros((0, 2))), fixed, focal_px=self.camera.fx,
+                         obs_scale=2.0 ** cat(level, np.zeros(0, np.int64)))
+        return prob, kf_ids, point_ids
 
     def _apply(self, ba: BundleAdjuster, kf_ids: list[int], point_ids: list[int]) -> None:
         m = self.map
@@ -346,19 +374,37 @@ class MapMaker:
         return res
 
     def start_global_ba(self) -> None:
+        """Starts a global BA (every keyframe but the first free, every point); its
+        set-up runs in the following `global_ba_step` calls: `GLOBAL_SETUP_POINTS`
+        points of the problem per call, then the adjuster's set-up."""
         m = self.map
         if m is None or len(m.keyframes) < 3:
             return
+        self._global = None
+        self._global_setup = self._global_setup_steps()
+
+    def _global_setup_steps(self):
+        m = self.map
+        assert m is not None
         ids = sorted(m.keyframes)
-        prob, kf_ids, point_ids = self._problem(ids[1:], point_ids=sorted(m.points), fixed_extra=[ids[0]])
-        self._global = (BundleAdjuster(prob, self.ms.ba_iterations, rel_tol=BA_REL_TOL, slice_units=self.ms.ba_slice_units),
-                        kf_ids, point_ids)
+        prob, kf_ids, point_ids = yield from self._problem_steps(ids[1:], sorted(m.points), [ids[0]], GLOBAL_SETUP_POINTS)
+        yield
+        return (BundleAdjuster(prob, self.ms.ba_iterations, rel_tol=BA_REL_TOL, slice_units=self.ms.ba_slice_units),
+                kf_ids, point_ids)
 
     def global_ba_step(self) -> bool:
-        """One bounded slice (`BundleAdjuster.work_slice`: at most `[mapper]
-        ba_slice_units` work units) of the running global BA; the call after the
-        last slice applies the result and culls (a step of its own, so that it
-        does not add to a slice). Returns True while it is still running."""
+        """One bounded step of the running global BA: a part of its set-up, or one
+        slice (`BundleAdjuster.work_slice`: at most `[mapper] ba_slice_units` work
+        units); the call after the last slice applies the result and culls (a step
+        of its own, so that it does not add to a slice). Returns True while it is
+        still running."""
+        if self._global_setup is not None:
+            try:
+                next(self._global_setup)
+            except StopIteration as done:
+                self._global, self._global_setup = done.value, None
+            self.last_global_slice_units = 0
+            return True
         if self._global is None:
             return False
         ba, kf_ids, point_ids = self._global
@@ -407,7 +453,7 @@ class MapMaker:
 
     @property
     def global_ba_running(self) -> bool:
-        return self._global is not None
+        return self._global is not None or self._global_setup is not None
 
     def abort_global_ba(self) -> None:
         """A new keyframe changes the problem: drop the running global BA unapplied
@@ -416,6 +462,7 @@ class MapMaker:
         if self._global is not None and self._global[0].done:
             self.global_ba_step()
         self._global = None
+        self._global_setup = None
 
     # ------------------------------------------------------------------ culling
     def _remove_point(self, pid: int) -> None:
