@@ -32,3 +32,14 @@ def ardrone_data() -> Path:
 @pytest.fixture
 def settings() -> config.Settings:
     return config.load(config.DEFAULT_CONFIG)
+
+
+@pytest.fixture(scope="session")
+def room_renderer():
+    """The room scene's renderer with the default camera (mapper tests render keyframes with it)."""
+    from dronehold.camera import Camera
+    from dronehold.sim.render import Renderer
+    from dronehold.sim.scene import Scene
+
+    return Renderer(Scene.load(REPO / "etc" / "scenes" / "room.toml"), Camera.from_settings(config.Settings().camera))
+

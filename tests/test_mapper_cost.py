@@ -14,9 +14,10 @@ from dronehold.geometry import invert
 from dronehold.mapper import mapper as mapper_module
 from dronehold.mapper.associate import _window_search
 from dronehold.mapper.ba import SOLVE_FLOPS_PER_UNIT, BundleAdjuster
-from dronehold.mapper.stage import MapperStage, pose16
+from dronehold.mapper.stage import MapperStage
 from dronehold.mapper.synthetic import ba_problem, hover_pose
-from dronehold.messages import Keyframe
+
+from mapper_helpers import keyframe_message
 
 REPO = Path(__file__).resolve().parent.parent
 SETTINGS = Settings()
@@ -77,33 +78,20 @@ def test_bad_slice_bound_is_a_clear_error():
         BundleAdjuster(syn.problem, slice_units=0)
 
 
-@pytest.fixture(scope="module")
-def renderer():
-    from dronehold.sim.render import Renderer
-    from dronehold.sim.scene import Scene
-
-    return Renderer(Scene.load(REPO / "etc" / "scenes" / "room.toml"), CAM)
-
-
-def _kf(img, t, reason, T_map_from_cam=None, n=0):
-    return Keyframe(t=t, frame_number=n, reason=reason, width=img.shape[1], height=img.shape[0], image=img.tobytes(),
-                    T_map_from_cam=pose16(T_map_from_cam) if T_map_from_cam is not None else [], quality="good")
-
-
-def _four_keyframe_stage(renderer, bound):
+def _four_keyframe_stage(room_renderer, bound):
     st = MapperStage(SETTINGS.replace(mapper={"ba_slice_units": bound}), CAM)
     T_w_c1 = hover_pose(0.0)
-    st.handle(_kf(renderer.render(T_w_c1, noise_seed=1), 1.0, "init"))
-    st.handle(_kf(renderer.render(hover_pose(0.1), noise_seed=2), 2.0, "init"))
+    st.handle(keyframe_message(room_renderer.render(T_w_c1, noise_seed=1), 1.0, "init"))
+    st.handle(keyframe_message(room_renderer.render(hover_pose(0.1), noise_seed=2), 2.0, "init"))
     for i, x in enumerate([0.2, 0.3]):
         T_map = invert(T_w_c1) @ hover_pose(x)
-        st.handle(_kf(renderer.render(hover_pose(x), noise_seed=3 + i), 3.0 + i, "user", T_map))
+        st.handle(keyframe_message(room_renderer.render(hover_pose(x), noise_seed=3 + i), 3.0 + i, "user", T_map))
     return st, T_w_c1
 
 
-def test_keyframe_interrupts_sliced_global_ba_and_it_restarts(renderer):
+def test_keyframe_interrupts_sliced_global_ba_and_it_restarts(room_renderer):
     bound = 5000
-    st, T_w_c1 = _four_keyframe_stage(renderer, bound)
+    st, T_w_c1 = _four_keyframe_stage(room_renderer, bound)
     m = st.maker.map
     assert st.maker.global_dirty
     st.tick(10.0)                                   # starts the global BA: its set-up runs on the next ticks
@@ -124,7 +112,7 @@ def test_keyframe_interrupts_sliced_global_ba_and_it_restarts(renderer):
     interrupted = st.maker._global[0]
     # a keyframe between ticks: added at once, the running global BA dropped unapplied
     T_map = invert(T_w_c1) @ hover_pose(0.4)
-    out = st.handle(_kf(renderer.render(hover_pose(0.4), noise_seed=7), 11.0, "user", T_map))
+    out = st.handle(keyframe_message(room_renderer.render(hover_pose(0.4), noise_seed=7), 11.0, "user", T_map))
     assert any(getattr(msg, "name", "") == "keyframe_added" for msg in out)
     assert len(m.keyframes) == 5 and not st.maker.global_ba_running and st.maker.global_dirty
     assert not interrupted.done and st.counts["global_ba_runs"] == runs
@@ -141,8 +129,8 @@ def test_keyframe_interrupts_sliced_global_ba_and_it_restarts(renderer):
     assert st.maker._global is None and len(m.keyframes) == 5
 
 
-def test_a_finished_global_ba_is_applied_before_a_new_keyframe(renderer, monkeypatch):
-    st, T_w_c1 = _four_keyframe_stage(renderer, 20000)
+def test_a_finished_global_ba_is_applied_before_a_new_keyframe(room_renderer, monkeypatch):
+    st, T_w_c1 = _four_keyframe_stage(room_renderer, 20000)
     st.tick(10.0)
     ticks = 0
     while (st.maker._global is None or not st.maker._global[0].done) and ticks < 500:   # the apply is the next tick's
@@ -154,19 +142,19 @@ def test_a_finished_global_ba_is_applied_before_a_new_keyframe(renderer, monkeyp
     real = st.maker._apply
     monkeypatch.setattr(st.maker, "_apply", lambda ba, kf_ids, point_ids: applied.append(ba) or real(ba, kf_ids, point_ids))
     T_map = invert(T_w_c1) @ hover_pose(0.4)
-    st.handle(_kf(renderer.render(hover_pose(0.4), noise_seed=7), 11.0, "user", T_map))
+    st.handle(keyframe_message(room_renderer.render(hover_pose(0.4), noise_seed=7), 11.0, "user", T_map))
     assert applied[0] is finished and not st.maker.global_ba_running
     assert len(st.maker.map.keyframes) == 5 and st.maker.global_dirty
 
 
-def test_refinement_searches_at_most_its_cap_per_call(renderer, monkeypatch):
+def test_refinement_searches_at_most_its_cap_per_call(room_renderer, monkeypatch):
     st = MapperStage(SETTINGS, CAM)
     T_w_c1 = hover_pose(0.0)
-    st.handle(_kf(renderer.render(T_w_c1, noise_seed=1), 1.0, "init"))
-    st.handle(_kf(renderer.render(hover_pose(0.1), noise_seed=2), 2.0, "init"))
+    st.handle(keyframe_message(room_renderer.render(T_w_c1, noise_seed=1), 1.0, "init"))
+    st.handle(keyframe_message(room_renderer.render(hover_pose(0.1), noise_seed=2), 2.0, "init"))
     for i, (x, z) in enumerate([(0.25, 1.0), (0.0, 1.2), (0.25, 1.2)]):
         T_map = invert(T_w_c1) @ hover_pose(x, z_m=z)
-        st.handle(_kf(renderer.render(hover_pose(x, z_m=z), noise_seed=3 + i), 3.0 + i, "user", T_map))
+        st.handle(keyframe_message(room_renderer.render(hover_pose(x, z_m=z), noise_seed=3 + i), 3.0 + i, "user", T_map))
     searched = []
     real = mapper_module.find_points
 

@@ -11,26 +11,15 @@ from dronehold.config import Settings
 from dronehold.errors import DroneholdError
 from dronehold.frames import WorldFromMap
 from dronehold.geometry import invert
-from dronehold.mapper.stage import MapperStage, pose16
+from dronehold.mapper.stage import MapperStage
 from dronehold.mapper.synthetic import hover_pose
 from dronehold.messages import Event, Keyframe, MapUpdate, OperatorRequest, State
+
+from mapper_helpers import keyframe_message
 
 REPO = Path(__file__).resolve().parent.parent
 SETTINGS = Settings()
 CAM = Camera.from_settings(SETTINGS.camera)
-
-
-@pytest.fixture(scope="module")
-def renderer():
-    from dronehold.sim.render import Renderer
-    from dronehold.sim.scene import Scene
-
-    return Renderer(Scene.load(REPO / "etc" / "scenes" / "room.toml"), CAM)
-
-
-def _kf(img, t, reason, T_map_from_cam=None, n=0):
-    return Keyframe(t=t, frame_number=n, reason=reason, width=img.shape[1], height=img.shape[0], image=img.tobytes(),
-                    T_map_from_cam=pose16(T_map_from_cam) if T_map_from_cam is not None else [], quality="good")
 
 
 def _of(out, cls):
@@ -41,7 +30,7 @@ def _roundtrip(msg):
     return messages.decode(messages.encode(msg))
 
 
-def test_initialise_add_keyframes_and_global_ba(renderer, tmp_path):
+def test_initialise_add_keyframes_and_global_ba(room_renderer, tmp_path):
     from dronehold.tracker.replica import MapReplica
 
     st = MapperStage(SETTINGS.replace(mapper={"map_file": str(tmp_path / "map.npz")}), CAM)
@@ -54,9 +43,9 @@ def test_initialise_add_keyframes_and_global_ba(renderer, tmp_path):
         return out
 
     T_w_c1 = hover_pose(0.0)
-    out = feed(st.handle(_kf(renderer.render(T_w_c1, noise_seed=1), 1.0, "init", n=30)))
+    out = feed(st.handle(keyframe_message(room_renderer.render(T_w_c1, noise_seed=1), 1.0, "init", n=30)))
     assert _of(out, Event) and not _of(out, MapUpdate)
-    out = feed(st.handle(_kf(renderer.render(hover_pose(0.1), noise_seed=2), 2.0, "init", n=60)))
+    out = feed(st.handle(keyframe_message(room_renderer.render(hover_pose(0.1), noise_seed=2), 2.0, "init", n=60)))
     (upd,) = _of(out, MapUpdate)
     upd = _roundtrip(upd)
     assert upd.reset and upd.map_id == 1 and len(upd.keyframes) == 2
@@ -72,7 +61,7 @@ def test_initialise_add_keyframes_and_global_ba(renderer, tmp_path):
     # keyframes along the true path (the tracker's poses; map units = metres here)
     for i, x in enumerate([0.2, 0.3]):
         T_map = invert(T_w_c1) @ hover_pose(x)
-        out = feed(st.handle(_kf(renderer.render(hover_pose(x), noise_seed=3 + i), 3.0 + i, "user", T_map, 90 + 30 * i)))
+        out = feed(st.handle(keyframe_message(room_renderer.render(hover_pose(x), noise_seed=3 + i), 3.0 + i, "user", T_map, 90 + 30 * i)))
         (upd,) = _of(out, MapUpdate)
         upd = _roundtrip(upd)
         assert not upd.reset and len(upd.keyframes) == 1 and upd.keyframes[0]["id"] == 3 + i
@@ -81,7 +70,7 @@ def test_initialise_add_keyframes_and_global_ba(renderer, tmp_path):
     # an auto keyframe closer to a keyframe than keyframe_distance_ratio x scene depth
     # (0.075 x ~2.5 m) is skipped quietly
     T_map = invert(T_w_c1) @ hover_pose(0.35)
-    assert st.handle(_kf(renderer.render(hover_pose(0.35)), 6.0, "auto", T_map)) == []
+    assert st.handle(keyframe_message(room_renderer.render(hover_pose(0.35)), 6.0, "auto", T_map)) == []
     assert st.counts["keyframes_rejected"] == 1
     # idle: global BA in slices, then one delta with the moved keyframes
     updates = []
@@ -116,7 +105,7 @@ def test_initialise_add_keyframes_and_global_ba(renderer, tmp_path):
     st.maker.global_dirty = True
     st.tick(20.0)                                       # starts it; the slices run on the next ticks
     assert st.maker.global_ba_running
-    feed(st.handle(_kf(renderer.render(hover_pose(0.0, z_m=1.25), noise_seed=9), 21.0, "user", T_map, 400)))
+    feed(st.handle(keyframe_message(room_renderer.render(hover_pose(0.0, z_m=1.25), noise_seed=9), 21.0, "user", T_map, 400)))
     assert not st.maker.global_ba_running and st.maker.global_dirty
     n_points = len(m.points)
 
@@ -127,30 +116,30 @@ def test_initialise_add_keyframes_and_global_ba(renderer, tmp_path):
     assert upd.reset and len(upd.keyframes) == 5 and len(upd.point_ids) == n_points
 
 
-def test_init_failure_reports_the_reason(renderer):
+def test_init_failure_reports_the_reason(room_renderer):
     st = MapperStage(SETTINGS, CAM)
-    img = renderer.render(hover_pose(0.0), noise_seed=1)
-    st.handle(_kf(img, 1.0, "init"))
-    out = st.handle(_kf(renderer.render(hover_pose(0.0), noise_seed=2), 2.0, "init"))
+    img = room_renderer.render(hover_pose(0.0), noise_seed=1)
+    st.handle(keyframe_message(img, 1.0, "init"))
+    out = st.handle(keyframe_message(room_renderer.render(hover_pose(0.0), noise_seed=2), 2.0, "init"))
     (ev,) = out
     assert ev.kind == "error" and ev.name == "init_failed" and "parallax" in ev.text
     assert not st.maker.initialised and st.pending_init is None
     # the tracker abandoning an init (first view lost) makes the next init keyframe a first one
-    st.handle(_kf(img, 2.5, "init"))
+    st.handle(keyframe_message(img, 2.5, "init"))
     assert st.pending_init is not None
     st.handle(Event(t=2.6, source="tracker", kind="info", name="init_lost"))
     assert st.pending_init is None
     # a non-init keyframe without a map is refused with a message
-    (ev,) = st.handle(_kf(img, 3.0, "user", np.eye(4)))
+    (ev,) = st.handle(keyframe_message(img, 3.0, "user", np.eye(4)))
     assert ev.name == "keyframe_ignored"
 
 
-def test_anchor_from_ekf_state_and_reset(renderer):
+def test_anchor_from_ekf_state_and_reset(room_renderer):
     st = MapperStage(SETTINGS, CAM)
     for k in range(20):
         st.handle(State(t=0.5 + 0.05 * k, x=0.3, y=-0.2, z=1.1, yaw_deg=10.0, roll_deg=1.0, pitch_deg=-2.0))
-    st.handle(_kf(renderer.render(hover_pose(0.0), noise_seed=1), 1.0, "init"))
-    (upd, _) = st.handle(_kf(renderer.render(hover_pose(0.1), noise_seed=2), 2.0, "init"))
+    st.handle(keyframe_message(room_renderer.render(hover_pose(0.0), noise_seed=1), 1.0, "init"))
+    (upd, _) = st.handle(keyframe_message(room_renderer.render(hover_pose(0.1), noise_seed=2), 2.0, "init"))
     a = WorldFromMap.from_list(upd.world_from_map)
     from dronehold.geometry import T_world_from_cam
     T = T_world_from_cam(np.array([0.3, -0.2, 1.1]), np.radians(1.0), np.radians(-2.0), np.radians(10.0), 0.2)
@@ -168,7 +157,7 @@ def test_bad_keyframes_are_clear_errors():
     st = MapperStage(SETTINGS, CAM)
     small = np.zeros((100, 200), np.uint8)
     with pytest.raises(DroneholdError, match="calibration"):
-        st.handle(_kf(small, 1.0, "init"))
+        st.handle(keyframe_message(small, 1.0, "init"))
     with pytest.raises(DroneholdError):
         st.handle(Keyframe(t=1.0, reason="init", width=640, height=360, image=b"\x00" * 10))
 
