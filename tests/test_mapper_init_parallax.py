@@ -146,3 +146,32 @@ def test_map_scale_from_the_ekf_displacement_between_the_init_keyframes(cam, ekf
     kfs = st.maker.map.keyframes
     centres = [kfs[k].centre for k in sorted(kfs)]
     assert float(np.linalg.norm(centres[1] - centres[0])) == pytest.approx(expected_baseline_m, rel=1e-6)
+
+
+def test_auto_init_waits_for_parallax_when_the_drone_only_sways(cam):
+    """Wind sway turns the camera: the corners move well past the pixel rule with no baseline.
+    The auto rule must not send a second keyframe the mapper will refuse (measured in the room
+    with wind: 0.25 deg sent, refused, and the flight lost 23 s re-initialising); once the
+    camera also translates, it goes."""
+    from dronehold.sim.render import Renderer
+    from dronehold.sim.scene import Scene
+
+    renderer = Renderer(Scene.load(config.SCENES_DIR / "room.toml"), cam)
+    st = TrackerStage(config.Settings(), cam)
+    st.handle(OperatorRequest(t=0.0, action="init_map"))
+    sent_at = None
+    for i in range(0, 60):
+        swayed = i < 30
+        yaw = math.radians(min(i, 30) * 0.25)                       # turns 7.5 deg over 1 s, then holds
+        x = 0.0 if swayed else 0.006 * (i - 30)                       # then slides sideways
+        T = geometry.T_world_from_cam(np.array([x, 0.0, 0.85]), 0.0, 0.0, yaw, 0.2)
+        img = renderer.render(T, noise_seed=i)
+        out = st.handle(Frame(t=i / 30, frame_number=i, width=img.shape[1], height=img.shape[0], image=img.tobytes()))
+        if i > 0 and [m for m in out if isinstance(m, Keyframe) and m.reason == "init"]:
+            sent_at = i
+            break
+        if i == 29:
+            assert st.init_parallax_px >= AUTO_INIT_PARALLAX_PX, st.info()   # the pixel rule has fired ...
+            assert st.init_phase == "following"                              # ... and is held back
+    assert sent_at is not None and sent_at > 30, (sent_at, st.info())
+    assert st.init_parallax_deg >= INIT_REQUEST_MIN_DEG

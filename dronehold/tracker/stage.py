@@ -12,8 +12,8 @@ Initialisation (no map yet): "init_map" sends the current frame as
 `Keyframe(reason="init")` and starts following corners with KLT optical flow.
 The second init keyframe goes out on the next "init_map"/"keyframe" request
 (the seed's flow: move ~10 cm right, press again) or, with [mapper] auto_init,
-when the tracked corners moved AUTO_INIT_PARALLAX_PX on median. A requested second
-keyframe waits (up to INIT_ARMED_S) until the corners' triangulation angle
+when the tracked corners moved AUTO_INIT_PARALLAX_PX on median. Either way the second
+keyframe waits (a request up to INIT_ARMED_S, the pixel rule without limit) until the corners' triangulation angle
 (`twoview.views_parallax_deg`, every INIT_ANGLE_PERIOD_S) reaches INIT_REQUEST_MIN_DEG,
 twice what the mapper's initialisation requires: 10 cm is plenty at 3 m and
 marginal at 10 m (a small angle also leaves the two-view structure distorted), and a
@@ -276,15 +276,21 @@ class TrackerStage(Stage):
         self.init_parallax_px, self.init_tracks = parallax, n_tracks
         auto = self.settings.mapper.auto_init and n_tracks >= INIT_MIN_TRACKS and parallax >= AUTO_INIT_PARALLAX_PX
         requested = self.init_second_requested
-        if requested and not auto and n_tracks >= INIT_MIN_TRACKS:
+        if (requested or auto) and n_tracks >= INIT_MIN_TRACKS:
+            # both ways pass the angle gate: corners also move when the drone only sways (rotation,
+            # no baseline), and a second keyframe the mapper refuses costs the first one too
             if self.init_requested_t is None:
                 self.init_requested_t = frame.t
                 self.init_angle_t = -math.inf
             if frame.t - self.init_angle_t >= INIT_ANGLE_PERIOD_S:
                 self.init_angle_t = frame.t
                 self.init_parallax_deg = views_parallax_deg(self.camera, self._klt_ref, self._klt_pts)
-            if self.init_parallax_deg < INIT_REQUEST_MIN_DEG and frame.t - self.init_requested_t < INIT_ARMED_S:
-                requested = False              # not yet: the view has too little parallax for the mapper
+            if self.init_parallax_deg < INIT_REQUEST_MIN_DEG:
+                auto = False                   # the pixel rule waits for real parallax, however long
+                if frame.t - self.init_requested_t < INIT_ARMED_S:
+                    requested = False          # an operator's request waits up to INIT_ARMED_S
+        elif not requested:
+            self.init_requested_t = None       # the corners swayed back: a later trigger starts a new wait
         if requested or auto:
             self.init_second_requested = False
             self.init_requested_t = None
