@@ -5,6 +5,7 @@ scene, and the tracker's second init keyframe by angle in the far facade."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -175,3 +176,53 @@ def test_auto_init_waits_for_parallax_when_the_drone_only_sways(cam):
             assert st.init_phase == "following"                              # ... and is held back
     assert sent_at is not None and sent_at > 30, (sent_at, st.info())
     assert st.init_parallax_deg >= INIT_REQUEST_MIN_DEG
+
+
+def _gusty_room_pair():
+    import json
+
+    import cv2
+
+    folder = Path(__file__).parent / "data" / "init_gusty_room"
+    meta = json.loads((folder / "poses.json").read_text())
+    ims = [cv2.imread(str(folder / f"kf{i}.png"), cv2.IMREAD_GRAYSCALE) for i in (1, 2)]
+    T1, T2 = (np.array(meta[k]) for k in ("T_world_from_cam1_true", "T_world_from_cam2_true"))
+    R21_true = T2[:3, :3].T @ T1[:3, :3]
+    t21_true = T2[:3, :3].T @ (T1[:3, 3] - T2[:3, 3])
+    return ims, R21_true, t21_true / np.linalg.norm(t21_true), np.array(meta["R_cam2_from_cam1_ekf"])
+
+
+def _angle_deg(R):
+    return math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(R) - 1.0) / 2.0))))
+
+
+def test_the_attitude_prior_picks_the_true_motion_of_a_gusty_init_pair(cam):
+    """Two real pipeline keyframes (H.264, wind sway): 13.8 cm sideways + 1.0 deg. On the
+    mapper's FAST corners, forward motion + 2.1 deg reprojects as well (0.107 vs 0.115 px) and
+    won: 0.25 deg parallax, refused. With the EKF's relative rotation (0.3 deg off the truth)
+    the true motion is kept; with a prior that is clearly wrong the image's answer stands."""
+    from dronehold.mapper.mapper import MapMaker, spread_corners
+
+    (im1, im2), R21_true, t_dir_true, R21_ekf = _gusty_room_pair()
+    settings = config.Settings()
+    maker = MapMaker(cam, settings)
+    corners = spread_corners(maker._new_map().add_keyframe(im1, np.eye(4), 0.0, 0), maker.twoview_params.max_corners)
+    res = initialise_two_view(cam, im1, im2, 0.1, maker.twoview_params, corners1=corners, R21_prior=R21_ekf)
+    t = res.T_cam2_from_cam1[:3, 3] / np.linalg.norm(res.T_cam2_from_cam1[:3, 3])
+    assert math.degrees(math.acos(float(np.clip(t @ t_dir_true, -1, 1)))) < 12.0, (t, t_dir_true)
+    assert _angle_deg(res.T_cam2_from_cam1[:3, :3].T @ R21_true) < 0.7
+    assert res.median_parallax_deg > 1.0
+    # a prior 5 deg off agrees with no candidate: the image's own best pose is kept (whatever it is)
+    wrong = rot_y(math.radians(5.0)) @ R21_ekf
+    with_wrong = None
+    try:
+        with_wrong = initialise_two_view(cam, im1, im2, 0.1, maker.twoview_params, corners1=corners, R21_prior=wrong)
+    except InitError:
+        pass
+    try:
+        without = initialise_two_view(cam, im1, im2, 0.1, maker.twoview_params, corners1=corners)
+    except InitError:
+        without = None
+    assert (with_wrong is None) == (without is None)
+    if without is not None:
+        assert np.allclose(with_wrong.T_cam2_from_cam1, without.T_cam2_from_cam1)

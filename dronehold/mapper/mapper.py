@@ -170,16 +170,19 @@ class MapMaker:
 
     # ------------------------------------------------------------------ initialisation
     def initialise(self, img1: np.ndarray, img2: np.ndarray, t1: float = 0.0, t2: float = 0.0,
-                   frame1: int = 0, frame2: int = 0, baseline_m: float | None = None) -> InitReport:
+                   frame1: int = 0, frame2: int = 0, baseline_m: float | None = None,
+                   R21_prior: np.ndarray | None = None) -> InitReport:
         """A new map from two views (raises twoview.InitError with the reason). The distance
         between the two cameras is `baseline_m` when known (the stage measures it with the
-        EKF), else the assumed `[mapper] init_baseline_m`: it fixes the map's scale."""
+        EKF), else the assumed `[mapper] init_baseline_m`: it fixes the map's scale.
+        `R21_prior`: the cameras' relative rotation by the EKF's attitude (see twoview)."""
         if baseline_m is None or not np.isfinite(baseline_m) or baseline_m <= 0:
             baseline_m = self.ms.init_baseline_m
         m = self._new_map()
         kf1 = m.add_keyframe(img1, np.eye(4), t1, frame1)
         corners = spread_corners(kf1, self.twoview_params.max_corners)
-        res = initialise_two_view(self.camera, img1, img2, baseline_m, self.twoview_params, corners1=corners)
+        res = initialise_two_view(self.camera, img1, img2, baseline_m, self.twoview_params, corners1=corners,
+                                  R21_prior=R21_prior)
         kf2 = m.add_keyframe(img2, invert(res.T_cam2_from_cam1), t2, frame2)
         xy1 = self.camera.unproject(res.uv1)[:, :2]
         xy2 = self.camera.unproject(res.uv2)[:, :2]

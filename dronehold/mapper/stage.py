@@ -189,8 +189,10 @@ class MapperStage(Stage):
                 return out
             first, self.pending_init = self.pending_init, None
             try:
+                poses = self._ekf_camera_poses(first.t, kf.t)
                 rep = self.maker.initialise(self._image(first), img, first.t, kf.t, first.frame_number, kf.frame_number,
-                                            baseline_m=self._ekf_baseline(first.t, kf.t))
+                                            baseline_m=self._ekf_baseline(poses),
+                                            R21_prior=None if poses is None else poses[1][:3, :3].T @ poses[0][:3, :3])
             except InitError as exc:
                 self.counts["init_failures"] += 1
                 return [self._event(kf.t, "error", "init_failed", f"map initialisation failed: {exc}", "warning")]
@@ -229,20 +231,27 @@ class MapperStage(Stage):
                             f"keyframe {rep.kf_id} added ({kf.reason}): {rep.n_found} points re-found, {rep.n_new} new; "
                             f"map {len(m.keyframes)} keyframes, {len(m.points)} points")]
 
-    def _ekf_baseline(self, t1: float, t2: float) -> float | None:
-        """How far the camera moved between the init keyframes by the EKF (tum_ardrone's metric
-        init), or None (then the assumed init_baseline_m): the operator's "~10 cm" need not be
-        10 cm, and a far scene needs a longer move. Before the map the EKF has only navdata and
-        drifts, so a figure far from the assumed one (outside EKF_BASELINE_RANGE x) is not used."""
+    def _ekf_camera_poses(self, t1: float, t2: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The EKF's camera poses (T_world_from_cam) at the two init keyframes, or None."""
         def nearest(t: float, states) -> State | None:
             best = min(states, key=lambda s: abs(s.t - t), default=None)
             return best if best is not None and abs(best.t - t) <= STATE_MATCH_S else None
         a, b = nearest(t1, [*self.init_states, *self.states]), nearest(t2, self.states)
         if a is None or b is None or a is b:
             return None
-        c = [T_world_from_cam(np.array([s.x, s.y, s.z]), math.radians(s.roll_deg), math.radians(s.pitch_deg),
-                              math.radians(s.yaw_deg), self.settings.camera.offset_m)[:3, 3] for s in (a, b)]
-        d = float(np.linalg.norm(c[1] - c[0]))
+        poses = [T_world_from_cam(np.array([s.x, s.y, s.z]), math.radians(s.roll_deg), math.radians(s.pitch_deg),
+                                  math.radians(s.yaw_deg), self.settings.camera.offset_m) for s in (a, b)]
+        return poses[0], poses[1]
+
+    def _ekf_baseline(self, poses: tuple[np.ndarray, np.ndarray] | None) -> float | None:
+        """How far the camera moved between the init keyframes by the EKF (tum_ardrone's metric
+        init), or None (then the assumed init_baseline_m): the operator's "~10 cm" need not be
+        10 cm, and a far scene needs a longer move. Before the map the EKF has only navdata and
+        drifts, so a figure far from the assumed one (outside EKF_BASELINE_RANGE x) is not used.
+        (Its attitude does not drift: the relative rotation is the two-view init's prior.)"""
+        if poses is None:
+            return None
+        d = float(np.linalg.norm(poses[1][:3, 3] - poses[0][:3, 3]))
         lo, hi = EKF_BASELINE_RANGE
         assumed = self.settings.mapper.init_baseline_m
         return d if lo * assumed <= d <= hi * assumed else None

@@ -23,6 +23,7 @@ Frames: the map frame is keyframe 1's camera frame (T_map_from_cam1 = I);
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -56,6 +57,9 @@ class TwoViewParams:
     min_parallax_deg: float = 0.6       # median triangulation angle of the kept points (10 cm at ~10 m)
     min_point_parallax_deg: float = 0.2
     max_reprojection_px: float = 2.0
+    # with the IMU's relative rotation known, a two-view pose whose rotation differs from it by more
+    # than this is the rotation/translation look-alike of a small baseline, not the motion
+    prior_rotation_tol_deg: float = 1.0
 
 
 @dataclass
@@ -184,27 +188,38 @@ def _translation_for(R: np.ndarray, xy1: np.ndarray, xy2: np.ndarray) -> np.ndar
     return T if np.all(np.isfinite(T)) else None
 
 
-def _best_pose(xy1: np.ndarray, xy2: np.ndarray, focal: float, p: TwoViewParams) -> tuple[np.ndarray, np.ndarray]:
+def _rotation_deg(R: np.ndarray) -> float:
+    return math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(R)) - 1.0) / 2.0))))
+
+
+def _best_pose(xy1: np.ndarray, xy2: np.ndarray, focal: float, p: TwoViewParams,
+               R21_prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The refined relative pose (unit translation) and the RANSAC inliers. At the seed's
     small baselines the 5-point solution confuses a rotation with a sideways translation
     (same image motion to first order) and the two-view BA stays in that valley, which
     under-estimates the parallax (a 10 cm move at 9 m read as 0.2 deg instead of 0.6).
     Two more starts are refined: the rotation-free solution (a drone moved sideways barely
     rotates) and the 5-point rotation with its best translation; the one that reprojects
-    best (median over the inliers) is kept."""
+    best (median over the inliers) is kept. The look-alikes reproject almost equally well
+    (measured in the gusty room: forward motion + 2.1 deg, 0.107 px, against the true sideways
+    move + 1.0 deg, 0.115 px), so with `R21_prior` (cam2-from-cam1 rotation from the EKF's
+    attitude, good to a fraction of a degree) the prior's rotation is one more start and only
+    poses within `prior_rotation_tol_deg` of it compete, when any is."""
     T5, inl = _relative_pose(xy1, xy2, focal, p)
     starts = [T5]
-    for R in (np.eye(3), T5[:3, :3]):
+    rotations = [np.eye(3), T5[:3, :3]] + ([np.asarray(R21_prior, float)] if R21_prior is not None else [])
+    for R in rotations:
         T = _translation_for(R, xy1[inl], xy2[inl])
         if T is not None:
             starts.append(T)
-    best, best_err = T5, np.inf
+    scored = []
     for T in starts:
         T = _refine(T, triangulate(T, xy1, xy2), xy1, xy2, inl, focal, 1.0)
-        err = float(np.median(_reprojection_px(T, xy1[inl], xy2[inl], focal)))
-        if err < best_err:
-            best, best_err = T, err
-    return best, inl
+        scored.append((float(np.median(_reprojection_px(T, xy1[inl], xy2[inl], focal))), T))
+    if R21_prior is not None:
+        agree = [c for c in scored if _rotation_deg(c[1][:3, :3].T @ R21_prior) <= p.prior_rotation_tol_deg]
+        scored = agree or scored        # none agrees: the prior is the suspect, keep the image's answer
+    return min(scored, key=lambda c: c[0])[1], inl
 
 
 def views_parallax_deg(camera: Camera, uv1: np.ndarray, uv2: np.ndarray, params: TwoViewParams | None = None) -> float:
@@ -239,10 +254,12 @@ def views_parallax_deg(camera: Camera, uv1: np.ndarray, uv2: np.ndarray, params:
 def initialise_two_view(camera: Camera, img1: np.ndarray | None, img2: np.ndarray | None, baseline_m: float,
                         params: TwoViewParams | None = None,
                         matches: tuple[np.ndarray, np.ndarray] | None = None,
-                        corners1: np.ndarray | None = None) -> TwoViewResult:
+                        corners1: np.ndarray | None = None,
+                        R21_prior: np.ndarray | None = None) -> TwoViewResult:
     """Relative pose and initial points from two views; raises InitError with the reason.
     `corners1`: the pixels of image 1 to track (the mapper passes FAST corners, which
-    the tracker's corner-based patch search can find again)."""
+    the tracker's corner-based patch search can find again). `R21_prior`: camera 2 from
+    camera 1 rotation from the drone's attitude, if known (see `_best_pose`)."""
     p = params or TwoViewParams()
     if matches is None:
         if img1 is None or img2 is None:
@@ -267,7 +284,7 @@ def initialise_two_view(camera: Camera, img1: np.ndarray | None, img2: np.ndarra
     xy1 = camera.unproject(uv1)[:, :2]
     xy2 = camera.unproject(uv2)[:, :2]
     focal = 0.5 * (camera.fx + abs(camera.fy))
-    T21, inl = _best_pose(xy1, xy2, focal, p)
+    T21, inl = _best_pose(xy1, xy2, focal, p, R21_prior)
     n_inl = int(inl.sum())
     T21[:3, 3] *= baseline_m
     X1 = triangulate(T21, xy1, xy2)
