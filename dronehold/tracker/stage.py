@@ -32,6 +32,7 @@ The stage never waits for the mapper.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections import deque
 
@@ -123,6 +124,8 @@ class TrackerStage(Stage):
         if isinstance(msg, Frame):
             return self._frame(msg)
         if isinstance(msg, State):
+            if self.states and msg.t < self.states[-1].t:
+                self.states.clear()            # time went back (EKF or replay restarted): keep the history ordered
             self.states.append(msg)
             while self.states and self.states[0].t < msg.t - STATE_HISTORY_S:
                 self.states.popleft()
@@ -224,9 +227,9 @@ class TrackerStage(Stage):
         anchor = self.replica.world_from_map
         if anchor is None or not self.states:
             return None
-        states = list(self.states)
-        after = next((i for i, s in enumerate(states) if s.t >= t), None)
-        if after is None:
+        states = self.states               # time-ordered (appended as they come, old ones dropped)
+        after = bisect.bisect_left(states, t, key=lambda s: s.t)     # first state at or after t
+        if after == len(states):
             a = b = states[-1]
         elif after == 0:
             a = b = states[0]
