@@ -226,3 +226,17 @@ def test_the_attitude_prior_picks_the_true_motion_of_a_gusty_init_pair(cam):
     assert (with_wrong is None) == (without is None)
     if without is not None:
         assert np.allclose(with_wrong.T_cam2_from_cam1, without.T_cam2_from_cam1)
+
+
+def test_the_init_gate_judges_the_motion_with_the_same_attitude_prior(cam):
+    """views_parallax_deg (the tracker's gate) takes the same prior: on the gusty pair's FAST-corner
+    matches the look-alike reads ~0.3 deg, the prior's motion > 1 deg (the mapper's own answer)."""
+    from dronehold.mapper.mapper import MapMaker, spread_corners
+    from dronehold.mapper.twoview import klt_matches
+
+    (im1, im2), _, _, R21_ekf = _gusty_room_pair()
+    maker = MapMaker(cam, config.Settings())
+    corners = spread_corners(maker._new_map().add_keyframe(im1, np.eye(4), 0.0, 0), maker.twoview_params.max_corners)
+    uv1, uv2 = klt_matches(im1, im2, maker.twoview_params, corners)
+    assert views_parallax_deg(cam, uv1, uv2) < 0.6
+    assert views_parallax_deg(cam, uv1, uv2, None, R21_ekf) > 1.0

@@ -222,13 +222,15 @@ def _best_pose(xy1: np.ndarray, xy2: np.ndarray, focal: float, p: TwoViewParams,
     return min(scored, key=lambda c: c[0])[1], inl
 
 
-def views_parallax_deg(camera: Camera, uv1: np.ndarray, uv2: np.ndarray, params: TwoViewParams | None = None) -> float:
+def views_parallax_deg(camera: Camera, uv1: np.ndarray, uv2: np.ndarray, params: TwoViewParams | None = None,
+                       R21_prior: np.ndarray | None = None) -> float:
     """Median triangulation angle (deg) of the correspondences (pixels) under the relative pose
     the 5-point algorithm finds: what `initialise_two_view` checks against `min_parallax_deg`,
     without its refinement (the angle does not depend on the unknown scale). 0.0 when the
     views are practically the same or no pose fits. The tracker uses it to pick the second
     init keyframe: pixel flow alone mixes rotation (no parallax) with translation, and the
-    translation a given angle needs grows with the scene's depth."""
+    translation a given angle needs grows with the scene's depth. `R21_prior` as in
+    `_best_pose`, so the gate judges the motion the mapper will pick."""
     p = params or TwoViewParams()
     uv1 = np.asarray(uv1, float).reshape(-1, 2)
     uv2 = np.asarray(uv2, float).reshape(-1, 2)
@@ -240,7 +242,7 @@ def views_parallax_deg(camera: Camera, uv1: np.ndarray, uv2: np.ndarray, params:
     xy2 = camera.unproject(uv2)[:, :2]
     focal = 0.5 * (camera.fx + abs(camera.fy))
     try:
-        T21, inl = _best_pose(xy1, xy2, focal, p)
+        T21, inl = _best_pose(xy1, xy2, focal, p, R21_prior)
     except InitError:
         return 0.0
     X1 = triangulate(T21, xy1[inl], xy2[inl])

@@ -85,6 +85,7 @@ class TrackerStage(Stage):
         # KLT running), "waiting" (second sent, waiting for the map)
         self.init_phase = "idle"
         self.init_t = 0.0
+        self._init_R_wc: np.ndarray | None = None   # EKF camera attitude at the first init keyframe
         self.init_parallax_px = 0.0           # median KLT motion since the first init keyframe
         self.init_parallax_deg = 0.0          # their median triangulation angle (last check)
         self.init_angle_t = -math.inf         # when it was last checked
@@ -180,6 +181,7 @@ class TrackerStage(Stage):
             self.init_phase = "following"
             self.init_t = frame.t
             self.init_parallax_deg, self.init_requested_t = 0.0, None
+            self._init_R_wc = self._ekf_camera_rotation(frame.t)     # the first keyframe's attitude
         elif self.init_phase == "following":
             out += self._follow_init(frame, image)
         elif self.init_phase == "waiting" and frame.t - self.init_t > INIT_TIMEOUT_S:
@@ -256,6 +258,18 @@ class TrackerStage(Stage):
         self.counts["ekf_priors"] += 1
         return invert(T_mc)
 
+    def _ekf_camera_rotation(self, t: float) -> np.ndarray | None:
+        """R_world_from_cam by the EKF's attitude nearest t (no map needed: attitude comes from
+        the IMU), or None. The init gate's two-view prior, like the mapper's."""
+        if not self.states:
+            return None
+        i = bisect.bisect_left(self.states, t, key=lambda s: s.t)
+        near = min((self.states[j] for j in (i - 1, i) if 0 <= j < len(self.states)), key=lambda s: abs(s.t - t))
+        if abs(near.t - t) > STATE_MATCH_S:
+            return None
+        return T_world_from_cam(np.zeros(3), math.radians(near.roll_deg), math.radians(near.pitch_deg),
+                                math.radians(near.yaw_deg), self.settings.camera.offset_m)[:3, :3]
+
     # ------------------------------------------------------------------ init flow
     def _start_klt(self, image: np.ndarray) -> None:
         pts = cv2.goodFeaturesToTrack(image, 300, 0.01, 8)
@@ -287,7 +301,9 @@ class TrackerStage(Stage):
                 self.init_angle_t = -math.inf
             if frame.t - self.init_angle_t >= INIT_ANGLE_PERIOD_S:
                 self.init_angle_t = frame.t
-                self.init_parallax_deg = views_parallax_deg(self.camera, self._klt_ref, self._klt_pts)
+                R2 = self._ekf_camera_rotation(frame.t)
+                prior = R2.T @ self._init_R_wc if R2 is not None and self._init_R_wc is not None else None
+                self.init_parallax_deg = views_parallax_deg(self.camera, self._klt_ref, self._klt_pts, None, prior)
             if self.init_parallax_deg < INIT_REQUEST_MIN_DEG:
                 auto = False                   # the pixel rule waits for real parallax, however long
                 if frame.t - self.init_requested_t < INIT_ARMED_S:
