@@ -136,6 +136,11 @@ def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs:
     r2 = (r * r).sum(axis=1)
     fx = float(max(camera.fx, camera.fy))
     depth = float(np.median(np.abs(Xc[:, 2]))) + 1e-9
+
+    def step_px(delta_):
+        # image motion of a step: rotation plus translation at the median depth
+        return fx * (np.abs(delta_[3:]).max() + np.abs(delta_[:3]).max() / depth)
+
     for it in range(1, iterations + 1):
         front = Xc[:, 2] > 1e-6
         rn = np.sqrt(r2)
@@ -168,9 +173,8 @@ def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs:
             # and iterate to the cap along the weak translation/rotation direction. Such a
             # step is taken without evaluating the new pose (it cannot change the
             # cost measurably; the covariance uses the residuals before it)
-            if lam == 0.0 and fx * (np.abs(delta[3:]).max() + np.abs(delta[:3]).max() / depth) < CONVERGED_PX:
+            if lam == 0.0 and step_px(delta) < CONVERGED_PX:
                 T = se3_exp(delta) @ T
-                accepted = False
                 break
             T_new = se3_exp(delta) @ T
             Xc_n, r_n, Jp_n = evaluate(T_new)
@@ -180,7 +184,7 @@ def optimise_pose(camera, T_cam_from_map: np.ndarray, X_map: np.ndarray, uv_obs:
                 accepted = True
                 break
             lam = max(lam * 10.0, 1e-3)
-        if not accepted or fx * (np.abs(delta[3:]).max() + np.abs(delta[:3]).max() / depth) < CONVERGED_PX:
+        if not accepted or step_px(delta) < CONVERGED_PX:
             break
     # covariance: inverse information, scaled by the weighted residual variance (>= 0.5 px)
     r2 = np.where(r2 < 1e10, r2, 0.0)
