@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dronehold.geometry import R_from_quat, quat_from_R
+from dronehold.geometry import R_from_quat, T_world_from_cam, quat_from_R
 
 
 @dataclass(frozen=True)
@@ -60,3 +60,9 @@ class WorldFromMap:
         T[:3, :3] = self.R.T @ T_world_from_cam[:3, :3]
         T[:3, 3] = self.point_to_map(T_world_from_cam[:3, 3], scale)
         return T
+
+
+def camera_pose_of(state, camera_offset_m: float) -> np.ndarray:
+    """T_world_from_cam of the front camera for an EKF `State` (x y z in metres, angles in degrees)."""
+    return T_world_from_cam(np.array([state.x, state.y, state.z]), np.radians(state.roll_deg),
+                            np.radians(state.pitch_deg), np.radians(state.yaw_deg), camera_offset_m)

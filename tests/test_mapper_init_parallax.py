@@ -193,7 +193,7 @@ def _gusty_room_pair():
 
 
 def _angle_deg(R):
-    return math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(R) - 1.0) / 2.0))))
+    return math.degrees(float(np.linalg.norm(geometry.so3_log(R))))
 
 
 def test_the_attitude_prior_picks_the_true_motion_of_a_gusty_init_pair(cam):

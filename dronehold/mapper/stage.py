@@ -45,8 +45,7 @@ import numpy as np
 from dronehold.camera import Camera, camera_from_settings_or_file
 from dronehold.config import Settings, resolve_path
 from dronehold.errors import DroneholdError
-from dronehold.frames import WorldFromMap
-from dronehold.geometry import T_world_from_cam
+from dronehold.frames import WorldFromMap, camera_pose_of
 from dronehold.mapper.mapfile import load_map, save_map
 from dronehold.mapper.mapper import Delta, MapMaker
 from dronehold.mapper.twoview import InitError
@@ -231,17 +230,18 @@ class MapperStage(Stage):
                             f"keyframe {rep.kf_id} added ({kf.reason}): {rep.n_found} points re-found, {rep.n_new} new; "
                             f"map {len(m.keyframes)} keyframes, {len(m.points)} points")]
 
+    def _nearest_state(self, t: float, states) -> State | None:
+        best = min(states, key=lambda s: abs(s.t - t), default=None)
+        return best if best is not None and abs(best.t - t) <= STATE_MATCH_S else None
+
     def _ekf_camera_poses(self, t1: float, t2: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The EKF's camera poses (T_world_from_cam) at the two init keyframes, or None."""
-        def nearest(t: float, states) -> State | None:
-            best = min(states, key=lambda s: abs(s.t - t), default=None)
-            return best if best is not None and abs(best.t - t) <= STATE_MATCH_S else None
-        a, b = nearest(t1, [*self.init_states, *self.states]), nearest(t2, self.states)
+        a = self._nearest_state(t1, [*self.init_states, *self.states])
+        b = self._nearest_state(t2, self.states)
         if a is None or b is None or a is b:
             return None
-        poses = [T_world_from_cam(np.array([s.x, s.y, s.z]), math.radians(s.roll_deg), math.radians(s.pitch_deg),
-                                  math.radians(s.yaw_deg), self.settings.camera.offset_m) for s in (a, b)]
-        return poses[0], poses[1]
+        offset = self.settings.camera.offset_m
+        return camera_pose_of(a, offset), camera_pose_of(b, offset)
 
     def _ekf_baseline(self, poses: tuple[np.ndarray, np.ndarray] | None) -> float | None:
         """How far the camera moved between the init keyframes by the EKF (tum_ardrone's metric
@@ -262,11 +262,10 @@ class MapperStage(Stage):
         candidates = [*self.init_states, *self.states]
         if not candidates:
             return WorldFromMap()
-        best = min(candidates, key=lambda s: abs(s.t - t))
-        if abs(best.t - t) > STATE_MATCH_S:
+        best = self._nearest_state(t, candidates)
+        if best is None:
             return None
-        T = T_world_from_cam(np.array([best.x, best.y, best.z]), math.radians(best.roll_deg), math.radians(best.pitch_deg),
-                             math.radians(best.yaw_deg), self.settings.camera.offset_m)
+        T = camera_pose_of(best, self.settings.camera.offset_m)
         return WorldFromMap(1.0, T[:3, :3], T[:3, 3])
 
     # ------------------------------------------------------------------ tick

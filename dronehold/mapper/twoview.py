@@ -31,6 +31,7 @@ import numpy as np
 
 from dronehold.camera import Camera
 from dronehold.errors import DroneholdError
+from dronehold.geometry import so3_log
 
 
 class InitError(DroneholdError):
@@ -188,10 +189,6 @@ def _translation_for(R: np.ndarray, xy1: np.ndarray, xy2: np.ndarray) -> np.ndar
     return T if np.all(np.isfinite(T)) else None
 
 
-def _rotation_deg(R: np.ndarray) -> float:
-    return math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(R)) - 1.0) / 2.0))))
-
-
 def _best_pose(xy1: np.ndarray, xy2: np.ndarray, focal: float, p: TwoViewParams,
                R21_prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The refined relative pose (unit translation) and the RANSAC inliers. At the seed's
@@ -217,7 +214,7 @@ def _best_pose(xy1: np.ndarray, xy2: np.ndarray, focal: float, p: TwoViewParams,
         T = _refine(T, triangulate(T, xy1, xy2), xy1, xy2, inl, focal, 1.0)
         scored.append((float(np.median(_reprojection_px(T, xy1[inl], xy2[inl], focal))), T))
     if R21_prior is not None:
-        agree = [c for c in scored if _rotation_deg(c[1][:3, :3].T @ R21_prior) <= p.prior_rotation_tol_deg]
+        agree = [c for c in scored if math.degrees(float(np.linalg.norm(so3_log(c[1][:3, :3].T @ R21_prior)))) <= p.prior_rotation_tol_deg]
         scored = agree or scored        # none agrees: the prior is the suspect, keep the image's answer
     return min(scored, key=lambda c: c[0])[1], inl
 

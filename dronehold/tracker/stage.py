@@ -42,6 +42,7 @@ import numpy as np
 from dronehold.camera import Camera, camera_from_settings_or_file
 from dronehold.config import Settings
 from dronehold.errors import DroneholdError, MessageError
+from dronehold.frames import camera_pose_of
 from dronehold.geometry import T_world_from_cam, invert, wrap_deg
 from dronehold.mapper.twoview import TwoViewParams, views_parallax_deg
 from dronehold.messages import Event, Frame, Keyframe, MapUpdate, Message, OperatorRequest, State, VisualPose
@@ -267,8 +268,7 @@ class TrackerStage(Stage):
         near = min((self.states[j] for j in (i - 1, i) if 0 <= j < len(self.states)), key=lambda s: abs(s.t - t))
         if abs(near.t - t) > STATE_MATCH_S:
             return None
-        return T_world_from_cam(np.zeros(3), math.radians(near.roll_deg), math.radians(near.pitch_deg),
-                                math.radians(near.yaw_deg), self.settings.camera.offset_m)[:3, :3]
+        return camera_pose_of(near, self.settings.camera.offset_m)[:3, :3]
 
     # ------------------------------------------------------------------ init flow
     def _start_klt(self, image: np.ndarray) -> None:
