@@ -46,15 +46,6 @@ class LatencyMeter:
         self._frame_sent: float = 0.0       # ... and on the wire
         self.superseded = 0                 # commands replaced before any AT datagram carried them
 
-    # backwards-compatible views (tests and tools read these)
-    @property
-    def frame_ms(self) -> deque[float]:
-        return self.samples_ms["frame_to_command"]
-
-    @property
-    def navdata_ms(self) -> deque[float]:
-        return self.samples_ms["navdata_to_command"]
-
     def navdata(self, msg: Navdata) -> None:
         if self._nav_t and msg.t < self._nav_t[-1]:
             return
