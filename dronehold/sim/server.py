@@ -265,8 +265,8 @@ class SimServer:
                 self._publish_truth()
                 self._next_truth_t = max(self._next_truth_t + self.truth_period_s, t_sim)
 
-    def _pump(self) -> float:
-        """Advance the drone by at most MAX_CATCHUP_S towards now and send everything due; returns now."""
+    def _pump(self) -> None:
+        """Advance the drone by at most MAX_CATCHUP_S towards now and send everything due."""
         now = self.now()
         target = min(now, self.drone.time + MAX_CATCHUP_S)
         if self._video_worker is not None:
@@ -275,7 +275,6 @@ class SimServer:
         for out in self.drone.take_outgoing(target):
             self._deliver(out.channel, out.data)
         self._flush_clients(now)
-        return now
 
     def _drain(self, sock: socket.socket) -> list[tuple[bytes, tuple, float]]:
         """Every datagram waiting on sock (up to MAX_DRAIN_DATAGRAMS), stamped with its arrival time."""
