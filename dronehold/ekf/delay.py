@@ -310,10 +310,8 @@ class DelayedFusion:
         del self._snap_t[i + 1:], self._snaps[i + 1:]
         # replay everything after the snapshot's own navdata (entries at the same time
         # that came after it included)
-        k = bisect.bisect_left(self._entry_t, t_snap)
-        while k < len(self._entries) and self._entry_t[k] == t_snap and self._entries[k] is not nav_entry:
-            k += 1
-        k = k + 1 if k < len(self._entries) and self._entries[k] is nav_entry else bisect.bisect_right(self._entry_t, t_snap)
+        lo, hi = bisect.bisect_left(self._entry_t, t_snap), bisect.bisect_right(self._entry_t, t_snap)
+        k = next((j + 1 for j in range(lo, hi) if self._entries[j] is nav_entry), hi)
         self.counters.replays += 1
         for entry in self._entries[k:]:
             self._predict_to(entry.t)
