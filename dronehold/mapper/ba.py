@@ -163,14 +163,14 @@ class BundleAdjuster:
         self.lam = 1e-3
         self.result = BAResult()
         self.done = len(self.cam) == 0
-        self.slices = 0                 # work_slice() calls that did work
         self.max_slice_units = 0        # the largest slice so far, in work units
         self.last_slice_units = 0
         self.units_total = 0
-        self.phase = ""                 # what the next chunk does (for figures)
         self._plan_schur()
+        # the generator is started up to its first chunk's announcement (no work done
+        # yet): while not done, _next_units is the units of the chunk it does next
         self._gen = self._iterations() if not self.done else None
-        self._next_units: int | None = None
+        self._next_units: int | None = next(self._gen) if self._gen is not None else None
         if self.done:
             self.result.outliers = np.zeros(0, bool)
 
@@ -238,7 +238,6 @@ class BundleAdjuster:
         P = np.empty((M, 3))
         r = np.empty((M, 2))
         for k0, k1 in _ranges(M, self.obs_chunk):
-            self.phase = "residuals"
             yield k1 - k0
             P[k0:k1], r[k0:k1] = self._residuals_range(T, X, slice(k0, k1))
         return P, r
@@ -268,7 +267,7 @@ class BundleAdjuster:
         Np, M, nf = len(self.X), len(self.cam), self.n_free
         P, r = yield from self._residual_pass(self.T, self.X)
         while True:
-            e, valid, sigma, w = self._robust(P, r)
+            e, _, sigma, w = self._robust(P, r)
             cost0 = tukey_cost(e, sigma)
             if self.result.iterations == 0:
                 self.result.initial_cost = cost0
@@ -281,7 +280,6 @@ class BundleAdjuster:
             bc = np.zeros((nf, 6))
             Wm = np.zeros((len(self.fo), 6, 3))
             for k0, k1 in _ranges(M, self.lin_chunk):
-                self.phase = "linearise"
                 yield LINEARISE_UNITS * (k1 - k0)
                 self._linearise(slice(k0, k1), P[k0:k1], r[k0:k1], w[k0:k1], Hpp, bp, Hcc, bc, Wm)
             accepted = False
@@ -351,7 +349,6 @@ class BundleAdjuster:
         eye3 = np.eye(3)
         Hpp_inv = np.empty((Np, 3, 3))
         for k0, k1 in _ranges(Np, self.point_chunk):
-            self.phase = "points"
             yield POINT_UNITS * (k1 - k0)
             H = Hpp[k0:k1]
             try:
@@ -365,14 +362,12 @@ class BundleAdjuster:
         Y = np.empty((Mf, 6, 3))
         rhs = -bc.copy()
         for k0, k1 in _ranges(Mf, self.obs_chunk):
-            self.phase = "coupling"
             yield k1 - k0
             Y[k0:k1] = Wm[k0:k1] @ Hpp_inv[self.fo_pt[k0:k1]]
             corr = (Y[k0:k1] @ bp[self.fo_pt[k0:k1], :, None])[:, :, 0]
             rhs += _bincount_blocks(self.fo_cam[k0:k1], corr, nf)
         S4 = np.zeros((nf, nf, 6, 6))         # block (i, j): rows of camera i, columns of camera j
         for rows, local_pt, local_cam, cams, n_pts, units in self.chunks:
-            self.phase = "schur"
             yield units
             nt = len(cams)
             Yc = np.zeros((n_pts, 3, nt, 6))
@@ -381,7 +376,6 @@ class BundleAdjuster:
             Wc[local_pt, :, local_cam, :] = Wm[rows].transpose(0, 2, 1)
             Sl = Yc.reshape(3 * n_pts, 6 * nt).T @ Wc.reshape(3 * n_pts, 6 * nt)
             S4[np.ix_(cams, cams)] -= Sl.reshape(nt, 6, nt, 6).transpose(0, 2, 1, 3)
-        self.phase = "solve"
         yield max(1, int((6 * nf) ** 3 / 3 / SOLVE_FLOPS_PER_UNIT))
         eye6 = np.eye(6)
         S4[np.arange(nf), np.arange(nf)] += Hcc + (lam + 1e-9) * Hcc * eye6 + 1e-12 * eye6
@@ -395,13 +389,11 @@ class BundleAdjuster:
         # back-substitute the points: Hpp dp = -bp - W^T dc
         rhs_p = -bp.copy()
         for k0, k1 in _ranges(Mf, self.obs_chunk):
-            self.phase = "back"
             yield k1 - k0
             wt_dc = (dc[self.fo_cam[k0:k1], None, :] @ Wm[k0:k1])[:, 0, :]
             rhs_p -= _bincount_blocks(self.fo_pt[k0:k1], wt_dc, Np)
         dp = np.empty((Np, 3))
         for k0, k1 in _ranges(Np, self.obs_chunk):
-            self.phase = "back"
             yield k1 - k0
             dp[k0:k1] = (Hpp_inv[k0:k1] @ rhs_p[k0:k1, :, None])[:, :, 0]
         return dc, dp
@@ -424,8 +416,6 @@ class BundleAdjuster:
         """Does the next chunk; returns its work units (0 when finished)."""
         if self.done or self._gen is None:
             return 0
-        if self._next_units is None:          # first call: run up to the first chunk's announcement
-            self._next_units = next(self._gen)
         units = self._next_units
         try:
             self._next_units = next(self._gen)
@@ -441,12 +431,9 @@ class BundleAdjuster:
             return False
         used = 0
         while not self.done:
-            if self._next_units is None:
-                self._next_units = next(self._gen)
             if used and used + self._next_units > self.slice_units:
                 break
             used += self._advance()
-        self.slices += 1
         self.last_slice_units = used
         self.units_total += used
         self.max_slice_units = max(self.max_slice_units, used)
