@@ -94,14 +94,18 @@ class _Base:
                                client=self.name, action=action, args=dict(args))
 
     @staticmethod
-    def _match(frame: bytes, request_id: str) -> OperatorReply | None:
+    def _reply(frame: bytes) -> OperatorReply | None:
+        """The OperatorReply in a frame from the API socket; None for anything else."""
         try:
             reply = messages.decode(frame)
         except MessageError:
             return None
-        if isinstance(reply, OperatorReply) and reply.request_id == request_id:
-            return reply
-        return None
+        return reply if isinstance(reply, OperatorReply) else None
+
+    @classmethod
+    def _match(cls, frame: bytes, request_id: str) -> OperatorReply | None:
+        reply = cls._reply(frame)
+        return reply if reply is not None and reply.request_id == request_id else None
 
     @staticmethod
     def _telemetry(frame: bytes) -> Telemetry | Event | None:
@@ -216,17 +220,12 @@ class AsyncClient(_Base):
         finally:
             pending.pop(req.request_id, None)
 
-    @staticmethod
-    def _deliver(frame: bytes, pending: dict) -> None:
+    def _deliver(self, frame: bytes, pending: dict) -> None:
         """Hand a reply to the request waiting for it; one nobody waits for (timed out) is dropped."""
-        try:
-            reply = messages.decode(frame)
-        except MessageError:
-            return
-        if isinstance(reply, OperatorReply):
-            waiter = pending.get(reply.request_id)
-            if waiter is not None and not waiter.done():
-                waiter.set_result(reply)
+        reply = self._reply(frame)
+        waiter = pending.get(reply.request_id) if reply is not None else None
+        if waiter is not None and not waiter.done():
+            waiter.set_result(reply)
 
     async def call(self, action: str, timeout_s: float = 1.0, **args) -> dict:
         return self._checked(await self.request(action, timeout_s, **args), action)
