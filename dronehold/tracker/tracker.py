@@ -20,7 +20,7 @@ For every frame (`Tracker.track`):
 
 Patch search (`_search`) is vectorised over all pyramid levels at once: each
 point's 8x8 template is warped from its source keyframe by the local affine
-change (cached with its sub-pixel refinement rows while the warp barely
+change (only its sub-pixel refinement rows are cached, while the warp barely
 changes), every level's FAST corners are sorted by one (level, row, x) key, all
 (point, corner) pairs within the level's search radius (`_pairs_within`) are scored by zero-mean
 SSD in one pass, the best per point is kept under `max_ssd_per_pixel`, and all
@@ -115,7 +115,6 @@ class Tracker:
         self._disp_hist: deque[float] = deque(maxlen=ADAPTIVE_FRAMES)
         self.adaptive_retries = 0                  # fine searches redone with the full radius
         self.last_fine_radius_px = float(self.s.fine_radius_px)
-        self._tpl: np.ndarray = np.zeros((0, PATCH_SIZE + 2, PATCH_SIZE + 2), np.float32)
         self._tpl_M = np.zeros((0, 2, 2), np.float32)
         self._tpl_level = np.zeros(0, np.int64)
         self._tpl_ok = np.zeros(0, bool)
@@ -125,6 +124,7 @@ class Tracker:
         self._rows_kt = np.zeros((0, 2), np.float32)
         self._rows_et = np.zeros(0, np.float32)
         self._rows_t = np.zeros((0, PATCH_SIZE * PATCH_SIZE), np.float32)   # W[:, 2] kept contiguous (gathered per pair)
+        self._pair_buf: tuple[np.ndarray, np.ndarray] | None = None      # reused gather buffers of `_search`
 
     # ------------------------------------------------------------------ public
     def reset(self) -> None:
@@ -244,7 +244,7 @@ class Tracker:
         if len(idx) > s.coarse_points:
             idx = np.sort(self.rng.choice(idx, s.coarse_points, replace=False))
         t0 = time.thread_time()
-        m_slots, m_uv, m_lv, _, _ = self._search(pyr, proj, idx, s.coarse_radius_px)
+        m_slots, m_uv, m_lv, _ = self._search(pyr, proj, idx, s.coarse_radius_px)
         timings["search"] += (time.thread_time() - t0) * 1e3
         if len(m_slots) < MIN_POINTS * 2:
             return 0, T, proj
@@ -305,7 +305,7 @@ class Tracker:
         s = self.s
         corners = pyr.corners_per_level
         t0 = time.thread_time()
-        m_slots, m_uv, m_lv, _, m_pred = self._search(pyr, proj, idx, radius)
+        m_slots, m_uv, m_lv, m_pred = self._search(pyr, proj, idx, radius)
         timings["search"] += (time.thread_time() - t0) * 1e3
         searched = len(idx)
         if len(m_slots) < MIN_POINTS:
@@ -370,9 +370,9 @@ class Tracker:
 
     # ------------------------------------------------------------------ search
     def _templates(self, slots: np.ndarray, M: np.ndarray, level: np.ndarray) -> None:
-        """Bring the cached warped templates (and their refinement rows) of these point
-        slots up to date, re-warping only those whose sampling matrix or search level
-        changed since they were cached."""
+        """Bring the cached refinement rows of these point slots' warped templates up
+        to date, re-warping only those whose sampling matrix or search level changed
+        since they were cached."""
         rp = self.replica
         key = (rp.map_id, rp.generation, id(rp))
         cap = len(rp.point_id)
@@ -381,13 +381,11 @@ class Tracker:
                 self._tpl_ok = np.zeros(cap, bool)
             else:
                 self._tpl_ok = np.concatenate([self._tpl_ok, np.zeros(cap - len(self._tpl_ok), bool)])
-            k = PATCH_SIZE + 2 * TEMPLATE_BORDER
-            tpl = np.zeros((cap, k, k), np.float32)
             tM = np.zeros((cap, 2, 2), np.float32)
             tl = np.zeros(cap, np.int64)
-            n_old = min(len(self._tpl), cap) if key == self._cache_key else 0
-            tpl[:n_old], tM[:n_old], tl[:n_old] = self._tpl[:n_old], self._tpl_M[:n_old], self._tpl_level[:n_old]
-            self._tpl, self._tpl_M, self._tpl_level = tpl, tM, tl
+            n_old = min(len(self._tpl_M), cap) if key == self._cache_key else 0
+            tM[:n_old], tl[:n_old] = self._tpl_M[:n_old], self._tpl_level[:n_old]
+            self._tpl_M, self._tpl_level = tM, tl
             W = np.zeros((cap, 4, PATCH_SIZE * PATCH_SIZE), np.float32)
             kt = np.zeros((cap, 2), np.float32)
             et = np.zeros(cap, np.float32)
@@ -403,23 +401,32 @@ class Tracker:
         if len(todo):
             s_todo = slots[todo]
             groups = rp.source_kf[s_todo] * 16 + rp.level[s_todo]
+            # the warped templates are only needed for their refinement rows (a point
+            # whose keyframe is gone keeps its rows)
+            k = PATCH_SIZE + 2 * TEMPLATE_BORDER
+            tpl = np.empty((len(todo), k, k), np.float32)
+            warped = np.zeros(len(todo), bool)
             for g in np.unique(groups):
-                sel = todo[groups == g]
+                in_g = groups == g
+                sel = todo[in_g]
                 ss = slots[sel]
                 kf = rp.keyframes.get(int(rp.source_kf[ss[0]]))
                 if kf is None:
                     continue
                 Ls = int(rp.level[ss[0]])
                 img = kf.pyramid.levels[Ls].image_f32      # made once per keyframe level
-                self._tpl[ss] = warp_patches(img, to_level(rp.uv[ss], Ls), M[sel], PATCH_SIZE, TEMPLATE_BORDER)
+                tpl[in_g] = warp_patches(img, to_level(rp.uv[ss], Ls), M[sel], PATCH_SIZE, TEMPLATE_BORDER)
+                warped |= in_g
             self._tpl_M[s_todo] = M[todo]
             self._tpl_level[s_todo] = level[todo]
             self._tpl_ok[s_todo] = True
-            self._rows_W[s_todo], self._rows_kt[s_todo], self._rows_et[s_todo] = refinement_rows(self._tpl[s_todo])
-            self._rows_t[s_todo] = self._rows_W[s_todo, 2]
+            if warped.any():
+                s_w = s_todo[warped]
+                self._rows_W[s_w], self._rows_kt[s_w], self._rows_et[s_w] = refinement_rows(tpl[warped])
+                self._rows_t[s_w] = self._rows_W[s_w, 2]
 
     def _search(self, pyr: Pyramid, proj: _Projection, idx: np.ndarray, radius0_px: float):
-        """Patch search for proj[idx]: returns (slots, level-0 uv, level, zmssd, predicted
+        """Patch search for proj[idx]: returns (slots, level-0 uv, level, predicted
         level-0 uv) of the found ones.
 
         All levels in one pass (the per-level numpy calls were most of the cost): every
@@ -470,10 +477,10 @@ class Tracker:
         wL, hL = table.width[lv], table.height[lv]
         ok &= (pos[:, 0] >= half) & (pos[:, 1] >= half) & (pos[:, 0] <= wL - 2 - half) & (pos[:, 1] <= hL - 2 - half)
         ok &= fin < max_ssd
-        return s_sel[ok], from_level(pos[ok].astype(float), lv[ok]), lv[ok], fin[ok], uv0[sel[ok]]
+        return s_sel[ok], from_level(pos[ok].astype(float), lv[ok]), lv[ok], uv0[sel[ok]]
 
     def _pair_buffers(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        buf = getattr(self, "_pair_buf", None)
+        buf = self._pair_buf
         if buf is None or len(buf[0]) < n:
             k = PATCH_SIZE * PATCH_SIZE
             m = max(n, 2 * (0 if buf is None else len(buf[0])), 4096)
@@ -483,7 +490,7 @@ class Tracker:
 
 
 def _no_matches():
-    return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 2))
+    return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros((0, 2))
 
 
 @dataclass
