@@ -28,7 +28,7 @@ from dronehold.camera import Camera
 from dronehold.config import Settings
 from dronehold.errors import DroneholdError
 from dronehold.geometry import invert
-from dronehold.mapper.associate import AssociationParams, find_points
+from dronehold.mapper.associate import AssociationParams, Found, find_points
 from dronehold.mapper.ba import BAProblem, BAResult, BundleAdjuster
 from dronehold.mapper.epipolar import EpipolarParams, depth_range, search_new_points
 from dronehold.mapper.map import Map, MapKeyframe
@@ -254,9 +254,8 @@ class MapMaker:
         # re-find the points the neighbouring keyframes see
         candidates = sorted(set().union(*(m.keyframes[i].points for i in neighbours)))
         found = find_points(self.camera, m, kf, candidates, self.assoc_params)
-        found_xy = self.camera.unproject(found.uv)[:, :2] if len(found.uv) else np.zeros((0, 2))
-        for pid, uv, lv, xy in zip(found.point_ids, found.uv, found.level, found_xy):
-            m.add_observation(int(pid), kf.id, uv, int(lv), xy)
+        self._add_found(kf, found)
+        for pid in found.point_ids:
             m.points[int(pid)].n_found += 1
         for pid in found.missed_ids:
             m.points[int(pid)].n_missed += 1
@@ -284,6 +283,12 @@ class MapMaker:
         clock.lap("cull")
         self.global_dirty = True
         return KeyframeReport(kf.id, len(found.point_ids), n_new, n_before - len(m.points), ba, clock.laps)
+
+    def _add_found(self, kf: MapKeyframe, found: Found) -> None:
+        """The re-found points as observations in kf."""
+        xy = self.camera.unproject(found.uv)[:, :2] if len(found.uv) else np.zeros((0, 2))
+        for pid, uv, lv, xy_k in zip(found.point_ids, found.uv, found.level, xy):
+            self.map.add_observation(int(pid), kf.id, uv, int(lv), xy_k)
 
     def _add_new_points(self, m: Map, kf_src: MapKeyframe, kf_other: MapKeyframe, new) -> int:
         if len(new) == 0:
@@ -445,9 +450,7 @@ class MapMaker:
             return 0
         tried.update(candidates)
         found = find_points(self.camera, m, kf, candidates, self.refine_params)
-        xy = self.camera.unproject(found.uv)[:, :2] if len(found.uv) else np.zeros((0, 2))
-        for pid, uv, lv, xy_k in zip(found.point_ids, found.uv, found.level, xy):
-            m.add_observation(int(pid), kf.id, uv, int(lv), xy_k)
+        self._add_found(kf, found)
         self._refine_found += len(found.point_ids)
         if self._refine_found >= REFINE_MIN_NEW:
             self.global_dirty = True
