@@ -106,7 +106,7 @@ def search_new_points(camera: Camera, kf_new: MapKeyframe, kf_ref: MapKeyframe, 
         a = A[:, :2] / np.where(okz, A[:, 2], 1.0)[:, None]
         b = B[:, :2] / np.where(okz, B[:, 2], 1.0)[:, None]
         # distance of every reference corner to every segment (N, M), per coordinate
-        # (no (N, M, 2) temporaries, no square root: compared squared, in level pixels)
+        # (no (N, M, 2) temporaries, no square root: compared squared, in normalised units)
         sx, sy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
         seg_len2 = np.maximum(sx * sx + sy * sy, 1e-18)
         rx = ref_xy[None, :, 0] - a[:, 0, None]
