@@ -205,11 +205,7 @@ class EkfStage(Stage):
         if since < self.BRIDGE_PERIOD_S or t - nav.t > self.BRIDGE_MAX_S:
             return []
         self._last_publish_t = t
-        horizon = self.settings.delays.control_s
-        x, P = self.fusion.predict_ahead(t - nav.t, self.cfg.predict_ahead_dt_s)
-        xp, Pp = self.fusion.predict_ahead(t - nav.t + horizon, self.cfg.predict_ahead_dt_s)
-        return [State(**self._state_fields(x, P, nav, t)),
-                PredictedState(**self._state_fields(xp, Pp, nav, t + horizon), horizon_s=horizon)]
+        return self._publish(nav, t - nav.t)
 
     def _vision_state(self, t: float) -> str:
         if self._t_last_fused is None or t - self._t_last_fused > self.cfg.vision_timeout_s:
@@ -356,12 +352,13 @@ class EkfStage(Stage):
                     scale_confidence=float(self.scale_confidence), flying=is_flying(nav),
                     battery_pct=int(nav.battery_pct), source_t=float(nav.t))
 
-    def _publish(self, nav: Navdata) -> list[Message]:
-        now = nav.t
-        x, P = self.fusion.now_state()
+    def _publish(self, nav: Navdata, ahead_s: float = 0.0) -> list[Message]:
+        """State and PredictedState at ahead_s past the newest navdata (> 0: tick's bridge)."""
+        now = nav.t + ahead_s
+        x, P = self.fusion.predict_ahead(ahead_s, self.cfg.predict_ahead_dt_s) if ahead_s else self.fusion.now_state()
         state = State(**self._state_fields(x, P, nav, now))
         horizon = self.settings.delays.control_s
-        xp, Pp = self.fusion.predict_ahead(horizon, self.cfg.predict_ahead_dt_s)
+        xp, Pp = self.fusion.predict_ahead(ahead_s + horizon, self.cfg.predict_ahead_dt_s)
         predicted = PredictedState(**self._state_fields(xp, Pp, nav, now + horizon), horizon_s=horizon)
         return [state, predicted]
 
