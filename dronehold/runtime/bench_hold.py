@@ -223,7 +223,7 @@ def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: 
         rt.request("init_map")
         step_m = INIT_STEP_M if attempt % 2 == 0 else -INIT_STEP_M
         flown_m = 0.0
-        for _ in range(INIT_STEPS if camera else 1):
+        for _ in range(INIT_STEPS):
             p = watch.predicted
             _goto(rt, watch, p.x + step_m, p.y, p.z, p.yaw_deg)
             flown_m += step_m
