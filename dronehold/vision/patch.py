@@ -162,29 +162,24 @@ def refine_subpixel(image: np.ndarray, templates: np.ndarray | None, start: np.n
     zmssd (N,) at the last evaluated position, within the final < 0.05 px step of
     the returned one)."""
     start = np.asarray(start, np.float32).reshape(-1, 2)
-    if templates is None:
-        # the rows carry everything an iteration needs (the caller keeps them with its templates)
-        if rows is None:
+    if rows is None:
+        if templates is None:
             raise DroneholdError("refine_subpixel needs templates or their refinement rows")
-        n, P = len(rows[0]), int(rows[0].shape[-1])
-        size = int(round(P ** 0.5))
-    else:
-        T = np.asarray(templates, np.float32)
-        n = len(T)
-        if n and (T.ndim != 3 or T.shape[1] != T.shape[2] or T.shape[1] < 4):
-            raise DroneholdError(f"templates must be (N, S+2, S+2), got {T.shape}")
-        size = T.shape[1] - 2 if n else PATCH_SIZE
-        P = size * size
-    if n == 0:
-        return start.copy(), np.zeros(0, bool), np.zeros(0, np.float32)
-    if len(start) != n:
-        raise DroneholdError(f"{n} templates but {len(start)} start positions")
+        if len(templates) == 0:
+            return start.copy(), np.zeros(0, bool), np.zeros(0, np.float32)
+        rows = refinement_rows(templates)                # checks the templates' shape
     # Everything an iteration needs is a dot product of the raw image samples s with a
     # fixed per-template row (the rows are zero-mean, so the samples' mean drops out):
     #   step  = -H^-1 G (zm(s) - t) = -(K s) + K t,   K = H^-1 G
     #   zmssd = |s|^2 - (1.s)^2 / P - 2 t.s + |t|^2
     # one batched (N, 4, P) x (N, P) product per iteration instead of a dozen passes.
-    W, k_t, e_t = rows if rows is not None else refinement_rows(T)
+    W, k_t, e_t = rows
+    n, P = len(W), int(W.shape[-1])
+    size = int(round(P ** 0.5))
+    if n == 0:
+        return start.copy(), np.zeros(0, bool), np.zeros(0, np.float32)
+    if len(start) != n:
+        raise DroneholdError(f"{n} templates but {len(start)} start positions")
     if size * size != P or W.shape != (n, 4, P) or k_t.shape != (n, 2) or e_t.shape != (n,):
         raise DroneholdError(f"refinement rows do not fit {n} templates of {size}x{size}")
     image = image if image.dtype == np.float32 else image.astype(np.float32)
