@@ -25,6 +25,7 @@ from dronehold.config import SCENES_DIR, Settings
 from dronehold.messages import Command, State
 from dronehold.runtime import lockstep
 from dronehold.runtime.bench_hold import run_experiment
+from hold_helpers import assert_held_within_seed_bound
 
 CORRIDOR = SCENES_DIR / "corridor.toml"
 # navdata velocity noise while vision is good: loose enough that the flow's
@@ -67,10 +68,7 @@ def occluded_flight():
 def test_corridor_holds_when_navdata_velocity_does_not_override_vision():
     result, _ = run_experiment(_loose_settings(), CORRIDOR, "calm", push_m=0.2, duration_s=20.5, seed=1,
                                variants=("dronehold",), pre_push_s=6.0)
-    fig = result["variants"]["dronehold"]
-    assert fig["init_ok"], result["events"]["dronehold"]
-    assert fig["dev_20s_m"] is not None and fig["dev_20s_m"] < 0.08, fig
-    assert fig["vision_lost_s"] < 2.0, fig
+    assert_held_within_seed_bound(result)
 
 
 @pytest.mark.slow

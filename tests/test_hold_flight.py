@@ -16,6 +16,7 @@ import pytest
 from dronehold.config import SCENES_DIR, Settings
 from dronehold.errors import DroneholdError
 from dronehold.runtime.bench_hold import figures, PROFILES, run_experiment, vision_figures
+from hold_helpers import assert_held_within_seed_bound
 
 SCENES = sorted(SCENES_DIR.glob("*.toml"))
 
@@ -37,10 +38,7 @@ def _scene_param(p):
 def test_hold_after_push_within_seed_result(scene_file):
     result, traces = run_experiment(Settings(), scene_file, "calm", push_m=0.2, duration_s=20.5, seed=1,
                                     variants=("dronehold",), pre_push_s=6.0)
-    fig = result["variants"]["dronehold"]
-    assert fig["init_ok"], result["events"]["dronehold"]
-    assert fig["dev_20s_m"] is not None and fig["dev_20s_m"] < 0.08, fig
-    assert fig["vision_lost_s"] < 2.0, fig
+    fig = assert_held_within_seed_bound(result)
     # vision vs truth on the same flight
     assert fig["vision_frames"] > 500, fig
     assert fig["vision_ate_pct"] is not None and fig["vision_ate_pct"] <= 1.0, fig
