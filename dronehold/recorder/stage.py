@@ -27,7 +27,7 @@ from dronehold import messages as m
 from dronehold.config import Settings
 from dronehold.errors import ConfigError, DroneholdError
 from dronehold.recorder.mcapfile import RecordingWriter, recording_path, rotate
-from dronehold.runtime.paths import check_endpoint, is_loopback
+from dronehold.runtime.paths import check_local_endpoint
 from dronehold.stage import Stage
 
 log = logging.getLogger(__name__)
@@ -41,11 +41,7 @@ def truth_endpoint(settings: Settings) -> str:
     endpoint = settings.recorder.truth_endpoint
     if not endpoint:
         return ""
-    check_endpoint(endpoint, "recorder.truth_endpoint")
-    if not is_loopback(endpoint):
-        raise ConfigError(f"recorder.truth_endpoint {endpoint}: the simulator's truth is read on this host only "
-                          "(ipc:// or tcp://127.0.0.1:PORT)")
-    return endpoint
+    return check_local_endpoint(endpoint, "recorder.truth_endpoint", "the simulator's truth is read on this host only")
 
 
 class RecorderStage(Stage):

@@ -75,6 +75,14 @@ def is_loopback(endpoint: str) -> bool:
         return False    # a host name or interface name: treat as network
 
 
+def check_local_endpoint(endpoint: str, key: str, why: str) -> str:
+    """`check_endpoint`, and ipc or loopback tcp only (ConfigError saying `why` otherwise)."""
+    check_endpoint(endpoint, key)
+    if not is_loopback(endpoint):
+        raise ConfigError(f"{key} {endpoint}: {why} (ipc:// or tcp://127.0.0.1:PORT)")
+    return endpoint
+
+
 def _shift_port(endpoint: str, by: int, key: str) -> str:
     host, port = tcp_host_port(endpoint)  # type: ignore[misc]
     if port + by > 65535:

@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 
 from dronehold import messages
 from dronehold.errors import DroneholdError
-from dronehold.runtime.paths import check_endpoint, is_loopback
+from dronehold.runtime.paths import check_local_endpoint
 from dronehold.sim.core import DT_S, SimDrone
 
 log = logging.getLogger(__name__)
@@ -181,10 +181,7 @@ class SimServer:
             self._video = self._bind(socket.SOCK_STREAM, video_port, "video (TCP)")
             self._control = self._bind(socket.SOCK_STREAM, control_port, "control/config (TCP)")
             if truth_endpoint:
-                check_endpoint(truth_endpoint, "sim.truth_endpoint")
-                if not is_loopback(truth_endpoint):
-                    raise DroneholdError(f"sim.truth_endpoint {truth_endpoint}: ground truth stays on this host "
-                                         "(ipc:// or tcp://127.0.0.1:PORT)")
+                check_local_endpoint(truth_endpoint, "sim.truth_endpoint", "ground truth stays on this host")
                 import zmq
                 self._zmq_ctx = zmq.Context()
                 self._zmq_pub = self._zmq_ctx.socket(zmq.PUB)
