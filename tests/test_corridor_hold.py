@@ -24,7 +24,7 @@ import pytest
 from dronehold.config import SCENES_DIR, Settings
 from dronehold.messages import Command, State
 from dronehold.runtime import lockstep
-from dronehold.runtime.bench_hold import run_experiment
+from dronehold.bench.hold import run_experiment
 from hold_helpers import assert_held_within_seed_bound
 
 CORRIDOR = SCENES_DIR / "corridor.toml"

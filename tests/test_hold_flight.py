@@ -15,7 +15,7 @@ import pytest
 
 from dronehold.config import SCENES_DIR, Settings
 from dronehold.errors import DroneholdError
-from dronehold.runtime.bench_hold import figures, PROFILES, run_experiment, vision_figures
+from dronehold.bench.hold import figures, PROFILES, run_experiment, vision_figures
 from hold_helpers import assert_held_within_seed_bound
 
 SCENES = sorted(SCENES_DIR.glob("*.toml"))
@@ -62,7 +62,7 @@ def test_bad_arguments_are_clear_errors():
 
 
 def test_figures_from_a_synthetic_trace():
-    from dronehold.runtime.bench_hold import SAMPLE_S, Trace
+    from dronehold.bench.hold import SAMPLE_S, Trace
 
     tr = Trace("dronehold", t_hold=0.0, t_push=10.0, ref_xy=(1.0, 2.0))
     n = int(32.0 / SAMPLE_S)

@@ -16,7 +16,7 @@ from dronehold.config import SCENES_DIR, Settings
 from dronehold.geometry import R_world_from_body, T_world_from_cam
 from dronehold.link.core import LinkCore
 from dronehold.messages import Frame
-from dronehold.runtime.bench_hold import Trace, vision_figures, vision_pairs
+from dronehold.bench.hold import Trace, vision_figures, vision_pairs
 from dronehold.sim.core import FRAME_TRUTH_KEEP, SimDrone
 
 

@@ -1,5 +1,8 @@
 """`dronehold bench NAME`: benchmarks that print figures (never timed assertions).
-Each benchmark lives with the code it measures; this table dispatches to it."""
+
+This package is the lab beside the product: every benchmark, the scenario generators
+and the synthetic fixtures that benchmarks and tests share. Nothing in the product's
+stages imports it; this table dispatches `dronehold bench NAME` to its module."""
 
 from __future__ import annotations
 
@@ -10,7 +13,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "ekf": ("dronehold.ekf.bench", "EKF accuracy vs ground truth, delay compensation, scale, timing"),
     "tracker": ("dronehold.tracker.bench", "tracker ms/frame by step at 1k/5k/20k map points; local BA time"),
     "mapper": ("dronehold.mapper.bench", "keyframe insertion CPU ms by step at 5/10/20 keyframes; longest global-BA tick"),
-    "hold": ("dronehold.runtime.bench_hold", "the seed's experiment: hold, push, deviation after 20 s, vs baselines"),
+    "hold": ("dronehold.bench.hold", "the seed's experiment: hold, push, deviation after 20 s, vs baselines"),
     "sim": ("dronehold.sim.bench", "simulator render/encode ms per frame and CPU at 30 fps"),
     "recorder": ("dronehold.recorder.bench", "recording overhead and lockstep replay speed"),
     "tui": ("dronehold.tui.bench", "TUI frames drawn per second under a 10 Hz telemetry feed"),

@@ -22,7 +22,7 @@ from dronehold.recorder.stage import RecorderStage
 
 
 def record_flight(settings: config.Settings, path: Path, hold_s: float, seed: int = 1) -> dict:
-    from dronehold.runtime import bench_hold
+    from dronehold.bench import hold as bench_hold
     from dronehold.runtime.lockstep import DEFAULT_STAGES
 
     recorder = RecorderStage(settings, path=path)
