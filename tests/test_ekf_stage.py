@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from dronehold.config import Settings
-from dronehold.ekf import bench
+from dronehold.bench import ekf as bench
 from dronehold.ekf import scenario as sc
 from dronehold.ekf.stage import EkfStage, is_flying
 from dronehold.errors import MessageError

@@ -10,7 +10,7 @@ import importlib
 import sys
 
 BENCHMARKS: dict[str, tuple[str, str]] = {
-    "ekf": ("dronehold.ekf.bench", "EKF accuracy vs ground truth, delay compensation, scale, timing"),
+    "ekf": ("dronehold.bench.ekf", "EKF accuracy vs ground truth, delay compensation, scale, timing"),
     "tracker": ("dronehold.tracker.bench", "tracker ms/frame by step at 1k/5k/20k map points; local BA time"),
     "mapper": ("dronehold.mapper.bench", "keyframe insertion CPU ms by step at 5/10/20 keyframes; longest global-BA tick"),
     "hold": ("dronehold.bench.hold", "the seed's experiment: hold, push, deviation after 20 s, vs baselines"),
