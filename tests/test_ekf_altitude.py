@@ -1,14 +1,14 @@
 """Vision against the sonar: a map or anchor whose implied altitude the ultrasonic
 contradicts is rejected (and a run of them suggests re-initialising the map); a
 true altitude change, a floor step and a scale still converging are accepted.
-Synthetic flights from dronehold.ekf.scenario, figures against its truth."""
+Synthetic flights from dronehold.bench.ekf_scenario, figures against its truth."""
 
 from __future__ import annotations
 
 import pytest
 
 from dronehold.config import Settings
-from dronehold.ekf import scenario
+from dronehold.bench import ekf_scenario as scenario
 from dronehold.ekf.altitude import SonarCheck
 from dronehold.messages import Event
 

@@ -2,7 +2,7 @@
 yet (no moving windows: right after the map starts tracking). A dead flow reads
 ~0 while the drone drifts; the filter's position sigma must say so, or the
 controller's covariance failsafe has nothing to act on. Synthetic flights from
-dronehold.ekf.scenario (vision blacked out and the pilot hovering for 2 s in a
+dronehold.bench.ekf_scenario (vision blacked out and the pilot hovering for 2 s in a
 steady wind), figures against its truth."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from dronehold.config import Settings
-from dronehold.ekf import scenario
+from dronehold.bench import ekf_scenario as scenario
 
 BLACKOUT = (2.0, 4.0)
 

@@ -3,7 +3,7 @@ while the drone moves. The flow check measures its disagreement with vision and
 stops it out-voting the camera."""
 
 from dronehold.config import Settings
-from dronehold.ekf import scenario
+from dronehold.bench import ekf_scenario as scenario
 
 
 def _run(flow_locked: bool, unlocked_sigma: float):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings as hsettings, strategies as st
 
-from dronehold.ekf import scenario as sc
+from dronehold.bench import ekf_scenario as sc
 from dronehold.ekf.delay import DelayedFusion, NavEntry, NoiseModel, VisionEntry
 from dronehold.ekf.model import FlightModel
 from dronehold.geometry import wrap_deg

@@ -5,7 +5,7 @@ true scale)."""
 import numpy as np
 import pytest
 
-from dronehold.ekf import scenario as sc
+from dronehold.bench import ekf_scenario as sc
 from dronehold.ekf.scale import ScaleEstimator, ml_scale
 
 

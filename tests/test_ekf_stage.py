@@ -9,7 +9,7 @@ import pytest
 
 from dronehold.config import Settings
 from dronehold.bench import ekf as bench
-from dronehold.ekf import scenario as sc
+from dronehold.bench import ekf_scenario as sc
 from dronehold.ekf.stage import EkfStage, is_flying
 from dronehold.errors import MessageError
 from dronehold.messages import Command, Event, MapUpdate, Navdata, PredictedState, State, VisualPose, decode, encode

@@ -1,6 +1,6 @@
 """`dronehold bench ekf [--json]`: the EKF's figures against ground truth, and its cost.
 
-Runs synthetic flights from `dronehold.ekf.scenario` (truth independent of the
+Runs synthetic flights from `dronehold.bench.ekf_scenario` (truth independent of the
 filter) through `EkfStage` and prints:
 
 - position RMSE vs truth: raw visual (at capture time, true scale), the newest
@@ -31,7 +31,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 from dronehold.config import Settings  # noqa: E402
-from dronehold.ekf import scenario as sc  # noqa: E402
+from dronehold.bench import ekf_scenario as sc  # noqa: E402
 from dronehold.ekf import sensors  # noqa: E402
 from dronehold.ekf.delay import DelayedFusion, NavEntry, NoiseModel, VisionEntry  # noqa: E402
 from dronehold.ekf.filter import Ekf  # noqa: E402
