@@ -11,7 +11,7 @@ from dronehold.errors import DroneholdError, MessageError
 from dronehold.frames import WorldFromMap
 from dronehold.geometry import body_from_camera_pose, invert, rot_z
 from dronehold.messages import Event, Frame, Keyframe, MapUpdate, OperatorRequest, State, VisualPose
-from dronehold.tracker.known_map import map_update_from_views, scene_depth_fn
+from dronehold.bench.known_map import map_update_from_views, scene_depth_fn
 from dronehold.tracker.stage import TrackerStage
 
 

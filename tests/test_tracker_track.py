@@ -10,7 +10,7 @@ from dronehold import config, geometry
 from dronehold.camera import camera_from_settings_or_file
 from dronehold.geometry import invert, so3_log
 from dronehold.messages import Event, Frame, VisualPose, decode, encode
-from dronehold.tracker.known_map import map_update_from_views, plane_depth_fn, scene_depth_fn
+from dronehold.bench.known_map import map_update_from_views, plane_depth_fn, scene_depth_fn
 from dronehold.tracker.relocaliser import Relocaliser
 from dronehold.tracker.replica import MapReplica
 from dronehold.tracker.stage import TrackerStage

@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 
 from dronehold import config, geometry  # noqa: E402
 from dronehold.camera import camera_from_settings_or_file  # noqa: E402
-from dronehold.tracker.known_map import map_update_from_views, scene_depth_fn  # noqa: E402
+from dronehold.bench.known_map import map_update_from_views, scene_depth_fn  # noqa: E402
 from dronehold.tracker.replica import MapReplica  # noqa: E402
 from dronehold.tracker.tracker import Tracker  # noqa: E402
 
