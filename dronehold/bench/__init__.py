@@ -12,7 +12,7 @@ import sys
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "ekf": ("dronehold.bench.ekf", "EKF accuracy vs ground truth, delay compensation, scale, timing"),
     "tracker": ("dronehold.bench.tracker", "tracker ms/frame by step at 1k/5k/20k map points; local BA time"),
-    "mapper": ("dronehold.mapper.bench", "keyframe insertion CPU ms by step at 5/10/20 keyframes; longest global-BA tick"),
+    "mapper": ("dronehold.bench.mapper", "keyframe insertion CPU ms by step at 5/10/20 keyframes; longest global-BA tick"),
     "hold": ("dronehold.bench.hold", "the seed's experiment: hold, push, deviation after 20 s, vs baselines"),
     "sim": ("dronehold.sim.bench", "simulator render/encode ms per frame and CPU at 30 fps"),
     "recorder": ("dronehold.recorder.bench", "recording overhead and lockstep replay speed"),

@@ -13,7 +13,7 @@ not inflate it; the wall-clock median is printed beside it), split into pyramid+
 found/searched; position error against the true poses; median fine search
 radius. Single-threaded (OpenCV
 threads off). Local bundle-adjustment time for 5/10/20 keyframes comes from the
-mapper's `dronehold.mapper.bench.local_ba_timings(sizes)` when it exists.
+mapper's `dronehold.bench.mapper.local_ba_timings(sizes)` when it exists.
 Prints figures; asserts nothing.
 """
 
@@ -133,12 +133,12 @@ def run_case(camera, settings, update, images, poses, use_index: bool = True) ->
 
 def local_ba() -> dict:
     try:
-        from dronehold.mapper import bench as mapper_bench  # type: ignore[attr-defined]
+        from dronehold.bench import mapper as mapper_bench  # type: ignore[attr-defined]
     except ImportError as exc:
-        return {"missing": f"dronehold.mapper.bench not importable ({exc})"}
+        return {"missing": f"dronehold.bench.mapper not importable ({exc})"}
     fn = getattr(mapper_bench, "local_ba_timings", None)
     if fn is None:
-        return {"missing": "dronehold.mapper.bench.local_ba_timings(sizes) does not exist yet"}
+        return {"missing": "dronehold.bench.mapper.local_ba_timings(sizes) does not exist yet"}
     try:
         return {"ms": fn([5, 10, 20])}
     except Exception as exc:  # a benchmark of someone else's code: report, do not crash
