@@ -12,7 +12,7 @@ from dronehold.config import Settings
 from dronehold.frames import WorldFromMap
 from dronehold.geometry import T_world_from_cam
 from dronehold.mapper.stage import STATE_HISTORY_S, MapperStage, pose16
-from dronehold.mapper.synthetic import hover_pose
+from dronehold.bench.synthetic_map import hover_pose
 from dronehold.messages import Keyframe, MapUpdate, Navdata, State, VisualPose
 from dronehold.ekf.stage import EkfStage
 

@@ -6,7 +6,7 @@ import pytest
 from dronehold.errors import DroneholdError
 from dronehold.mapper.align import umeyama_sim3
 from dronehold.mapper.ba import BAProblem, BundleAdjuster
-from dronehold.mapper.synthetic import ba_problem
+from dronehold.bench.synthetic_map import ba_problem
 
 
 def _structure_error(X_est, X_true):

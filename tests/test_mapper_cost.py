@@ -15,7 +15,7 @@ from dronehold.mapper import mapper as mapper_module
 from dronehold.mapper.associate import _window_search
 from dronehold.mapper.ba import SOLVE_FLOPS_PER_UNIT, BundleAdjuster
 from dronehold.mapper.stage import MapperStage
-from dronehold.mapper.synthetic import ba_problem, hover_pose
+from dronehold.bench.synthetic_map import ba_problem, hover_pose
 
 from mapper_helpers import keyframe_message
 

@@ -10,7 +10,7 @@ from dronehold.camera import Camera
 from dronehold.config import Settings
 from dronehold.mapper.align import path_length, umeyama_sim3
 from dronehold.mapper.stage import MapperStage, pose16
-from dronehold.mapper.synthetic import room_flight
+from dronehold.bench.synthetic_map import room_flight
 from dronehold.messages import Keyframe, MapUpdate
 
 REPO = Path(__file__).resolve().parent.parent

@@ -12,7 +12,7 @@ from dronehold.errors import DroneholdError
 from dronehold.frames import WorldFromMap
 from dronehold.geometry import invert
 from dronehold.mapper.stage import MapperStage
-from dronehold.mapper.synthetic import hover_pose
+from dronehold.bench.synthetic_map import hover_pose
 from dronehold.messages import Event, Keyframe, MapUpdate, OperatorRequest, State
 
 from mapper_helpers import keyframe_message

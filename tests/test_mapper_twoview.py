@@ -8,7 +8,7 @@ import pytest
 from dronehold.camera import Camera
 from dronehold.config import Settings
 from dronehold.geometry import invert, so3_exp, so3_log
-from dronehold.mapper.synthetic import hover_pose
+from dronehold.bench.synthetic_map import hover_pose
 from dronehold.mapper.twoview import InitError, initialise_two_view
 
 CAM = Camera.from_settings(Settings().camera)

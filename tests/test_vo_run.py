@@ -9,7 +9,7 @@ import pytest
 from dronehold.camera import Camera, calibration_toml
 from dronehold.config import Settings
 from dronehold.mapper.align import path_length, umeyama_sim3
-from dronehold.mapper.synthetic import room_flight
+from dronehold.bench.synthetic_map import room_flight
 from dronehold.vision import vo
 
 REPO = Path(__file__).resolve().parent.parent

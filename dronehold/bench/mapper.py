@@ -70,7 +70,7 @@ def room_costs(sizes=(5, 10, 20), seed: int = 0) -> dict:
     from dronehold.config import Settings
     from dronehold.mapper.mapper import MapMaker
     from dronehold.mapper.stage import MapperStage
-    from dronehold.mapper.synthetic import hover_pose
+    from dronehold.bench.synthetic_map import hover_pose
     from dronehold.sim.render import Renderer
     from dronehold.sim.scene import Scene
 
