@@ -15,7 +15,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "mapper": ("dronehold.bench.mapper", "keyframe insertion CPU ms by step at 5/10/20 keyframes; longest global-BA tick"),
     "hold": ("dronehold.bench.hold", "the seed's experiment: hold, push, deviation after 20 s, vs baselines"),
     "sim": ("dronehold.bench.sim", "simulator render/encode ms per frame and CPU at 30 fps"),
-    "recorder": ("dronehold.recorder.bench", "recording overhead and lockstep replay speed"),
+    "recorder": ("dronehold.bench.recorder", "recording overhead and lockstep replay speed"),
     "tui": ("dronehold.tui.bench", "TUI frames drawn per second under a 10 Hz telemetry feed"),
     "link": ("dronehold.link.bench", "link cost per navdata packet and per video frame at real rates"),
 }
