@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import asyncio
 
-from dronehold.tui import bench
+from dronehold.bench import tui as bench
 
 
 def test_bench_prints_frame_rate(capsys):

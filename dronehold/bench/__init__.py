@@ -16,7 +16,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "hold": ("dronehold.bench.hold", "the seed's experiment: hold, push, deviation after 20 s, vs baselines"),
     "sim": ("dronehold.bench.sim", "simulator render/encode ms per frame and CPU at 30 fps"),
     "recorder": ("dronehold.bench.recorder", "recording overhead and lockstep replay speed"),
-    "tui": ("dronehold.tui.bench", "TUI frames drawn per second under a 10 Hz telemetry feed"),
+    "tui": ("dronehold.bench.tui", "TUI frames drawn per second under a 10 Hz telemetry feed"),
     "link": ("dronehold.link.bench", "link cost per navdata packet and per video frame at real rates"),
 }
 

@@ -1,5 +1,5 @@
 """An in-memory stand-in for `dronehold.client.AsyncClient` and fixed telemetry,
-for the TUI's tests, its frame-rate benchmark (`python3 -m dronehold.tui.bench`)
+for the TUI's tests, its frame-rate benchmark (`python3 -m dronehold.bench.tui`)
 and trying the TUI without a daemon (`dronehold tui --fake`).
 
 `FakeClient` has the AsyncClient's methods: `request` records every request

@@ -1,4 +1,4 @@
-"""`python3 -m dronehold.tui.bench`: does the TUI keep up with 10 Hz telemetry?
+"""`python3 -m dronehold.bench.tui`: does the TUI keep up with 10 Hz telemetry?
 
 Runs the real OperatorApp headless against the in-memory FakeClient fed with
 `sample_telemetry` at a given rate (10 Hz = the daemon's default
@@ -80,7 +80,7 @@ def pane_costs(repeat: int = 50) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python3 -m dronehold.tui.bench", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python3 -m dronehold.bench.tui", description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--rates", type=float, nargs="+", default=[10.0, 30.0, 60.0])
     ap.add_argument("--size", default="160x48", help="terminal size COLSxROWS")
