@@ -17,7 +17,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "sim": ("dronehold.bench.sim", "simulator render/encode ms per frame and CPU at 30 fps"),
     "recorder": ("dronehold.bench.recorder", "recording overhead and lockstep replay speed"),
     "tui": ("dronehold.bench.tui", "TUI frames drawn per second under a 10 Hz telemetry feed"),
-    "link": ("dronehold.link.bench", "link cost per navdata packet and per video frame at real rates"),
+    "link": ("dronehold.bench.link", "link cost per navdata packet and per video frame at real rates"),
 }
 
 

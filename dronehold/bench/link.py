@@ -1,7 +1,7 @@
 """Link benchmark: what the protocol codecs and the link cost per packet/frame
 on this machine. Prints figures (no assertions).
 
-    python3 -m dronehold.link.bench [--shared DIR]
+    python3 -m dronehold.bench.link [--shared DIR]
 
 Measures navdata parsing (demo and the real full-mode packet), LinkCore's
 per-packet cost at 200 Hz full mode, AT encoding of one send slot, PaVE framing
@@ -39,7 +39,7 @@ def _with_seq(packet: bytes, seq: int) -> bytes:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python3 -m dronehold.link.bench", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python3 -m dronehold.bench.link", description=__doc__.split("\n")[0])
     ap.add_argument("--shared", type=Path, default=Path(__file__).resolve().parents[2].parent / "shared",
                     help="folder holding data/ardrone2 (default ../shared)")
     args = ap.parse_args(sys.argv[1:] if argv is None else argv)
