@@ -2,7 +2,7 @@
 
 Renders a hover sequence (640x360, the simulator's `room` scene, small random
 motion like a holding drone) and tracks it against maps built from the known
-geometry (`tracker.known_map`): ~1000 points in view, then the same view with
+geometry (`bench.known_map`): ~1000 points in view, then the same view with
 5k and 20k map points in total (extra keyframes looking elsewhere in the room)
 to show the visible-set index keeps the cost flat, plus the 20k map with the
 index switched off (every point projected) for contrast, the 1k map with the

@@ -26,7 +26,7 @@ changes), every level's FAST corners are sorted by one (level, row, x) key, all
 SSD in one pass, the best per point is kept under `max_ssd_per_pixel`, and all
 of those are refined to sub-pixel accuracy in one call on the pyramid's atlas
 image (per-level numpy calls used to be most of the cost). Called by
-`tracker.stage.TrackerStage` and by `tracker.bench`; talks to nothing else.
+`tracker.stage.TrackerStage` and by `bench.tracker`; talks to nothing else.
 """
 
 from __future__ import annotations
