@@ -12,7 +12,7 @@ import zmq
 from dronehold import config, messages
 from dronehold.client import Client
 from dronehold.messages import Command, Navdata, OperatorRequest
-from dronehold.runtime import bus, paths
+from dronehold.transport import bus, paths
 from dronehold.runtime.process import LatencyMeter, LinkRunner, StageSpec
 from dronehold.runtime.supervisor import Supervisor
 

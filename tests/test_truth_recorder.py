@@ -15,7 +15,7 @@ from dronehold.config import Settings
 from dronehold.errors import ConfigError
 from dronehold.recorder.mcapfile import read_messages
 from dronehold.recorder.stage import RecorderStage
-from dronehold.runtime import bus as busmod
+from dronehold.transport import bus as busmod
 from dronehold.runtime.daemon import stage_specs
 from dronehold.runtime.process import STAGE_CLASSES, StageRunner
 from dronehold.stage import load_class

@@ -18,7 +18,7 @@ import zmq
 
 from dronehold import config
 from dronehold.messages import Frame, State
-from dronehold.runtime import bus, paths
+from dronehold.transport import bus, paths
 from dronehold.runtime.supervisor import _Proxy
 
 

@@ -57,7 +57,7 @@ from dronehold.link.latency import LatencyMeter
 from dronehold.messages import decode as decode_message
 from dronehold.messages import (Command, Event, Heartbeat, Keyframe, LinkBytes, MapUpdate, Message, Navdata,
                                 OperatorRequest, PredictedState, State, VisualPose)
-from dronehold.runtime import bus as busmod
+from dronehold.transport import bus as busmod
 from dronehold.stage import load_class
 
 log = logging.getLogger(__name__)

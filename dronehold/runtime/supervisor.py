@@ -42,7 +42,7 @@ from dronehold.api.server import bind, secure_server, stop_authenticator
 from dronehold.config import Settings
 from dronehold.errors import ConfigError, DroneholdError, MessageError
 from dronehold.messages import Event, Heartbeat, Navdata, OperatorRequest
-from dronehold.runtime import bus as busmod
+from dronehold.transport import bus as busmod
 from dronehold.runtime import paths
 from dronehold.runtime.notify import Notifier
 from dronehold.runtime.process import StageSpec, run_stage
