@@ -39,7 +39,7 @@ from dronehold import config, messages
 from dronehold.api import keys as curve_keys
 from dronehold.errors import ConfigError, DroneholdError, MessageError
 from dronehold.messages import Event, OperatorReply, OperatorRequest, Telemetry
-from dronehold.runtime import paths
+from dronehold.transport import endpoints as paths
 
 
 class _Base:

@@ -28,7 +28,7 @@ from dronehold.api import keys as curve_keys
 from dronehold.config import Settings
 from dronehold.errors import ConfigError, DroneholdError, MessageError
 from dronehold.messages import Event, Message, OperatorReply, OperatorRequest, Telemetry
-from dronehold.runtime import paths
+from dronehold.transport import endpoints as paths
 from dronehold.runtime.process import MAX_BATCH, StageRunner
 
 log = logging.getLogger(__name__)

@@ -27,7 +27,7 @@ from dronehold import messages as m
 from dronehold.config import Settings
 from dronehold.errors import ConfigError, DroneholdError
 from dronehold.recorder.mcapfile import RecordingWriter, recording_path, rotate
-from dronehold.runtime.paths import check_local_endpoint
+from dronehold.transport.endpoints import check_local_endpoint
 from dronehold.stage import Stage
 
 log = logging.getLogger(__name__)

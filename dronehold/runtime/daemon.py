@@ -25,7 +25,7 @@ import tomllib
 
 from dronehold import config
 from dronehold.errors import ConfigError
-from dronehold.runtime import paths
+from dronehold.transport import endpoints as paths
 from dronehold.runtime.process import STAGE_CLASSES, StageSpec, run_stage
 
 log = logging.getLogger(__name__)

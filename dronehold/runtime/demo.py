@@ -42,7 +42,7 @@ from dronehold import config, messages
 from dronehold.client import Client
 from dronehold.errors import DroneholdError, MessageError
 from dronehold.messages import Event, Telemetry
-from dronehold.runtime import paths
+from dronehold.transport import endpoints as paths
 
 FLYING = ("flying", "hovering", "goto_fix")
 

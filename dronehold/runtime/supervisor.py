@@ -43,7 +43,7 @@ from dronehold.config import Settings
 from dronehold.errors import ConfigError, DroneholdError, MessageError
 from dronehold.messages import Event, Heartbeat, Navdata, OperatorRequest
 from dronehold.transport import bus as busmod
-from dronehold.runtime import paths
+from dronehold.transport import endpoints as paths
 from dronehold.runtime.notify import Notifier
 from dronehold.runtime.process import StageSpec, run_stage
 

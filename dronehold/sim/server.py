@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 
 from dronehold import messages
 from dronehold.errors import DroneholdError
-from dronehold.runtime.paths import check_local_endpoint
+from dronehold.transport.endpoints import check_local_endpoint
 from dronehold.sim.core import DT_S, SimDrone
 
 log = logging.getLogger(__name__)

@@ -397,7 +397,7 @@ def _run(args: argparse.Namespace, settings: config.Settings, choice: StartChoic
                           start=choice, interactive=interactive, log_file=log_file)
     else:
         from dronehold.client import AsyncClient
-        from dronehold.runtime import paths
+        from dronehold.transport import endpoints as paths
 
         def factory() -> Any:
             return AsyncClient(api_endpoint=args.connect, telemetry_endpoint=args.telemetry,
