@@ -29,7 +29,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("dronehold.bench", "benchmarks: ekf, tracker, hold, sim, recorder, tui, link"),
     "vo": ("dronehold.vision.vo", "run tracker + mapper offline on an image folder, write a TUM trajectory"),
     "calibrate": ("dronehold.calibrate", "chessboard calibration of the front camera"),
-    "keys": ("dronehold.api.keys", "generate CURVE key pairs for network endpoints"),
+    "keys": ("dronehold.transport.curve", "generate CURVE key pairs for network endpoints"),
 }
 
 

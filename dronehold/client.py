@@ -36,7 +36,7 @@ import zmq
 import zmq.asyncio
 
 from dronehold import config, messages
-from dronehold.api import keys as curve_keys
+from dronehold.transport import curve as curve_keys
 from dronehold.errors import ConfigError, DroneholdError, MessageError
 from dronehold.messages import Event, OperatorReply, OperatorRequest, Telemetry
 from dronehold.transport import endpoints as paths

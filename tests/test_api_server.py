@@ -15,7 +15,7 @@ import pytest
 import zmq
 
 from dronehold import config, messages
-from dronehold.api import keys
+from dronehold.transport import curve as keys
 from dronehold.client import Client
 from dronehold.errors import ConfigError, DroneholdError
 from dronehold.messages import OperatorReply

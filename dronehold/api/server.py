@@ -24,7 +24,7 @@ import time
 import zmq
 
 from dronehold import messages
-from dronehold.api import keys as curve_keys
+from dronehold.transport import curve as curve_keys
 from dronehold.config import Settings
 from dronehold.errors import ConfigError, DroneholdError, MessageError
 from dronehold.messages import Event, Message, OperatorReply, OperatorRequest, Telemetry

@@ -131,7 +131,7 @@ def check_free(endpoint: str, key: str) -> None:
 
 def check_security(settings: Settings, eps: dict[str, str]) -> None:
     """Every network endpoint needs CURVE keys; present keys must load."""
-    from dronehold.api import keys as curve_keys
+    from dronehold.transport import curve as curve_keys
     keys_dir = settings.runtime.curve_keys_dir
     for key, ep in eps.items():
         if ep.startswith("tcp://") and not keys_dir and not paths.is_loopback(ep):

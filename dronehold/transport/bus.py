@@ -83,7 +83,7 @@ class BusSockets:
         sock = ctx.socket(kind)
         sock.setsockopt(zmq.LINGER, 0)
         if self._curve_dir:
-            from dronehold.api.keys import apply_client   # only tcp buses need keys
+            from dronehold.transport.curve import apply_client   # only tcp buses need keys
             apply_client(sock, self._curve_dir)
         return sock
 
