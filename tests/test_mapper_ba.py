@@ -5,7 +5,7 @@ import pytest
 
 from dronehold.errors import DroneholdError
 from dronehold.mapper.align import umeyama_sim3
-from dronehold.mapper.ba import BAProblem, BundleAdjuster
+from dronehold.vision.ba import BAProblem, BundleAdjuster
 from dronehold.bench.synthetic_map import ba_problem
 
 

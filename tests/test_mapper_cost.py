@@ -13,7 +13,7 @@ from dronehold.errors import DroneholdError
 from dronehold.geometry import invert
 from dronehold.mapper import mapper as mapper_module
 from dronehold.mapper.associate import _window_search
-from dronehold.mapper.ba import SOLVE_FLOPS_PER_UNIT, BundleAdjuster
+from dronehold.vision.ba import SOLVE_FLOPS_PER_UNIT, BundleAdjuster
 from dronehold.mapper.stage import MapperStage
 from dronehold.bench.synthetic_map import ba_problem, hover_pose
 

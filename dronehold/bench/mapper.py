@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from dronehold.geometry import invert, se3_exp
-from dronehold.mapper.ba import BAProblem, BundleAdjuster
+from dronehold.vision.ba import BAProblem, BundleAdjuster
 
 NEXT_KEYFRAMES = 3            # insertions measured per map size
 REFINE_TICKS_PER_KEYFRAME = 2

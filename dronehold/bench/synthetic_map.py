@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dronehold.geometry import T_world_from_cam, invert, se3_exp
-from dronehold.mapper.ba import BAProblem
+from dronehold.vision.ba import BAProblem
 
 
 @dataclass

@@ -29,7 +29,7 @@ from dronehold.config import Settings
 from dronehold.errors import DroneholdError
 from dronehold.geometry import invert
 from dronehold.mapper.associate import AssociationParams, Found, find_points
-from dronehold.mapper.ba import BAProblem, BAResult, BundleAdjuster
+from dronehold.vision.ba import BAProblem, BAResult, BundleAdjuster
 from dronehold.mapper.epipolar import EpipolarParams, depth_range, search_new_points
 from dronehold.mapper.map import Map, MapKeyframe
 from dronehold.mapper.twoview import TwoViewParams, initialise_two_view

@@ -122,7 +122,7 @@ def _refine(T21: np.ndarray, X1: np.ndarray, xy1: np.ndarray, xy2: np.ndarray, i
     """Two-view bundle adjustment of the RANSAC pose on its inliers (camera 1 fixed),
     rescaled to the baseline: the 5-point minimal solution is noisy for small
     baselines (rotation and sideways translation trade off)."""
-    from dronehold.mapper.ba import BAProblem, BundleAdjuster
+    from dronehold.vision.ba import BAProblem, BundleAdjuster
 
     ok = inl & np.isfinite(X1).all(axis=1) & (X1[:, 2] > 0)
     n = int(ok.sum())
