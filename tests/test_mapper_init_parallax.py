@@ -13,7 +13,7 @@ import pytest
 from dronehold import config, geometry
 from dronehold.camera import camera_from_settings_or_file
 from dronehold.geometry import rot_x, rot_y
-from dronehold.mapper.twoview import InitError, initialise_two_view, views_parallax_deg
+from dronehold.vision.twoview import InitError, initialise_two_view, views_parallax_deg
 from dronehold.messages import Frame, Keyframe, OperatorRequest
 from dronehold.tracker.stage import AUTO_INIT_PARALLAX_PX, INIT_REQUEST_MIN_DEG, TrackerStage
 
@@ -232,7 +232,7 @@ def test_the_init_gate_judges_the_motion_with_the_same_attitude_prior(cam):
     """views_parallax_deg (the tracker's gate) takes the same prior: on the gusty pair's FAST-corner
     matches the look-alike reads ~0.3 deg, the prior's motion > 1 deg (the mapper's own answer)."""
     from dronehold.mapper.mapper import MapMaker, spread_corners
-    from dronehold.mapper.twoview import klt_matches
+    from dronehold.vision.twoview import klt_matches
 
     (im1, im2), _, _, R21_ekf = _gusty_room_pair()
     maker = MapMaker(cam, config.Settings())

@@ -9,7 +9,7 @@ from dronehold.camera import Camera
 from dronehold.config import Settings
 from dronehold.geometry import invert, so3_exp, so3_log
 from dronehold.bench.synthetic_map import hover_pose
-from dronehold.mapper.twoview import InitError, initialise_two_view
+from dronehold.vision.twoview import InitError, initialise_two_view
 
 CAM = Camera.from_settings(Settings().camera)
 REPO = Path(__file__).resolve().parent.parent

@@ -23,7 +23,7 @@ import numpy as np
 
 from dronehold.camera import Camera
 from dronehold.mapper.map import MapKeyframe
-from dronehold.mapper.twoview import parallax_deg, triangulate
+from dronehold.vision.twoview import parallax_deg, triangulate
 from dronehold.vision.patch import PATCH_SIZE, extract_patches, refine_subpixel, warp_patches, zmssd
 from dronehold.vision.pyramid import from_level, to_level
 

@@ -32,7 +32,7 @@ from dronehold.mapper.associate import AssociationParams, Found, find_points
 from dronehold.vision.ba import BAProblem, BAResult, BundleAdjuster
 from dronehold.mapper.epipolar import EpipolarParams, depth_range, search_new_points
 from dronehold.mapper.map import Map, MapKeyframe
-from dronehold.mapper.twoview import TwoViewParams, initialise_two_view
+from dronehold.vision.twoview import TwoViewParams, initialise_two_view
 from dronehold.vision.pyramid import shi_tomasi_scores
 
 # a point needs this many observations to stay in the map

@@ -48,7 +48,7 @@ from dronehold.errors import DroneholdError
 from dronehold.frames import WorldFromMap, camera_pose_of
 from dronehold.mapper.mapfile import load_map, save_map
 from dronehold.mapper.mapper import Delta, MapMaker
-from dronehold.mapper.twoview import InitError
+from dronehold.vision.twoview import InitError
 from dronehold.messages import Event, Keyframe, MapUpdate, Message, OperatorRequest, State
 from dronehold.stage import Stage
 from dronehold.vision.pyramid import as_gray_image

@@ -44,7 +44,7 @@ from dronehold.config import Settings
 from dronehold.errors import DroneholdError, MessageError
 from dronehold.frames import camera_pose_of
 from dronehold.geometry import T_world_from_cam, invert, wrap_deg
-from dronehold.mapper.twoview import TwoViewParams, views_parallax_deg
+from dronehold.vision.twoview import TwoViewParams, views_parallax_deg
 from dronehold.messages import Event, Frame, Keyframe, MapUpdate, Message, OperatorRequest, State, VisualPose
 from dronehold.stage import Stage
 from dronehold.tracker.replica import MapReplica
