@@ -1,6 +1,5 @@
 """The api process's sockets: the operator ROUTER, the telemetry PUB and the
-direct emergency PUSH to the link process; plus bind/CURVE helpers the
-supervisor also uses for the bus.
+direct emergency PUSH to the link process.
 
 `ApiRunner` (started by the supervisor through `dronehold.runtime.process`)
 wraps `ApiStage`: a request arrives on the ROUTER as [identity, one frame],
@@ -24,57 +23,14 @@ import time
 import zmq
 
 from dronehold import messages
-from dronehold.transport import curve as curve_keys
 from dronehold.config import Settings
 from dronehold.errors import ConfigError, DroneholdError, MessageError
 from dronehold.messages import Event, Message, OperatorReply, OperatorRequest, Telemetry
-from dronehold.transport import endpoints as paths
+from dronehold.transport.curve import secure_server, stop_authenticator
+from dronehold.transport.endpoints import bind
 from dronehold.runtime.process import MAX_BATCH, StageRunner
 
 log = logging.getLogger(__name__)
-
-_AUTHENTICATORS: dict[int, object] = {}
-
-
-def secure_server(ctx: zmq.Context, sock: zmq.Socket, endpoint: str, keys_dir: str, key: str) -> bool:
-    """Make `sock` a CURVE server when `endpoint` is tcp and keys are configured.
-    Returns True when CURVE is on. Raises ConfigError for a network endpoint
-    without keys, or missing/unsafe key files."""
-    if not endpoint.startswith("tcp://"):
-        return False
-    if not keys_dir:
-        if paths.is_loopback(endpoint):
-            return False
-        raise ConfigError(f"{key} {endpoint} is a network endpoint: set [runtime] curve_keys_dir "
-                          f"(generate keys with `dronehold keys --dir DIR`)")
-    public, secret, authorized = curve_keys.server_keys(keys_dir)
-    if id(ctx) not in _AUTHENTICATORS:
-        from zmq.auth.thread import ThreadAuthenticator
-        auth = ThreadAuthenticator(ctx)
-        auth.start()
-        auth.configure_curve(domain="*", location=str(authorized))
-        _AUTHENTICATORS[id(ctx)] = auth
-    sock.curve_server = True
-    sock.curve_publickey = public
-    sock.curve_secretkey = secret
-    return True
-
-
-def stop_authenticator(ctx: zmq.Context) -> None:
-    auth = _AUTHENTICATORS.pop(id(ctx), None)
-    if auth is not None:
-        auth.stop()  # type: ignore[attr-defined]
-
-
-def bind(sock: zmq.Socket, endpoint: str, key: str) -> None:
-    """bind with a clear error for an address in use or a bad address."""
-    try:
-        sock.bind(endpoint)
-    except zmq.ZMQError as exc:
-        if exc.errno == zmq.EADDRINUSE:
-            raise DroneholdError(f"{key} {endpoint}: address already in use (is another daemon running?)") from None
-        raise DroneholdError(f"{key} {endpoint}: cannot bind: {exc}") from None
-
 
 class ApiRunner(StageRunner):
     def __init__(self, name: str, stage, settings: Settings, endpoints: dict[str, str],

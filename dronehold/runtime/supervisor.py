@@ -38,12 +38,13 @@ from pathlib import Path
 
 import zmq
 
-from dronehold.api.server import bind, secure_server, stop_authenticator
 from dronehold.config import Settings
 from dronehold.errors import ConfigError, DroneholdError, MessageError
 from dronehold.messages import Event, Heartbeat, Navdata, OperatorRequest
 from dronehold.transport import bus as busmod
 from dronehold.transport import endpoints as paths
+from dronehold.transport.curve import secure_server, stop_authenticator
+from dronehold.transport.endpoints import bind
 from dronehold.runtime.notify import Notifier
 from dronehold.runtime.process import StageSpec, run_stage
 

@@ -24,6 +24,7 @@ import zmq
 import zmq.auth
 
 from dronehold.errors import ConfigError
+from dronehold.transport.endpoints import is_loopback
 
 AUTHORIZED = "authorized"
 
@@ -90,6 +91,39 @@ def apply_client(sock: zmq.Socket, directory: str | os.PathLike, client_name: st
     sock.curve_publickey = public
     sock.curve_secretkey = secret
     sock.curve_serverkey = server_public
+
+
+_AUTHENTICATORS: dict[int, object] = {}
+
+
+def secure_server(ctx: zmq.Context, sock: zmq.Socket, endpoint: str, keys_dir: str, key: str) -> bool:
+    """Make `sock` a CURVE server when `endpoint` is tcp and keys are configured.
+    Returns True when CURVE is on. Raises ConfigError for a network endpoint
+    without keys, or missing/unsafe key files."""
+    if not endpoint.startswith("tcp://"):
+        return False
+    if not keys_dir:
+        if is_loopback(endpoint):
+            return False
+        raise ConfigError(f"{key} {endpoint} is a network endpoint: set [runtime] curve_keys_dir "
+                          f"(generate keys with `dronehold keys --dir DIR`)")
+    public, secret, authorized = server_keys(keys_dir)
+    if id(ctx) not in _AUTHENTICATORS:
+        from zmq.auth.thread import ThreadAuthenticator
+        auth = ThreadAuthenticator(ctx)
+        auth.start()
+        auth.configure_curve(domain="*", location=str(authorized))
+        _AUTHENTICATORS[id(ctx)] = auth
+    sock.curve_server = True
+    sock.curve_publickey = public
+    sock.curve_secretkey = secret
+    return True
+
+
+def stop_authenticator(ctx: zmq.Context) -> None:
+    auth = _AUTHENTICATORS.pop(id(ctx), None)
+    if auth is not None:
+        auth.stop()  # type: ignore[attr-defined]
 
 
 def main(argv: list[str]) -> int:

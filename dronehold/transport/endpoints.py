@@ -21,8 +21,10 @@ import os
 import re
 from pathlib import Path
 
+import zmq
+
 from dronehold.config import Settings
-from dronehold.errors import ConfigError
+from dronehold.errors import ConfigError, DroneholdError
 
 _TCP = re.compile(r"^tcp://(?P<host>\[[0-9a-fA-F:]+\]|[^:/\s]+):(?P<port>\d{1,5})$")
 
@@ -118,3 +120,13 @@ def endpoints(settings: Settings) -> dict[str, str]:
     for key, ep in out.items():
         check_endpoint(ep, f"runtime endpoint {key}")
     return out
+
+
+def bind(sock: zmq.Socket, endpoint: str, key: str) -> None:
+    """bind with a clear error for an address in use or a bad address."""
+    try:
+        sock.bind(endpoint)
+    except zmq.ZMQError as exc:
+        if exc.errno == zmq.EADDRINUSE:
+            raise DroneholdError(f"{key} {endpoint}: address already in use (is another daemon running?)") from None
+        raise DroneholdError(f"{key} {endpoint}: cannot bind: {exc}") from None
