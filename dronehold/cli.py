@@ -16,7 +16,7 @@ from dronehold.errors import DroneholdError
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     # running
     "demo": ("dronehold.runtime.demo", "start the simulated drone, the daemon and the TUI together (the first thing to run)"),
-    "daemon": ("dronehold.runtime.daemon", "run the controller daemon: link, tracker, mapper, ekf, controller, api, recorder"),
+    "daemon": ("dronehold.app.daemon", "run the controller daemon: link, tracker, mapper, ekf, controller, api, recorder"),
     "sim": ("dronehold.sim.cli", "run the simulated AR.Drone 2 on 127.0.0.1 (real ports and packet formats)"),
     "tui": ("dronehold.tui.app", "the operator's terminal UI (a client of the daemon)"),
     "teleop": ("dronehold.tui.teleop", "minimal keyboard teleop client"),
@@ -24,7 +24,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     # tools
     "config": ("dronehold.config", "validate a configuration file and print the effective settings"),
     "inspect": ("dronehold.link.inspect", "decode a navdata packet file or a PaVE video capture"),
-    "replay": ("dronehold.recorder.replay", "feed a recorded flight back into the pipeline"),
+    "replay": ("dronehold.app.replay", "feed a recorded flight back into the pipeline"),
     "log": ("dronehold.recorder.logtool", "summarise or export a recording (info, export --tum/--csv)"),
     "bench": ("dronehold.bench", "benchmarks: ekf, tracker, hold, sim, recorder, tui, link"),
     "vo": ("dronehold.vision.vo", "run tracker + mapper offline on an image folder, write a TUM trajectory"),

@@ -19,7 +19,7 @@ from dronehold.transport import curve as keys
 from dronehold.client import Client
 from dronehold.errors import ConfigError, DroneholdError
 from dronehold.messages import OperatorReply
-from dronehold.runtime.process import StageSpec
+from dronehold.app.daemon import spec_for
 from dronehold.runtime.supervisor import Supervisor
 
 
@@ -33,7 +33,7 @@ def free_port() -> int:
 def api_daemon(tmp_path_factory):
     d = tmp_path_factory.mktemp("rt")
     settings = config.Settings().replace(runtime={"runtime_dir": str(d), "heartbeat_s": 0.1})
-    sup = Supervisor(settings, [StageSpec.for_name("api")])
+    sup = Supervisor(settings, [spec_for("api")])
     sup.start()
     assert sup.wait_running(20)
     yield sup, settings
@@ -95,7 +95,7 @@ def test_curve_endpoint_admits_only_the_authorised_client(tmp_path):
     api, tel = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     settings = config.Settings().replace(runtime={"runtime_dir": str(tmp_path / "rt"), "api_endpoint": api,
                                                   "telemetry_endpoint": tel, "curve_keys_dir": str(keydir)})
-    sup = Supervisor(settings, [StageSpec.for_name("api")])
+    sup = Supervisor(settings, [spec_for("api")])
     sup.start()
     try:
         assert sup.wait_running(20)
@@ -124,7 +124,7 @@ def test_startup_errors_are_clear(tmp_path):
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         ep = f"tcp://127.0.0.1:{taken.getsockname()[1]}"
-        sup = Supervisor(config.Settings().replace(runtime={**rt, "api_endpoint": ep}), [StageSpec.for_name("api")])
+        sup = Supervisor(config.Settings().replace(runtime={**rt, "api_endpoint": ep}), [spec_for("api")])
         with pytest.raises(DroneholdError, match="address already in use"):
             sup.start()
     bus_taken = socket.socket()

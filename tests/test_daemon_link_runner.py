@@ -12,8 +12,10 @@ import zmq
 from dronehold import config, messages
 from dronehold.client import Client
 from dronehold.messages import Command, Navdata, OperatorRequest
-from dronehold.transport import bus, paths
-from dronehold.runtime.process import LatencyMeter, LinkRunner, StageSpec
+from dronehold.transport import bus
+from dronehold.transport import endpoints as paths
+from dronehold.app.daemon import spec_for
+from dronehold.runtime.process import LatencyMeter, LinkRunner
 from dronehold.runtime.supervisor import Supervisor
 
 
@@ -44,7 +46,7 @@ class FakeCore:
 
 def test_emergency_reaches_the_link_socket_directly(tmp_path):
     settings = config.Settings().replace(runtime={"runtime_dir": str(tmp_path), "heartbeat_s": 0.1})
-    sup = Supervisor(settings, [StageSpec.for_name("api")])
+    sup = Supervisor(settings, [spec_for("api")])
     sup.start()
     ctx = zmq.Context()
     try:

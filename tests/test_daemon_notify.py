@@ -10,7 +10,7 @@ import time
 
 from dronehold import config
 from dronehold.runtime.notify import Notifier
-from dronehold.runtime.process import StageSpec
+from dronehold.app.daemon import spec_for
 from dronehold.runtime.supervisor import Supervisor
 
 
@@ -42,7 +42,7 @@ def test_supervisor_talks_to_systemd(tmp_path):
     sock.settimeout(0.0)
     notifier = Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "200000", "WATCHDOG_PID": str(os.getpid())})
     settings = config.Settings().replace(runtime={"runtime_dir": str(tmp_path / "rt"), "heartbeat_s": 0.1})
-    sup = Supervisor(settings, [StageSpec.for_name("api")], notifier=notifier)
+    sup = Supervisor(settings, [spec_for("api")], notifier=notifier)
     sup.start()
     try:
         got = []

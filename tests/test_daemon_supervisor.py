@@ -17,6 +17,7 @@ from dronehold import config
 from dronehold.client import Client
 from dronehold.errors import DroneholdError
 from dronehold.messages import Event, OperatorRequest
+from dronehold.app.daemon import spec_for
 from dronehold.runtime.process import StageSpec
 from dronehold.runtime.supervisor import Supervisor
 from dronehold.stage import Stage
@@ -77,7 +78,7 @@ def daemon(tmp_path_factory):
     d = tmp_path_factory.mktemp("rt")
     settings = config.Settings().replace(runtime={"runtime_dir": str(d), "heartbeat_s": 0.1, "restart_backoff_s": 0.2,
                                                   "restart_backoff_max_s": 1.0, "stage_hung_s": 3.0})
-    r = Running(settings, [StageSpec.for_name("api"), StageSpec("pinger", "test_daemon_supervisor:PingStage")])
+    r = Running(settings, [spec_for("api"), StageSpec("pinger", "test_daemon_supervisor:PingStage")])
     assert r.wait(lambda t: all(s["state"] == "running" for s in t.values())), r.table()
     client = Client(settings=settings)
     yield r, client, settings
@@ -155,18 +156,18 @@ def test_dead_or_hung_stage_is_restarted(daemon, how):
 def test_second_daemon_on_the_same_runtime_dir_is_refused(daemon):
     _, _, settings = daemon
     with pytest.raises(DroneholdError, match="another dronehold daemon"):
-        Supervisor(settings, [StageSpec.for_name("api")]).start()
+        Supervisor(settings, [spec_for("api")]).start()
 
 
 def test_shutdown_stops_every_process(tmp_path):
     settings = config.Settings().replace(runtime={"runtime_dir": str(tmp_path), "heartbeat_s": 0.1})
-    sup = Supervisor(settings, [StageSpec.for_name("api"), StageSpec("pinger", "test_daemon_supervisor:PingStage")])
+    sup = Supervisor(settings, [spec_for("api"), StageSpec("pinger", "test_daemon_supervisor:PingStage")])
     sup.start()
     assert sup.wait_running(20)
     procs = [c.process for c in sup.children.values()]
     sup.shutdown()
     assert all(p.exitcode is not None for p in procs)
     assert all(c.state == "stopped" for c in sup.children.values())
-    again = Supervisor(settings, [StageSpec.for_name("api")])    # the lock was released
+    again = Supervisor(settings, [spec_for("api")])    # the lock was released
     again.start()
     again.shutdown()

@@ -16,8 +16,8 @@ from dronehold.errors import ConfigError
 from dronehold.recorder.mcapfile import read_messages
 from dronehold.recorder.stage import RecorderStage
 from dronehold.transport import bus as busmod
-from dronehold.runtime.daemon import stage_specs
-from dronehold.runtime.process import STAGE_CLASSES, StageRunner
+from dronehold.app.daemon import STAGES, stage_specs
+from dronehold.runtime.process import StageRunner
 from dronehold.stage import load_class
 
 
@@ -31,7 +31,7 @@ def _proxy(ctx, xsub, xpub) -> None:
 
 
 def test_no_pipeline_stage_consumes_truth():
-    for name, target in STAGE_CLASSES.items():
+    for name, (target, _runner) in STAGES.items():
         if name == "recorder":
             continue
         cls = load_class(target)

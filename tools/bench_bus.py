@@ -18,7 +18,8 @@ import zmq
 
 from dronehold import config
 from dronehold.messages import Frame, State
-from dronehold.transport import bus, paths
+from dronehold.transport import bus
+from dronehold.transport import endpoints as paths
 from dronehold.runtime.supervisor import _Proxy
 
 

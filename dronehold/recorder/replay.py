@@ -10,15 +10,13 @@ datagrams the pipeline sends now so they can be compared with the recorded ones.
 poll, submit, stats) and paces the same bytes through a LinkCore in real time ×
 slowdown, for the process runtime.
 
-`dronehold replay FILE [--slowdown N | --fast]`: --fast runs the lockstep
-runtime as fast as possible and compares the commands computed now with the
-recorded ones; otherwise the daemon runs with the replay link at real time ×
-`[application] slowdown_times` (or --slowdown).
+`replay_lockstep` runs the lockstep runtime on a ReplaySource as fast as possible
+and compares the commands computed now with the recorded ones; the command
+(`dronehold replay`) is `dronehold.app.replay`.
 """
 
 from __future__ import annotations
 
-import argparse
 import bisect
 import logging
 import sys
@@ -29,8 +27,8 @@ from pathlib import Path
 
 from dronehold import config
 from dronehold import messages as m
-from dronehold.recorder.report import print_mapping
 from dronehold.recorder.mcapfile import RecordingError, read_messages
+from dronehold.runtime.process import LinkRunner, StageSpec
 
 log = logging.getLogger(__name__)
 
@@ -223,6 +221,14 @@ class ReplayLinkIO:
         return s
 
 
+class ReplayLinkRunner(LinkRunner):
+    """The link process of `dronehold daemon --replay`: a recording instead of the drone."""
+
+    @staticmethod
+    def make_io(spec: StageSpec, settings: config.Settings, core) -> ReplayLinkIO:
+        return ReplayLinkIO(settings, core, spec.replay_file, spec.replay_slowdown or None)
+
+
 def _progress(frac: float, width: int = 40) -> str:
     n = int(frac * width)
     return "[" + "#" * n + "." * (width - n) + f"] {frac * 100:5.1f}%"
@@ -275,23 +281,3 @@ def replay_lockstep(path: str | Path, settings: config.Settings, show_progress: 
         "cpu_ms_per_frame": {k: round(v.get("cpu_ms_per_frame", 0.0), 2) for k, v in compute.items()},
         "_computed": computed,
     }
-
-
-def main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="dronehold replay", description="Feed a recorded flight back into the pipeline.")
-    ap.add_argument("file", help="an MCAP recording")
-    g = ap.add_mutually_exclusive_group()
-    g.add_argument("--fast", action="store_true", help="lockstep, as fast as possible (deterministic)")
-    g.add_argument("--slowdown", type=float, default=None, help="real time x N (default [application] slowdown_times)")
-    ap.add_argument("--config", default=None)
-    ap.add_argument("--json", action="store_true")
-    args = ap.parse_args(argv)
-    settings = config.load(args.config)
-    if args.fast:
-        result = replay_lockstep(args.file, settings, show_progress=not args.json)
-        result.pop("_computed")
-        print_mapping(result, args.json)
-        return 0
-    from dronehold.runtime.daemon import main as daemon_main
-    extra = ["--replay", str(args.file)] + (["--slowdown", str(args.slowdown)] if args.slowdown else [])
-    return daemon_main((["--config", args.config] if args.config else []) + extra)

@@ -62,17 +62,6 @@ from dronehold.stage import load_class
 
 log = logging.getLogger(__name__)
 
-# stage name -> "module:Class". The link is LinkCore + LinkIO (LinkRunner).
-STAGE_CLASSES: dict[str, str] = {
-    "link": "dronehold.link.core:LinkCore",
-    "tracker": "dronehold.tracker.stage:TrackerStage",
-    "mapper": "dronehold.mapper.stage:MapperStage",
-    "ekf": "dronehold.ekf.stage:EkfStage",
-    "controller": "dronehold.controller.stage:ControllerStage",
-    "api": "dronehold.api.stage:ApiStage",
-    "recorder": "dronehold.recorder.stage:RecorderStage",
-}
-
 # types only one stage publishes: a seq gap on them is a loss on the bus
 SINGLE_PUBLISHER = (Navdata, Command, State, PredictedState, VisualPose, Keyframe, MapUpdate, LinkBytes)
 MAX_BATCH = 500          # messages drained from one socket before ticks/heartbeats get a turn
@@ -80,16 +69,13 @@ MAX_BATCH = 500          # messages drained from one socket before ticks/heartbe
 
 @dataclass(frozen=True)
 class StageSpec:
+    """What one stage process runs. The composition (which stages form the daemon)
+    is the caller's (`dronehold.app.daemon`); the runtime only builds what it names."""
     name: str
-    target: str                  # "module:Class"
-    runner: str = "stage"        # "stage" | "link" | "api"
+    target: str                  # "module:Class" of the stage (the link: its core)
+    runner: str = "dronehold.runtime.process:StageRunner"   # "module:Class" whose build(spec, ...) makes the runner
     replay_file: str = ""        # link only: feed this recording instead of talking to a drone
     replay_slowdown: float = 0.0  # with replay_file: real time x this (0 = [application] slowdown_times)
-
-    @classmethod
-    def for_name(cls, name: str, target: str | None = None) -> "StageSpec":
-        runner = "link" if name == "link" else "api" if name == "api" else "stage"
-        return cls(name, target or STAGE_CLASSES[name], runner)
 
 
 class _Stop:
@@ -104,6 +90,10 @@ class _Stop:
 
 
 class StageRunner:
+    @classmethod
+    def build(cls, spec: "StageSpec", settings: Settings, endpoints: dict[str, str]) -> "StageRunner":
+        return cls(spec.name, load_class(spec.target)(settings), settings, endpoints)
+
     def __init__(self, name: str, stage: Any, settings: Settings, endpoints: dict[str, str],
                  ctx: zmq.Context | None = None, inputs: tuple | None = None, latest_only: tuple | None = None) -> None:
         self.name = name
@@ -297,6 +287,19 @@ class LinkRunner(StageRunner):
     LINK_INPUTS = (Command, OperatorRequest)
     POLL_S = 0.004     # LinkIO.poll slice: bounds how long a bus command waits
 
+    @classmethod
+    def build(cls, spec: "StageSpec", settings: Settings, endpoints: dict[str, str]) -> "LinkRunner":
+        core = load_class(spec.target)(settings)
+        io = cls.make_io(spec, settings, core)
+        io.start()
+        return cls(spec.name, io, core, settings, endpoints)
+
+    @staticmethod
+    def make_io(spec: "StageSpec", settings: Settings, core: Any) -> Any:
+        """The drone's sockets; a replay runner feeds a recording instead."""
+        from dronehold.link.io import LinkIO
+        return LinkIO(settings, core)
+
     def __init__(self, name: str, io: Any, core: Any, settings: Settings, endpoints: dict[str, str],
                  ctx: zmq.Context | None = None) -> None:
         self.io = io
@@ -375,21 +378,7 @@ def _setup_logging(name: str) -> None:
 
 
 def build_runner(spec: StageSpec, settings: Settings, endpoints: dict[str, str]) -> StageRunner:
-    if spec.runner == "link":
-        core = load_class(spec.target)(settings)
-        if spec.replay_file:
-            from dronehold.recorder.replay import ReplayLinkIO
-            io = ReplayLinkIO(settings, core, spec.replay_file, spec.replay_slowdown or None)
-        else:
-            from dronehold.link.io import LinkIO
-            io = LinkIO(settings, core)
-        io.start()
-        return LinkRunner(spec.name, io, core, settings, endpoints)
-    stage = load_class(spec.target)(settings)
-    if spec.runner == "api":
-        from dronehold.api.server import ApiRunner
-        return ApiRunner(spec.name, stage, settings, endpoints)
-    return StageRunner(spec.name, stage, settings, endpoints)
+    return load_class(spec.runner).build(spec, settings, endpoints)
 
 
 def run_stage(spec: StageSpec, settings: Settings, endpoints: dict[str, str]) -> None:

@@ -26,11 +26,28 @@ import tomllib
 from dronehold import config
 from dronehold.errors import ConfigError
 from dronehold.transport import endpoints as paths
-from dronehold.runtime.process import STAGE_CLASSES, StageSpec, run_stage
+from dronehold.runtime.process import StageSpec, run_stage
 
 log = logging.getLogger(__name__)
 
 ORDER = ("link", "ekf", "controller", "tracker", "mapper", "api", "recorder")
+
+# stage name -> (stage "module:Class", runner "module:Class"). The link is LinkCore + LinkIO.
+STAGES: dict[str, tuple[str, str]] = {
+    "link": ("dronehold.link.core:LinkCore", "dronehold.runtime.process:LinkRunner"),
+    "tracker": ("dronehold.tracker.stage:TrackerStage", "dronehold.runtime.process:StageRunner"),
+    "mapper": ("dronehold.mapper.stage:MapperStage", "dronehold.runtime.process:StageRunner"),
+    "ekf": ("dronehold.ekf.stage:EkfStage", "dronehold.runtime.process:StageRunner"),
+    "controller": ("dronehold.controller.stage:ControllerStage", "dronehold.runtime.process:StageRunner"),
+    "api": ("dronehold.api.stage:ApiStage", "dronehold.api.server:ApiRunner"),
+    "recorder": ("dronehold.recorder.stage:RecorderStage", "dronehold.runtime.process:StageRunner"),
+}
+REPLAY_LINK_RUNNER = "dronehold.recorder.replay:ReplayLinkRunner"
+
+
+def spec_for(name: str) -> StageSpec:
+    target, runner = STAGES[name]
+    return StageSpec(name, target, runner)
 
 
 def apply_overrides(settings: config.Settings, items: list[str]) -> config.Settings:
@@ -57,10 +74,10 @@ def apply_overrides(settings: config.Settings, items: list[str]) -> config.Setti
 
 def stage_specs(settings: config.Settings, only: list[str] | None = None) -> list[StageSpec]:
     names = list(only) if only else list(ORDER)
-    unknown = [n for n in names if n not in STAGE_CLASSES]
+    unknown = [n for n in names if n not in STAGES]
     if unknown:
         raise ConfigError(f"unknown stage {unknown[0]!r} (stages: {', '.join(ORDER)})")
-    bad_remote = [n for n in settings.runtime.remote_stages if n not in STAGE_CLASSES]
+    bad_remote = [n for n in settings.runtime.remote_stages if n not in STAGES]
     if bad_remote:
         raise ConfigError(f"runtime.remote_stages: unknown stage {bad_remote[0]!r}")
     specs = []
@@ -68,7 +85,7 @@ def stage_specs(settings: config.Settings, only: list[str] | None = None) -> lis
         if name in settings.runtime.remote_stages:
             log.info("%s runs on another host (runtime.remote_stages): not started here", name)
             continue
-        module = STAGE_CLASSES[name].partition(":")[0]
+        module = STAGES[name][0].partition(":")[0]
         if name == "recorder" and not settings.recorder.enabled:
             log.info("recorder disabled ([recorder] enabled = false)")
             continue
@@ -81,7 +98,7 @@ def stage_specs(settings: config.Settings, only: list[str] | None = None) -> lis
             from dronehold.recorder.stage import truth_endpoint
             if truth_endpoint(settings):        # a bad endpoint: one clear line now, not a restarting recorder
                 log.info("recorder: ground truth from %s", settings.recorder.truth_endpoint)
-        specs.append(StageSpec.for_name(name))
+        specs.append(spec_for(name))
     return specs
 
 
@@ -100,16 +117,17 @@ def main(argv: list[str]) -> int:
         from dronehold.recorder.replay import load_recording
         load_recording(args.replay)   # a clear error now rather than in the link process
     if args.join:
-        if args.join not in STAGE_CLASSES:
+        if args.join not in STAGES:
             raise ConfigError(f"--join: unknown stage {args.join!r}")
-        run_stage(StageSpec.for_name(args.join), settings, paths.endpoints(settings))
+        run_stage(spec_for(args.join), settings, paths.endpoints(settings))
         return 0
     from dronehold.runtime.supervisor import Supervisor
     only = [s.strip() for s in args.stages.split(",") if s.strip()] or None
     specs = stage_specs(settings, only)
     if args.replay:
-        specs = [dataclasses.replace(s, replay_file=str(args.replay), replay_slowdown=args.slowdown)
-                 if s.runner == "link" else s for s in specs]
+        specs = [dataclasses.replace(s, runner=REPLAY_LINK_RUNNER, replay_file=str(args.replay),
+                                     replay_slowdown=args.slowdown)
+                 if s.name == "link" else s for s in specs]
     sup = Supervisor(settings, specs)
     sup.install_signals()
     sup.start()
