@@ -15,7 +15,7 @@ from dronehold.errors import DroneholdError
 # name -> (module, one-line help). Keep alphabetical within groups.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     # running
-    "demo": ("dronehold.runtime.demo", "start the simulated drone, the daemon and the TUI together (the first thing to run)"),
+    "demo": ("dronehold.app.demo", "start the simulated drone, the daemon and the TUI together (the first thing to run)"),
     "daemon": ("dronehold.app.daemon", "run the controller daemon: link, tracker, mapper, ekf, controller, api, recorder"),
     "sim": ("dronehold.sim.cli", "run the simulated AR.Drone 2 on 127.0.0.1 (real ports and packet formats)"),
     "tui": ("dronehold.tui.app", "the operator's terminal UI (a client of the daemon)"),

@@ -27,7 +27,7 @@ import pytest
 from dronehold import config
 from dronehold.client import Client
 from dronehold.messages import Event
-from dronehold.runtime.demo import FLYING, DemoStack, Truth, wait_for
+from dronehold.app.demo import FLYING, DemoStack, Truth, wait_for
 
 pytestmark = pytest.mark.slow
 

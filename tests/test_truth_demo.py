@@ -16,7 +16,7 @@ from dronehold.client import Client
 from dronehold.recorder.logtool import main as log_main
 from dronehold.recorder.logtool import summarise
 from dronehold.recorder.mcapfile import read_messages
-from dronehold.runtime.demo import FLYING, DemoStack, wait_for
+from dronehold.app.demo import FLYING, DemoStack, wait_for
 
 pytestmark = pytest.mark.slow
 

@@ -10,7 +10,7 @@ import pytest
 import zmq
 
 from dronehold import messages as m
-from dronehold.runtime.demo import Truth, truth_hold_figures
+from dronehold.app.demo import Truth, truth_hold_figures
 
 
 def _tr(t: float, x: float, y: float, z: float = 1.0, seq: int = 0) -> m.Truth:

@@ -19,7 +19,7 @@ SCRIPT = Path(__file__).resolve().parent.parent / "tools" / "tui_tmux_check.sh"
 
 
 def _demo_has_headless() -> bool:
-    if importlib.util.find_spec("dronehold.runtime.demo") is None:
+    if importlib.util.find_spec("dronehold.app.demo") is None:
         return False
     out = subprocess.run([sys.executable, "-m", "dronehold", "demo", "--help"], capture_output=True, text=True,
                          timeout=60)

@@ -19,7 +19,7 @@ import sys
 from dronehold import config
 from dronehold.client import Client
 from dronehold.errors import DroneholdError
-from dronehold.runtime.demo import fly_mission
+from dronehold.app.demo import fly_mission
 
 
 def main() -> int:

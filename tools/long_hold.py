@@ -8,7 +8,7 @@ packet-arrival -> command latencies over the run.
                                [--set section.key=value ...] [--fps 30]
 
 It starts `dronehold sim` + `dronehold daemon` as `dronehold demo` does
-(`dronehold.runtime.demo.DemoStack`, ephemeral ports and a private runtime
+(`dronehold.app.demo.DemoStack`, ephemeral ports and a private runtime
 directory, so it runs next to other flights), flies `fly_mission` (take off,
 initialise the map, HOLD, land) and samples during the HOLD:
 
@@ -48,7 +48,7 @@ from dronehold import config  # noqa: E402
 from dronehold.client import Client  # noqa: E402
 from dronehold.errors import DroneholdError  # noqa: E402
 from dronehold.messages import Telemetry  # noqa: E402
-from dronehold.runtime.demo import DemoStack, Truth, fly_mission  # noqa: E402
+from dronehold.app.demo import DemoStack, Truth, fly_mission  # noqa: E402
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 LATENCY_KEYS = ("frame_to_command", "frame_to_at", "navdata_to_at")

@@ -12,7 +12,7 @@ import argparse
 from dronehold import config
 from dronehold.client import Client
 from dronehold.messages import Event
-from dronehold.runtime.demo import status_line
+from dronehold.app.demo import status_line
 
 
 def main() -> int:
