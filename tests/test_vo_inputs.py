@@ -7,7 +7,7 @@ import pytest
 from dronehold.camera import Camera, calibration_toml
 from dronehold.errors import DroneholdError
 from dronehold.geometry import so3_exp
-from dronehold.vision import vo
+from dronehold.app import vo
 
 CAM = Camera(64, 48, 50.0, 50.0, 31.5, 20.0, -0.1, 0.01, 0.001, 0.0, 0.0)
 

@@ -10,7 +10,7 @@ from dronehold.camera import Camera, calibration_toml
 from dronehold.config import Settings
 from dronehold.mapper.align import path_length, umeyama_sim3
 from dronehold.bench.synthetic_map import room_flight
-from dronehold.vision import vo
+from dronehold.app import vo
 
 REPO = Path(__file__).resolve().parent.parent
 CAM = Camera.from_settings(Settings().camera)
