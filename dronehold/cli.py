@@ -28,7 +28,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "log": ("dronehold.recorder.logtool", "summarise or export a recording (info, export --tum/--csv)"),
     "bench": ("dronehold.bench", "benchmarks: ekf, tracker, hold, sim, recorder, tui, link"),
     "vo": ("dronehold.app.vo", "run tracker + mapper offline on an image folder, write a TUM trajectory"),
-    "calibrate": ("dronehold.calibrate", "chessboard calibration of the front camera"),
+    "calibrate": ("dronehold.app.calibrate", "chessboard calibration of the front camera"),
     "keys": ("dronehold.transport.curve", "generate CURVE key pairs for network endpoints"),
 }
 

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from dronehold.calibrate import CalibrationError, main as calibrate_main
+from dronehold.app.calibrate import CalibrationError, main as calibrate_main
 from dronehold.camera import Camera, load_calibration
 from dronehold.config import CameraSettings
 from dronehold.link.video import H264Decoder
