@@ -9,7 +9,7 @@ from dronehold.config import Settings
 from dronehold.protocol import at, navdata, pave
 from dronehold.protocol.navdata import StateBits
 from dronehold.sim.core import SimDrone
-from dronehold.sim.pilot import Pilot
+from dronehold.bench.pilot import Pilot
 from dronehold.sim.scene import Scene
 
 

@@ -9,7 +9,7 @@ from dronehold.config import Settings
 from dronehold.sim import physics
 from dronehold.sim.core import SimDrone
 from dronehold.sim.physics import Actuation, Body
-from dronehold.sim.pilot import Pilot
+from dronehold.bench.pilot import Pilot
 from dronehold.sim.scene import Scene
 
 

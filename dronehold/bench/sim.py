@@ -28,7 +28,7 @@ from dronehold.config import SCENES_DIR, Settings
 from dronehold.geometry import T_world_from_cam
 from dronehold.protocol import at
 from dronehold.sim.core import SimDrone
-from dronehold.sim.pilot import Pilot
+from dronehold.bench.pilot import Pilot
 from dronehold.sim.render import Renderer
 from dronehold.sim.scene import Scene
 from dronehold.sim.video import VideoEncoder
