@@ -1,3 +1,3 @@
 """The operator side of the daemon: `stage` (ApiStage: validates operator
 requests, aggregates telemetry), `server` (the ROUTER/PUB sockets of the api
-process) and `keys` (CURVE key pairs for network endpoints)."""
+process). CURVE keys and the bind helpers are `dronehold.transport`."""

@@ -1,2 +1,4 @@
 """Runtimes that drive the stages: `lockstep` (one process, simulated time) and
-`process` (the daemon: one OS process per stage over ZeroMQ)."""
+`process` (one OS process per stage over ZeroMQ) with its `supervisor`. They
+run whatever stages they are given: which stages form the daemon is
+`dronehold.app.daemon`."""

@@ -5,5 +5,5 @@
 `pose` the robust Gauss-Newton pose optimisation with the `mestimator`,
 `relocaliser` recovers after tracking is lost, and `stage` is the pipeline
 stage around them (Frame/State/MapUpdate/OperatorRequest in, VisualPose and
-Keyframe out). `bench` measures the per-frame cost.
+Keyframe out). `dronehold.bench.tracker` measures the per-frame cost.
 """
