@@ -140,6 +140,7 @@ class _Watch:
         self.pose: VisualPose | None = None
         self.events: list[str] = []
         self.commands = 0
+        self.map_init_t: float | None = None    # the newest map's initialisation (the mapper's event)
 
     def __call__(self, msg: Any) -> None:
         if isinstance(msg, PredictedState):
@@ -152,6 +153,8 @@ class _Watch:
             self.commands += 1
             self.target = msg.target
         elif msg.TYPE == "event" and msg.kind != "gains":
+            if msg.name == "map_initialised":
+                self.map_init_t = msg.t
             self.events.append(f"{msg.t:7.2f} {msg.source}:{msg.kind}:{msg.name}{'' if msg.active else ' off'} {msg.text}")
 
 
@@ -177,10 +180,21 @@ def _goto(rt, watch: _Watch, x: float, y: float, z: float, yaw_deg: float, toler
     return _run_until(rt, rt.now + timeout_s, there)
 
 
-def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: str, seed: int,
-        push_m: float, push_dir_deg: float, duration_s: float, stages=None,
-        pre_push_s: float = PRE_PUSH_HOLD_S) -> Trace:
-    """One flight of the experiment for one variant."""
+@dataclass
+class HeldFlight:
+    """A lockstep flight brought up to HOLD by `take_off_and_hold`: what the
+    experiments that go on from there (this one, `dronehold bench scale`) fly with."""
+    rt: Any
+    drone: Any
+    watch: _Watch
+    trace: Trace
+    cpu0: float
+    t_map_init: float | None = None    # when vision first became good (the map's initialisation)
+
+
+def take_off_and_hold(settings: config.Settings, scene_file: Path, profile: Profile, variant: str, seed: int,
+                      stages=None, extra_subscriber=None) -> HeldFlight:
+    """Take off, initialise the map the seed's way, fly back, hover, press HOLD (X)."""
     from dronehold.runtime.lockstep import Lockstep
     from dronehold.sim.core import SimDrone
 
@@ -195,6 +209,8 @@ def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: 
     rt = Lockstep(vs, drone, stages)
     watch = _Watch()
     rt.subscribe(watch)
+    if extra_subscriber is not None:
+        rt.subscribe(extra_subscriber)
     ctl = rt.stage("controller").core
     trace = Trace(variant)
     if camera:
@@ -248,13 +264,22 @@ def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: 
     trace.t_hold = rt.now
     tr = rt.truth()
     trace.ref_xy = (float(tr.position_m[0]), float(tr.position_m[1]))
-    hold_target: list[float] = []
     if variant != "firmware":
         reply = rt.request("hold", on=True)
         if not reply.ok:
             raise DroneholdError(f"bench hold ({variant}): HOLD refused: {reply.error}")
     elif watch.state is not None:
-        hold_target = [watch.state.x, watch.state.y]   # firmware: where the estimate was at "X"
+        watch.target = [watch.state.x, watch.state.y]   # firmware: where the estimate was at "X"
+    return HeldFlight(rt, drone, watch, trace, cpu0, watch.map_init_t)
+
+
+def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: str, seed: int,
+        push_m: float, push_dir_deg: float, duration_s: float, stages=None,
+        pre_push_s: float = PRE_PUSH_HOLD_S) -> Trace:
+    """One flight of the experiment for one variant."""
+    f = take_off_and_hold(settings, scene_file, profile, variant, seed, stages)
+    rt, drone, watch, trace = f.rt, f.drone, f.watch, f.trace
+    hold_target = list(watch.target) if variant == "firmware" else []
     if profile.occlusion:
         drone.occlude(trace.t_hold + OCCLUSION_AT_S, trace.t_hold + OCCLUSION_AT_S + OCCLUSION_S)
     trace.t_push = trace.t_hold + pre_push_s
@@ -271,7 +296,7 @@ def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: 
         trace.vision_lost.append(watch.predicted is None or watch.predicted.vision == "lost")
         st, tg = watch.state, (watch.target or hold_target)
         trace.est_err.append(math.hypot(st.x - tg[0], st.y - tg[1]) if st is not None and tg else float("nan"))
-    trace.cpu_s = time.process_time() - cpu0
+    trace.cpu_s = time.process_time() - f.cpu0
     trace.sim_s = rt.now
     trace.compute = rt.compute_stats()
     trace.events = watch.events
