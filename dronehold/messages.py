@@ -188,8 +188,9 @@ class State(Message):
     yaw_rate_deg_s: float = 0.0
     covariance: list[float] = field(default_factory=list)   # 10x10 row-major, or empty
     vision: str = "lost"        # quality of the vision the filter is using: good | bad | lost
-    scale: float = 1.0          # metres per map unit
-    scale_confidence: float = 0.0   # 0..1
+    scale: float = 1.0          # effective metres per map unit (anchor x estimator): what vision is scaled by
+    scale_sigma: float = 0.0    # its 1-sigma uncertainty, metres per map unit
+    scale_confidence: float = 0.0   # 0..1: the estimator's probability that `scale` is within 3 %
     flying: bool = False
     battery_pct: int = 0
     source_t: float = 0.0       # time of the newest measurement folded in

@@ -1,25 +1,43 @@
-"""Metric scale of the monocular map: closed-form maximum-likelihood estimate.
+"""Metric scale of the monocular map: maximum likelihood from every metric source.
 
-The EKF stage feeds it, per good visual pose, the camera displacement in map
-units (rotated into world axes) and the metric displacement over the same
-interval from integrated navdata velocities and ultrasonic increments (the
-positions themselves: every 6 consecutive poses are averaged into a window end).
-Window ends `window_s` to 3 `window_s` apart form one pair (p_i map units, m_i
-metres) — also across a short vision blackout, the odometry goes on. With
-p_i ~ N(mu_i, sigma_p^2 I) and m_i ~ N(lambda mu_i, sigma_m^2 I) the maximum
-likelihood lambda (metres per map unit) is (tum_ardrone, Engel et al. 2012):
+A monocular map has no scale. The mapper gives it one from the init move (the
+EKF's navdata-only displacement between the two init keyframes, `mapper/stage.py`):
+that is this estimator's prior, 1.0 with relative sigma `prior_sigma` (before the
+map the EKF drifts; 0.65x..2x has been seen). After init the EKF stage feeds it,
+per good visual pose, the camera position in map units (world axes) and the
+metric odometry position at the same capture time (integrated navdata velocities,
+ultrasonic altitude increments without floor steps). Every `average` consecutive
+samples are averaged into a node. Two channels, because the two metric sensors
+fail differently:
 
-    sMM = sigma_p^2 * sum |m_i|^2,   sPP = sigma_m^2 * sum |p_i|^2,
-    sPM = sigma_p * sigma_m * sum p_i . m_i
-    lambda = [(sMM - sPP) + sqrt((sMM - sPP)^2 + 4 sPM^2)] / (2 sigma_p^2 sum p_i . m_i)
+Vertical (sonar). The ultrasonic altitude has mm noise and no drift or scale
+error, so every node of the last `vertical_window_s` counts, not only displacements
+over a window: visual height v_i (map units) and sonar height m_i (m) are
+m_i = lambda * mu_i + c + e_m, v_i = mu_i + e_v. The maximum-likelihood line through
+such errors-in-variables pairs (Deming regression) is Engel et al.'s closed form
+(`ml_scale`) on the nodes' deviations from their means (the unknown offset c is
+profiled out by centring). Its variance, from the Fisher information of the
+slope, is s^2 / Sxx with s^2 = sum of squared residuals / (n - 2) (the residuals
+measure the noise sigma_m^2 + lambda^2 sigma_v^2 of this flight, no assumed sensor
+figure) and Sxx = sum of squared visual deviations; the nodes' errors are
+correlated over `correlation_s` (the map's error at one spot, the flow's lag), so
+the effective count is n * node period / correlation_s. Small motions count:
+the firmware's height hold bobs by 1-3 cm, an init move or a climb more, and the
+information simply grows with Sxx. Nodes whose residual is > 4 s are outliers
+(a missed floor step) and left out.
 
-z components are multiplied by `z_weight` first (altitude is the best metric
-sensor). A pair whose own single-pair estimate lies outside [0.2x, 5x] of the
-median of all pairs is an outlier and left out. The linearised variance of
-lambda, sigma_d^2 = (sigma_m^2 + lambda^2 sigma_p^2) / sum |p_i|^2, weighs it against
-the prior (the initial value, relative sigma `prior_sigma`: the mapper's assumed
-baseline): lambda_post = (lambda/sigma_d^2 + lambda_0/sigma_0^2) / (1/sigma_d^2 + 1/sigma_0^2),
-confidence = 1 / (1 + (sigma_post / (0.05 lambda_post))^2), 0.5 at 5 % relative error.
+Horizontal (optical flow). Integrated flow velocities drift (bias) and carry
+the flow's own scale error (a few %, the same for the whole flight), so these
+are displacement pairs over `window_s` .. 3 `window_s` as in tum_ardrone, with
+Engel's closed form, pairs with less than `min_motion_m` left out (their bias
+drift outweighs the motion), single-pair ratios outside [0.2x, 5x] of the median
+rejected, and a variance that never falls below (flow_scale_sigma * lambda)^2:
+averaging many pairs does not average the flow's scale error away.
+
+The three (prior, vertical, horizontal) are independent estimates of lambda;
+the posterior is their inverse-variance mean, sigma its 1-sigma, and the
+confidence the probability, under that Gaussian, that the scale is within 3 %
+of the truth (`dronehold bench scale` checks that claim against the simulator).
 
 No timing inside: the caller supplies capture times.
 """
@@ -32,10 +50,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
+CONFIDENCE_BAND = 0.03          # confidence = P(|scale error| <= 3 %)
+MIN_VERTICAL_NODES = 8
+
 
 def ml_scale(p: np.ndarray, m: np.ndarray, sigma_p: float, sigma_m: float) -> float | None:
-    """The closed-form estimate over pairs p (n,3) map units and m (n,3) metres;
-    None when the pairs carry no information (no common motion)."""
+    """Engel et al.'s closed-form maximum-likelihood lambda (m ~ lambda p, both noisy)
+    over pairs p (map units) and m (metres), any shape; None when the pairs carry no
+    information (no common motion):
+
+        sMM = sigma_p^2 sum m^2,  sPP = sigma_m^2 sum p^2,  sPM = sigma_p sigma_m sum p.m
+        lambda = [(sMM - sPP) + sqrt((sMM - sPP)^2 + 4 sPM^2)] / (2 sigma_p^2 sum p.m)
+    """
     spm_raw = float(np.sum(p * m))
     if spm_raw <= 1e-12:
         return None
@@ -50,57 +76,109 @@ def ml_scale(p: np.ndarray, m: np.ndarray, sigma_p: float, sigma_m: float) -> fl
 class ScaleEstimate:
     scale: float
     confidence: float
-    pairs: int
-    rejected: int
-    sigma: float = 0.0      # 1-sigma uncertainty of `scale` (metres per map unit)
+    pairs: int                  # horizontal pairs used
+    rejected: int               # horizontal pairs + vertical nodes left out as outliers
+    sigma: float = 0.0          # 1-sigma uncertainty of `scale` (metres per map unit)
+    vertical_nodes: int = 0
+    vertical_sigma: float = math.inf    # each channel's own 1-sigma (inf: no information)
+    horizontal_sigma: float = math.inf
+
+
+def confidence_of(scale: float, sigma: float) -> float:
+    """P(|error| <= CONFIDENCE_BAND * scale) for a Gaussian error of sigma."""
+    if sigma <= 0.0:
+        return 1.0
+    return math.erf(CONFIDENCE_BAND * scale / (sigma * math.sqrt(2.0)))
+
+
+def vertical_fit(v: np.ndarray, m: np.ndarray, sigma_v: float, sigma_m: float,
+                 node_period_s: float, correlation_s: float) -> tuple[float, float, int] | None:
+    """(lambda, sigma, outliers) of sonar heights m against visual heights v (Deming
+    line with offset), or None without information."""
+    keep = np.ones(len(v), bool)
+    for _ in range(2):                       # fit, drop > 4 s residuals, fit again
+        if int(keep.sum()) < MIN_VERTICAL_NODES:
+            return None
+        dv, dm = v[keep] - v[keep].mean(), m[keep] - m[keep].mean()
+        lam = ml_scale(dv, dm, sigma_v, sigma_m)
+        if lam is None or not math.isfinite(lam) or lam <= 0.0:
+            return None
+        n = int(keep.sum())
+        res_all = (m - m[keep].mean()) - lam * (v - v[keep].mean())
+        s2 = float(np.sum(res_all[keep] ** 2)) / (n - 2)
+        s = math.sqrt(max(s2, sigma_m ** 2 + (lam * sigma_v) ** 2))
+        new_keep = np.abs(res_all) <= 4.0 * s
+        if np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    sxx = float(np.sum(dv ** 2))
+    if sxx <= 1e-12:
+        return None
+    n_eff = max(1.0, n * min(1.0, node_period_s / correlation_s))
+    var = s * s / sxx * (n / n_eff)
+    return lam, math.sqrt(var), int(len(v) - keep.sum())
 
 
 class ScaleEstimator:
-    def __init__(self, window_s: float = 2.0, sigma_p: float = 0.05, sigma_m: float = 0.1,
-                 z_weight: float = 3.0, min_motion_m: float = 0.1, max_pairs: int = 60,
-                 initial: float = 1.0, average: int = 6, prior_sigma: float = 0.3) -> None:
+    def __init__(self, window_s: float = 2.0, sigma_p: float = 0.05, sigma_m: float = 0.15,
+                 min_motion_m: float = 0.1, max_pairs: int = 60, initial: float = 1.0, average: int = 6,
+                 prior_sigma: float = 0.3, flow_scale_sigma: float = 0.05, sigma_visual_z: float = 0.005,
+                 sigma_sonar_m: float = 0.005, vertical_window_s: float = 20.0, correlation_s: float = 1.0) -> None:
         self.window_s = window_s
-        self.sigma_p = sigma_p        # visual displacement noise per pair, map units
-        self.sigma_m = sigma_m        # metric displacement noise per pair, metres
-        self.z_weight = z_weight
-        self.min_motion_m = min_motion_m  # pairs with less motion say nothing about scale
+        self.sigma_p = sigma_p        # horizontal pair: visual displacement noise, map units
+        self.sigma_m = sigma_m        # horizontal pair: flow-odometry displacement noise, metres
+        self.min_motion_m = min_motion_m
         self.initial = initial
-        self.prior_sigma = prior_sigma  # relative sigma of the initial value (the assumed baseline)
-        self.max_span_factor = 3.0    # a pair spans window_s .. 3 window_s
-        self.average = average        # samples averaged into one window end
+        self.prior_sigma = prior_sigma            # relative sigma of the init move's scale
+        self.flow_scale_sigma = flow_scale_sigma  # relative: the optical flow's own scale error
+        self.sigma_visual_z = sigma_visual_z      # vertical node noise ratio (Deming's delta) ...
+        self.sigma_sonar_m = sigma_sonar_m        # ... and the floor of the residual noise
+        self.vertical_window_s = vertical_window_s
+        self.correlation_s = correlation_s
+        self.max_span_factor = 3.0    # a horizontal pair spans window_s .. 3 window_s
+        self.average = average        # samples averaged into one node
         self._group: list[tuple[float, np.ndarray, np.ndarray]] = []
         self._last_t = -math.inf
         self._pairs: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=max_pairs)
-        self._start: tuple[float, np.ndarray, np.ndarray] | None = None   # t, visual, metric at window start
-        self.estimate = ScaleEstimate(initial, 0.0, 0, 0, prior_sigma * initial)
+        self._nodes: deque[tuple[float, float, float]] = deque()   # t, visual z, sonar z
+        self._start: tuple[float, np.ndarray, np.ndarray] | None = None   # t, visual, metric at pair start
+        self._horizontal: tuple[float, float, int, int] | None = None      # lambda, sigma, used, rejected
+        self._vertical: tuple[float, float, int] | None = None             # lambda, sigma, outliers
+        self.estimate = self._prior_estimate()
+
+    def _prior_estimate(self) -> ScaleEstimate:
+        sigma = self.prior_sigma * self.initial
+        return ScaleEstimate(self.initial, confidence_of(self.initial, sigma), 0, 0, sigma)
 
     def reset(self) -> None:
-        """New map: forget every pair, back to the initial scale."""
+        """New map: forget everything, back to the init move's scale."""
         self._pairs.clear()
+        self._nodes.clear()
+        self._horizontal = self._vertical = None
         self.break_window()
-        self.estimate = ScaleEstimate(self.initial, 0.0, 0, 0, self.prior_sigma * self.initial)
+        self.estimate = self._prior_estimate()
 
     def break_group(self) -> None:
         """Vision lost for a moment: the samples being averaged are not consecutive any
-        more. The window stays open: the navdata odometry goes on, so a pair across a
-        short blackout is valid (and, after a drift, a very informative one)."""
+        more. Pairs and nodes stay: the odometry goes on, so a pair across a short
+        blackout is valid (and, after a drift, a very informative one)."""
         self._group = []
 
     def break_window(self) -> None:
-        """The map frame jumped (new map, re-anchoring): no pair across this point."""
+        """The filter re-anchored: no horizontal pair across this point (the sonar
+        heights and the map are untouched, so the vertical nodes stay)."""
         self._start = None
         self._group = []
         self._last_t = -math.inf
 
-    def add(self, t: float, visual_map_units: np.ndarray, metric_m: np.ndarray) -> bool:
+    def add(self, t: float, visual_map_units: np.ndarray, metric_m: np.ndarray, horizontal: bool = True) -> bool:
         """One good visual pose at capture time t: its camera position (map units,
-        world axes) and the metric odometry position at the same time. Every
-        `average` consecutive samples make one node (their mean: less visual
-        noise); nodes `window_s` apart make a pair. Returns True when a new pair
-        changed the estimate."""
+        world axes) and the metric odometry position at the same time;
+        `horizontal` False when the flow odometry says nothing (no lock). Returns
+        True when the estimate changed."""
         v = np.asarray(visual_map_units, float)
         m = np.asarray(metric_m, float)
-        if t <= self._last_t:
+        if t <= self._last_t or not (np.all(np.isfinite(v)) and np.all(np.isfinite(m))):
             return False          # an older pose than one already used: nothing new
         self._last_t = t
         if self._group and t - self._group[0][0] > 0.5:
@@ -108,51 +186,87 @@ class ScaleEstimator:
         self._group.append((t, v, m))
         if len(self._group) < self.average:
             return False
-        node = (float(np.mean([g[0] for g in self._group])), np.mean([g[1] for g in self._group], axis=0),
-                np.mean([g[2] for g in self._group], axis=0))
+        tn = float(np.mean([g[0] for g in self._group]))
+        vn, mn = np.mean([g[1] for g in self._group], axis=0), np.mean([g[2] for g in self._group], axis=0)
         self._group = []
-        if self._start is None or node[0] - self._start[0] > self.max_span_factor * self.window_s:
+        self._add_node(tn, float(vn[2]), float(mn[2]))
+        if horizontal:
+            self._add_horizontal(tn, vn, mn)
+        else:
+            self._start = None
+        return self._combine()
+
+    # ------------------------------------------------------------------ vertical
+    def _add_node(self, t: float, v_z: float, m_z: float) -> None:
+        self._nodes.append((t, v_z, m_z))
+        while self._nodes and t - self._nodes[0][0] > self.vertical_window_s:
+            self._nodes.popleft()
+        if len(self._nodes) < MIN_VERTICAL_NODES:
+            self._vertical = None
+            return
+        arr = np.array(self._nodes)
+        period = (arr[-1, 0] - arr[0, 0]) / max(1, len(arr) - 1)
+        self._vertical = vertical_fit(arr[:, 1], arr[:, 2], self.sigma_visual_z, self.sigma_sonar_m,
+                                      period, self.correlation_s)
+
+    # ---------------------------------------------------------------- horizontal
+    def _add_horizontal(self, t: float, v: np.ndarray, m: np.ndarray) -> None:
+        node = (t, v, m)
+        if self._start is None or t - self._start[0] > self.max_span_factor * self.window_s:
             self._start = node     # too long: the odometry's drift would dominate the pair
-            return False
-        if node[0] - self._start[0] < self.window_s:
-            return False
-        dp, dm = node[1] - self._start[1], node[2] - self._start[2]
+            return
+        if t - self._start[0] < self.window_s:
+            return
+        dp, dm = (v - self._start[1])[:2], (m - self._start[2])[:2]
         # the odometry's drift grows with the span: a longer pair counts for less
-        weight = math.sqrt(self.window_s / (node[0] - self._start[0]))
+        weight = math.sqrt(self.window_s / (t - self._start[0]))
         self._start = node
-        return self.add_pair(dp, dm, weight)
+        self.add_pair(dp, dm, weight)
 
     def add_pair(self, dp: np.ndarray, dm: np.ndarray, weight: float = 1.0) -> bool:
-        """One pair (map units, metres). `weight` scales both (its noise stays in the
-        sigma_p : sigma_m ratio the estimator assumes, so it is a proper weighting)."""
-        w = np.array([1.0, 1.0, self.z_weight])
-        dp, dm = np.asarray(dp, float) * w, np.asarray(dm, float) * w
+        """One horizontal displacement pair (map units, metres). `weight` scales both
+        (its noise stays in the sigma_p : sigma_m ratio the estimator assumes, so it is
+        a proper weighting). Returns True when the estimate changed."""
+        dp, dm = np.asarray(dp, float), np.asarray(dm, float)
         if not (np.all(np.isfinite(dp)) and np.all(np.isfinite(dm))):
             return False
         if max(np.linalg.norm(dp), np.linalg.norm(dm)) < self.min_motion_m:
             return False
         self._pairs.append((weight * dp, weight * dm))
-        return self._solve()
+        self._horizontal = self._solve_horizontal()
+        return self._combine()
 
-    def _solve(self) -> bool:
+    def _solve_horizontal(self) -> tuple[float, float, int, int] | None:
         P = np.array([p for p, _ in self._pairs])
         M = np.array([m for _, m in self._pairs])
-        singles = np.array([ml_scale(P[i:i + 1], M[i:i + 1], self.sigma_p, self.sigma_m) or 0.0
-                            for i in range(len(P))])
+        singles = np.array([ml_scale(P[i], M[i], self.sigma_p, self.sigma_m) or 0.0 for i in range(len(P))])
         valid = singles > 0.0
         if not np.any(valid):
-            return False
+            return None
         med = float(np.median(singles[valid]))
         keep = valid & (singles >= 0.2 * med) & (singles <= 5.0 * med)
         lam = ml_scale(P[keep], M[keep], self.sigma_p, self.sigma_m)
         if lam is None or not math.isfinite(lam) or lam <= 0.0:
-            return False
-        spp = float(np.sum(P[keep] ** 2))
-        var_data = (self.sigma_m ** 2 + lam ** 2 * self.sigma_p ** 2) / max(spp, 1e-12)
-        # the assumed baseline is a prior: a few weak pairs must not throw the scale about
-        w_data, w_prior = 1.0 / var_data, 1.0 / (self.prior_sigma * self.initial) ** 2
-        lam = (w_data * lam + w_prior * self.initial) / (w_data + w_prior)
-        sigma_lam = 1.0 / math.sqrt(w_data + w_prior)
-        conf = 1.0 / (1.0 + (sigma_lam / (0.05 * lam)) ** 2)
-        self.estimate = ScaleEstimate(lam, conf, int(np.sum(keep)), int(len(P) - np.sum(keep)), sigma_lam)
-        return True
+            return None
+        var_stat = (self.sigma_m ** 2 + lam ** 2 * self.sigma_p ** 2) / max(float(np.sum(P[keep] ** 2)), 1e-12)
+        sigma = math.sqrt(var_stat + (self.flow_scale_sigma * lam) ** 2)
+        return lam, sigma, int(np.sum(keep)), int(len(P) - np.sum(keep))
+
+    # ------------------------------------------------------------------- combine
+    def _combine(self) -> bool:
+        """Inverse-variance mean of the prior and the two channels."""
+        parts = [(self.initial, self.prior_sigma * self.initial)]
+        if self._vertical is not None:
+            parts.append(self._vertical[:2])
+        if self._horizontal is not None:
+            parts.append(self._horizontal[:2])
+        w = [1.0 / (s * s) for _, s in parts]
+        lam = sum(wi * li for wi, (li, _) in zip(w, parts)) / sum(w)
+        sigma = 1.0 / math.sqrt(sum(w))
+        h, v = self._horizontal, self._vertical
+        old = self.estimate
+        self.estimate = ScaleEstimate(
+            lam, confidence_of(lam, sigma), h[2] if h else 0, (h[3] if h else 0) + (v[2] if v else 0), sigma,
+            vertical_nodes=len(self._nodes) if v else 0, vertical_sigma=v[1] if v else math.inf,
+            horizontal_sigma=h[1] if h else math.inf)
+        return lam != old.scale or sigma != old.sigma

@@ -43,7 +43,6 @@ from dronehold.messages import Command, Event, MapUpdate, Message, Navdata, Pred
 from dronehold.stage import Stage
 
 FLYING_CTRL_MAJOR = (3, 4, 6, 7, 8)   # flying, hovering, taking off, go-to-fix, landing
-_Z_ONLY = np.array([0.0, 0.0, 1.0])
 
 
 def is_flying(nav: Navdata) -> bool:
@@ -78,10 +77,13 @@ class EkfStage(Stage):
         # (t, map_id, T_map_from_cam, R_zz) of the newest fused pose: a new anchor is checked on it
         self._last_fused_pose: tuple[float, int, np.ndarray, float] | None = None
         self.scale_estimator = ScaleEstimator(e.scale_window_s, e.scale_sigma_visual, e.scale_sigma_metric_m,
-                                              e.scale_z_weight, e.scale_min_motion_m,
-                                              prior_sigma=e.scale_prior_sigma)
+                                              e.scale_min_motion_m, prior_sigma=e.scale_prior_sigma,
+                                              flow_scale_sigma=e.scale_flow_scale_sigma,
+                                              sigma_visual_z=e.scale_sigma_visual_z, sigma_sonar_m=e.scale_sigma_sonar_m,
+                                              vertical_window_s=e.scale_vertical_window_s,
+                                              correlation_s=e.scale_correlation_s)
         self.scale = 1.0                     # metres per map unit, in use
-        self.scale_confidence = 0.0
+        self.scale_confidence = self.scale_estimator.estimate.confidence
         self._scale_target = 1.0             # the estimator's value; `scale` follows it rate-limited
         self._anchors: dict[int, WorldFromMap] = {}
         self._self_anchored: set[int] = set()
@@ -162,7 +164,7 @@ class EkfStage(Stage):
         self.map_id = map_id
         self.scale_estimator.reset()
         self.scale = self._scale_target = self._scale_reported = 1.0
-        self.scale_confidence = 0.0
+        self.scale_confidence = self.scale_estimator.estimate.confidence   # the init move's own
 
     def _on_navdata(self, nav: Navdata) -> list[Message]:
         t0 = time.perf_counter()   # profiling only
@@ -331,26 +333,35 @@ class EkfStage(Stage):
             return
         visual = anchor.s * (anchor.R @ T_map_from_cam[:3, 3])       # map units, world axes
         metric = odom + R_world_from_body(roll, pitch, yaw) @ np.array([0.0, self.settings.camera.offset_m, 0.0])
-        if self.fusion.flow_unlocked:
-            # horizontal odometry from a flow without lock says nothing about scale: altitude only
-            visual, metric = visual * _Z_ONLY, metric * _Z_ONLY
-        if self.scale_estimator.add(t, visual, metric):
+        # horizontal odometry from a flow without lock says nothing about scale: altitude only
+        if self.scale_estimator.add(t, visual, metric, horizontal=not self.fusion.flow_unlocked):
             est = self.scale_estimator.estimate
             self._scale_target = est.scale
             self.scale_confidence = est.confidence
             if abs(est.scale - self._scale_reported) > 0.05 * self._scale_reported:
                 self._scale_reported = est.scale
-                self._event(t, "scale", f"metric scale {est.scale:.3f} m/unit (confidence {est.confidence:.2f}, "
-                                        f"{est.pairs} pairs, {est.rejected} outliers)")
+                self._event(t, "scale", f"metric scale {est.scale:.3f} +- {est.sigma:.3f} m/unit (confidence "
+                                        f"{est.confidence:.2f}; {est.vertical_nodes} height nodes, {est.pairs} "
+                                        f"horizontal pairs, {est.rejected} outliers)")
 
     # ------------------------------------------------------------- output
     def _state_fields(self, x: np.ndarray, P: np.ndarray, nav: Navdata, t: float) -> dict:
         return dict(t=t, seq=self._next_seq(), x=float(x[X]), y=float(x[Y]), z=float(x[Z]), vx=float(x[DX]),
                     vy=float(x[DY]), vz=float(x[DZ]), roll_deg=float(x[ROLL]), pitch_deg=float(x[PITCH]),
                     yaw_deg=float(x[YAW]), yaw_rate_deg_s=float(x[DYAW]), covariance=P.ravel().tolist(),
-                    vision=self._vision_state(nav.t), scale=float(self.scale),
-                    scale_confidence=float(self.scale_confidence), flying=is_flying(nav),
+                    vision=self._vision_state(nav.t), **self.effective_scale(), flying=is_flying(nav),
                     battery_pct=int(nav.battery_pct), source_t=float(nav.t))
+
+    def effective_scale(self) -> dict[str, float]:
+        """The one scale figure for the operator: metres per map unit that vision is
+        multiplied by (the anchor's part x the estimator's), its 1-sigma and confidence."""
+        anchor = self._anchors.get(self.map_id) if self.map_id is not None else None
+        s_anchor = anchor.s if anchor is not None else 1.0
+        est = self.scale_estimator.estimate
+        # while the scale in use is still moving to the estimate, the gap is uncertainty too
+        sigma = math.hypot(est.sigma, self.scale - self._scale_target)
+        return {"scale": float(s_anchor * self.scale), "scale_sigma": float(s_anchor * sigma),
+                "scale_confidence": float(self.scale_confidence)}
 
     def _publish(self, nav: Navdata, ahead_s: float = 0.0) -> list[Message]:
         """State and PredictedState at ahead_s past the newest navdata (> 0: tick's bridge)."""
@@ -391,8 +402,8 @@ class EkfStage(Stage):
     def info(self) -> dict:
         c = self.fusion.counters
         return {
-            "vision": self._vision_state(self.fusion.t_now or 0.0), "scale": round(float(self.scale), 4),
-            "scale_confidence": round(self.scale_confidence, 3), "map_id": self.map_id,
+            "vision": self._vision_state(self.fusion.t_now or 0.0),
+            **{k: round(v, 4) for k, v in self.effective_scale().items()}, "map_id": self.map_id,
             "self_anchored": sorted(self._self_anchored),
             "vision_fused": c.vision_fused, "vision_gated": c.vision_rejected,
             "vision_reanchored": c.vision_reanchored, "floor_steps": c.floor_steps,

@@ -250,7 +250,8 @@ class TrackerStage(Stage):
             roll = a.roll_deg + f * (b.roll_deg - a.roll_deg)
             pitch = a.pitch_deg + f * (b.pitch_deg - a.pitch_deg)
             yaw = a.yaw_deg + f * wrap_deg(b.yaw_deg - a.yaw_deg)
-        scale = b.scale if b.scale > 0 else 1.0
+        # State.scale is the effective metres per map unit (anchor x estimator): the anchor's own part is in `anchor`
+        scale = b.scale / anchor.s if b.scale > 0 else 1.0
         T_wc = T_world_from_cam(pos, math.radians(roll), math.radians(pitch), math.radians(yaw),
                                 self.settings.camera.offset_m)
         T_mc = anchor.map_from_world_pose(T_wc, scale=scale)
