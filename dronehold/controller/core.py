@@ -30,6 +30,7 @@ import math
 from dronehold.config import Settings
 from dronehold.controller import modes
 from dronehold.controller.failsafe import Failsafes
+from dronehold.controller.manoeuvre import ScaleManoeuvre
 from dronehold.controller.position import PositionController, Target
 from dronehold.errors import DroneholdError
 from dronehold.messages import Command, Event, Heartbeat, Message, Navdata, OperatorRequest, PredictedState, State, VisualPose
@@ -71,6 +72,8 @@ class Controller:
         self._pose_after_nav_t = -math.inf  # newest navdata capture time seen when that pose arrived
         self._nav_t = -math.inf             # newest navdata capture time seen
         self._vision_new = False            # a steering state just took in a new pose (vision_in_state)
+        self._map_id: int | None = None     # the map of the newest good pose
+        self._scale_manoeuvre_due = False   # a new map: the next HOLD starts with the scale manoeuvre
         self.last_step_t: float | None = None
         self.dt_s = 0.0
         self.override: str | None = None    # failsafe action applied at the last step
@@ -132,6 +135,9 @@ class Controller:
             self.failsafes.on_navdata(msg.t_arrival, msg.battery_pct)
         elif isinstance(msg, VisualPose):
             # a lost pose is not fused: no state ever holds it
+            if msg.quality == "good" and msg.map_id != self._map_id:
+                self._map_id = msg.map_id
+                self._scale_manoeuvre_due = self.settings.mapper.scale_manoeuvre
             if msg.quality in ("good", "bad") and msg.t_arrival > max(self.frame_t_arrival, self._pose_frame_t):
                 if not self._pose_frame_t:
                     self._pose_after_nav_t = self._nav_t
@@ -197,7 +203,13 @@ class Controller:
             p = self.steer or self.predicted
             if p is None:
                 raise DroneholdError("no state estimate yet to hold")
-            return self._switch(modes.Hold(Target(p.x, p.y, p.z, p.yaw_deg)), f"request {req.request_id}")
+            manoeuvre = None
+            if self._scale_manoeuvre_due:
+                # the first HOLD on a new map climbs and descends first: the sonar fixes the scale
+                self._scale_manoeuvre_due = False
+                manoeuvre = ScaleManoeuvre(self.settings.mapper.scale_manoeuvre_m)
+            return self._switch(modes.Hold(Target(p.x, p.y, p.z, p.yaw_deg), manoeuvre),
+                                f"request {req.request_id}" + (" (with the scale manoeuvre)" if manoeuvre else ""))
         if a == "goto":
             cur = self.predicted or self.steer
             if cur is None:

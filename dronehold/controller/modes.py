@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import ClassVar, Protocol
 
 from dronehold.config import ControlSettings
+from dronehold.controller.manoeuvre import ScaleManoeuvre
 from dronehold.controller.position import PositionController, Target
 from dronehold.geometry import wrap_deg
 from dronehold.messages import Event, State
@@ -123,7 +124,28 @@ class Hold(_SteerTo):
     tilt input leaves HOLD (the controller switches to MANUAL, seed §6.2)."""
     name = "HOLD"
 
+    def __init__(self, target: Target, manoeuvre: ScaleManoeuvre | None = None) -> None:
+        super().__init__(target)
+        self.manoeuvre = manoeuvre      # the scale manoeuvre, while it runs
+
     def step(self, ctx: ModeContext, now: float) -> Output:
+        m = self.manoeuvre
+        if m is not None and tele_overrides(ctx):
+            self.manoeuvre = m = None       # the operator takes the height: no manoeuvre against them
+        if m is not None and ctx.steer is not None:
+            h = self.goal
+            dz = m.z_offset(now, ctx.steer.z, h.z)
+            if m.done:
+                self.manoeuvre = None
+            self.goal = Target(h.x, h.y, h.z + dz, h.yaw_deg)
+            try:
+                out = self._steer(ctx)
+            finally:
+                self.goal = h
+            if m.done:
+                out.events.append(Event(t=now, source="controller", kind="info", name="scale_manoeuvre",
+                                        text=f"scale manoeuvre done: climbed {m.height_m:.2f} m and back"))
+            return out
         out = self._steer(ctx)
         s, tele = ctx.steer, ctx.teleop
         if s is not None and tele is not None and (tele.gaz or tele.yaw):
@@ -136,6 +158,12 @@ class Hold(_SteerTo):
                 out.yaw = manual.yaw
                 self.goal = Target(h.x, h.y, h.z, s.yaw_deg)
         return out
+
+
+def tele_overrides(ctx: ModeContext) -> bool:
+    """Vertical or yaw teleop input is present (it overrides those HOLD axes)."""
+    tele = ctx.teleop
+    return ctx.steer is not None and tele is not None and bool(tele.gaz or tele.yaw)
 
 
 class Goto(_SteerTo):
