@@ -256,11 +256,21 @@ class AsyncClient(_Base):
 
 # ------------------------------------------------------------------- dronehold status
 
+def format_scale(scale: float, sigma: float, confidence: float) -> str:
+    """The operator's one scale figure: effective metres per map unit (anchor x
+    estimator), its 1-sigma, and the confidence that it is within 3 %."""
+    return f"{scale:.3f} \u00b1 {sigma:.3f} m/unit  conf {confidence * 100:.0f} %"
+
+
 def format_status(result: dict) -> str:
     """The `status` reply as the lines `dronehold status` prints."""
     lines = [f"mode {result.get('mode', '?')}  flight {result.get('flight_state', '?')}  "
              f"link {'ok' if result.get('link_ok') else 'DOWN'}  battery {result.get('battery_pct', 0)}%  "
              f"vision {result.get('quality', '?')}  map {result.get('map_points', 0)} pts / {result.get('keyframes', 0)} kf"]
+    sc = result.get("scale") or {}
+    if sc:
+        lines.append("scale " + format_scale(float(sc.get("scale", 1.0)), float(sc.get("scale_sigma", 0.0)),
+                                             float(sc.get("scale_confidence", 0.0))))
     stages = result.get("stages", {})
     if stages:
         lines.append(f"{'stage':<11} {'alive':<5} {'pid':>7} {'cpu%':>6} {'in/s':>8} {'out/s':>8} {'dropped':>8} {'restarts':>8}")

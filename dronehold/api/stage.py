@@ -266,6 +266,8 @@ class ApiStage(Stage):
                 "map_points": self.pose.map_points if self.pose else 0,
                 "keyframes": self.pose.keyframes if self.pose else 0,
                 "map_updates": self.map_updates,
+                "scale": ({k: self.state.to_dict()[k] for k in ("scale", "scale_sigma", "scale_confidence")}
+                          if self.state else {}),
                 "stages": self.stages(now), "latency_ms": self.latency_ms(),
                 "failsafes": sorted(self.failsafes), "last_failsafes": list(self.failsafe_log),
                 "requests": self.requests, "rejected": self.rejected}

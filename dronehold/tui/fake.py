@@ -107,7 +107,7 @@ def sample_telemetry(step: int, hz: float = 10.0) -> Telemetry:
         t=t, seq=step, mode=mode, flight_state="hovering" if mode == "HOLD" else "flying",
         state={"x": x, "y": y, "z": 1.0 + 0.1 * math.sin(t), "vx": (x - xp) * hz, "vy": (y - yp) * hz, "vz": 0.0,
                "roll_deg": 2.0 * math.sin(t), "pitch_deg": -3.0 * math.cos(t), "yaw_deg": yaw,
-               "scale": 1.02, "scale_confidence": 0.75, "vision": "good"},
+               "scale": 1.02, "scale_sigma": 0.015, "scale_confidence": 0.75, "vision": "good"},
         hold_point=hold_point, hold_history=holds, trajectory=traj, quality="good",
         map_points=400 + step, keyframes=5 + step // 50, points_2d=pts, battery_pct=max(100 - step // 60, 0),
         link_ok=True, latency_ms={"frame_to_command_p50": 182.0}, failsafes=[],

@@ -21,6 +21,7 @@ from rich.style import Style
 from rich.text import Text
 from textual.widget import Widget
 
+from dronehold.client import format_scale
 from dronehold.geometry import R_world_from_body
 from dronehold.messages import Telemetry
 from dronehold.tui.view import state_value
@@ -169,9 +170,9 @@ def render_indicators(width: int, tel: Telemetry | None, rate_hz: float = 0.0,
     t = Text()
     if has_state:
         scale = state_value(tel, "scale", 1.0)
+        sigma = state_value(tel, "scale_sigma", 0.0)
         conf = state_value(tel, "scale_confidence", 0.0)
-        _field(t, "scale ", f"{scale:.3f} m/unit")
-        _field(t, "  conf ", f"{conf * 100:.0f} %")
+        _field(t, "scale ", format_scale(scale, sigma, conf))
     else:
         _field(t, "scale ", "--", BLANK)
     lines.append(t)
