@@ -143,7 +143,7 @@ class EkfSettings:
     scale_flow_scale_sigma: float = setting(0.05, min=0.0, max=1.0, doc="relative scale error of the optical flow: the horizontal channel's scale is never known better than this")
     scale_sigma_visual_z: float = setting(0.005, min=0.0001, doc="noise of a visual height node (map units): with scale_sigma_sonar_m, the vertical fit's noise ratio")
     scale_sigma_sonar_m: float = setting(0.005, min=0.0001, doc="noise of an ultrasonic height node (m); the vertical fit measures the actual noise from its residuals, never less than this")
-    scale_vertical_window_s: float = setting(20.0, min=2.0, max=300.0, doc="visual and sonar heights of this many last seconds make the vertical scale fit")
+    scale_vertical_window_s: float = setting(60.0, min=2.0, max=300.0, doc="visual and sonar heights of this many last seconds make the vertical scale fit (long enough to remember the scale manoeuvre through a hover)")
     scale_correlation_s: float = setting(1.0, min=0.01, max=30.0, doc="errors of height nodes closer than this are correlated (map error at one spot, flow lag): they count as one in the uncertainty")
     scale_rate: float = setting(0.5, min=0.01, max=10.0, doc="largest relative scale change per second applied to vision")
     flow_unverified_drift_m_s: float = setting(0.4, min=0.0, max=5.0, doc="coasting without vision on an optical flow the flow check has not verified: the position sigma grows by this much per second (a dead flow hides the drift)")

@@ -24,7 +24,9 @@ correlated over `correlation_s` (the map's error at one spot, the flow's lag), s
 the effective count is n * node period / correlation_s. Small motions count:
 the firmware's height hold bobs by 1-3 cm, an init move or a climb more, and the
 information simply grows with Sxx. Nodes whose residual is > 4 s are outliers
-(a missed floor step) and left out.
+(a missed floor step) and left out. Below MIN_CORRELATION between the two
+heights the motion is buried in noise: the errors-in-variables slope is then
+heavy-tailed and its linearised sigma a lie, so the channel says nothing.
 
 Horizontal (optical flow). Integrated flow velocities drift (bias) and carry
 the flow's own scale error (a few %, the same for the whole flight), so these
@@ -51,7 +53,8 @@ from dataclasses import dataclass
 import numpy as np
 
 CONFIDENCE_BAND = 0.03          # confidence = P(|scale error| <= 3 %)
-MIN_VERTICAL_NODES = 8
+MIN_VERTICAL_NODES = 20          # 4 s of nodes: fewer give a residual noise no one should trust
+MIN_CORRELATION = 0.5            # visual and sonar heights must correlate this well to say anything
 
 
 def ml_scale(p: np.ndarray, m: np.ndarray, sigma_p: float, sigma_m: float) -> float | None:
@@ -100,6 +103,8 @@ def vertical_fit(v: np.ndarray, m: np.ndarray, sigma_v: float, sigma_m: float,
         if int(keep.sum()) < MIN_VERTICAL_NODES:
             return None
         dv, dm = v[keep] - v[keep].mean(), m[keep] - m[keep].mean()
+        if float(np.sum(dv * dm)) < MIN_CORRELATION * math.sqrt(float(np.sum(dv * dv) * np.sum(dm * dm))):
+            return None     # the heights barely move together: noise, and the slope of noise is anything
         lam = ml_scale(dv, dm, sigma_v, sigma_m)
         if lam is None or not math.isfinite(lam) or lam <= 0.0:
             return None
@@ -123,7 +128,7 @@ class ScaleEstimator:
     def __init__(self, window_s: float = 2.0, sigma_p: float = 0.05, sigma_m: float = 0.15,
                  min_motion_m: float = 0.1, max_pairs: int = 60, initial: float = 1.0, average: int = 6,
                  prior_sigma: float = 0.3, flow_scale_sigma: float = 0.05, sigma_visual_z: float = 0.005,
-                 sigma_sonar_m: float = 0.005, vertical_window_s: float = 20.0, correlation_s: float = 1.0) -> None:
+                 sigma_sonar_m: float = 0.005, vertical_window_s: float = 60.0, correlation_s: float = 1.0) -> None:
         self.window_s = window_s
         self.sigma_p = sigma_p        # horizontal pair: visual displacement noise, map units
         self.sigma_m = sigma_m        # horizontal pair: flow-odometry displacement noise, metres
