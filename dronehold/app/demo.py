@@ -7,7 +7,9 @@ first thing a new user runs.
 drone ports when free, else free ones) and `dronehold daemon` pointed at it
 (a subprocess in its own session, so a Ctrl-C reaches only this program,
 which then stops things in order: the daemon lands the drone and stops its
-stages, then the simulator goes). In the foreground runs the TUI
+stages, then the simulator goes). The children end with the launcher even
+when it is killed outright (`runtime.lifeline`), and the daemon's stages
+with the daemon. In the foreground runs the TUI
 (`dronehold.tui.app`), or with `--headless` a status line every second;
 `--script` flies `fly_mission` (take off, initialise the map, HOLD, land).
 Logs of the sim and the daemon go to files in the runtime directory.
@@ -42,6 +44,7 @@ from dronehold import config, messages
 from dronehold.client import Client
 from dronehold.errors import DroneholdError, MessageError
 from dronehold.messages import Event, Telemetry
+from dronehold.runtime.lifeline import preexec_die_with
 from dronehold.transport import endpoints as paths
 
 FLYING = ("flying", "hovering", "goto_fix")
@@ -172,11 +175,12 @@ class DemoStack:
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         with open(self.daemon_log, "wb") as log:
             self.daemon = subprocess.Popen(self.daemon_cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
-                                           start_new_session=True)
+                                           start_new_session=True, preexec_fn=preexec_die_with(os.getpid()))
         with Client(settings=self.settings, telemetry=False, name="demo-start") as probe:
             self.wait_ready(probe, wait_s, need_link=False)
         with open(self.sim_log, "wb") as log:
-            self.sim = subprocess.Popen(self.sim_cmd, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+            self.sim = subprocess.Popen(self.sim_cmd, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
+                                        preexec_fn=preexec_die_with(os.getpid()))
         self._wait_port(self.ports["video"], wait_s)
 
     def _wait_port(self, port: int, wait_s: float) -> None:
@@ -425,7 +429,7 @@ def main(argv: list[str]) -> int:
             signal.signal(signal.SIGINT, signal.SIG_IGN)
             tui_cmd = [sys.executable, "-m", "dronehold", "tui", *(["--config", args.config] if args.config else []),
                        "--connect", stack.endpoints["api"], "--telemetry", stack.endpoints["telemetry"]]
-            tui = subprocess.Popen(tui_cmd)
+            tui = subprocess.Popen(tui_cmd, preexec_fn=preexec_die_with(os.getpid()))
             try:
                 tui.wait(args.seconds or None)
             except subprocess.TimeoutExpired:

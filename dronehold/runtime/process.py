@@ -57,6 +57,7 @@ from dronehold.link.latency import LatencyMeter
 from dronehold.messages import decode as decode_message
 from dronehold.messages import (Command, Event, Heartbeat, Keyframe, LinkBytes, MapUpdate, Message, Navdata,
                                 OperatorRequest, PredictedState, State, VisualPose)
+from dronehold.runtime.lifeline import die_with_parent
 from dronehold.transport import bus as busmod
 from dronehold.stage import load_class
 
@@ -381,8 +382,11 @@ def build_runner(spec: StageSpec, settings: Settings, endpoints: dict[str, str])
     return load_class(spec.runner).build(spec, settings, endpoints)
 
 
-def run_stage(spec: StageSpec, settings: Settings, endpoints: dict[str, str]) -> None:
-    """Entry point of a stage process (multiprocessing target, or `--join`)."""
+def run_stage(spec: StageSpec, settings: Settings, endpoints: dict[str, str], parent_pid: int | None = None) -> None:
+    """Entry point of a stage process (multiprocessing target, or `--join`). With
+    `parent_pid` (the supervisor's) the stage stops when the supervisor dies."""
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
     _setup_logging(spec.name)
     try:
         runner = build_runner(spec, settings, endpoints)

@@ -206,7 +206,7 @@ class Supervisor:
 
     def _spawn(self, child: Child) -> None:
         child.process = self.mp.Process(target=run_stage, name=f"dronehold-{child.spec.name}",
-                                        args=(child.spec, self.settings, self.endpoints), daemon=False)
+                                        args=(child.spec, self.settings, self.endpoints, os.getpid()), daemon=False)
         child.process.start()
         child.state = "starting"
         child.started_at = time.monotonic()
