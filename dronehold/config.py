@@ -252,9 +252,10 @@ class RecorderSettings:
 
 @dataclass(frozen=True)
 class SimSettings:
-    """`dronehold sim`'s ground-truth side channel (not part of the drone protocol; never fed to the pipeline)."""
+    """`dronehold sim`'s side channels (not part of the drone protocol; never fed to the pipeline): ground truth out, disturbances in."""
     truth_endpoint: str = setting("", doc="ZeroMQ PUB for msgpack Truth messages (t on the host monotonic clock), e.g. tcp://127.0.0.1:5600; empty = off")
     truth_hz: float = setting(50.0, min=1.0, max=200.0, doc="Truth messages per second on truth_endpoint / --truth-file")
+    disturb_endpoint: str = setting("", doc="ZeroMQ PULL for disturbances while flying (push, occlusion, navdata/video dropout, wind; JSON), loopback only, e.g. tcp://127.0.0.1:5601; empty = off")
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "empty = off); the daemon records it with [recorder] truth_endpoint — for benchmarks/recordings only")
     ap.add_argument("--truth-hz", type=float, default=None, help="ground-truth rate (default [sim] truth_hz, 50)")
     ap.add_argument("--truth-file", default="", help="write ground truth to this JSONL file — for benchmarks only")
+    ap.add_argument("--disturb-endpoint", default=None, help="take disturbances while flying (a push, occlusion, navdata or "
+                    "video dropout, wind: JSON objects, see dronehold.sim.disturb) on this loopback ZeroMQ PULL endpoint "
+                    "(default [sim] disturb_endpoint, empty = off)")
     ap.add_argument("--fps", type=int, choices=(15, 30), default=None, help="video frame rate (default [drone] video_fps)")
     ap.add_argument("--seconds", type=float, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
     ap.add_argument("--battery", type=float, default=90.0, help="battery percentage at start")
@@ -62,7 +65,8 @@ def main(argv: list[str]) -> int:
                        control_port=d.control_port if args.control_port is None else args.control_port,
                        truth_endpoint=settings.sim.truth_endpoint if args.truth_endpoint is None else args.truth_endpoint,
                        truth_file=args.truth_file,
-                       truth_hz=settings.sim.truth_hz if args.truth_hz is None else args.truth_hz)
+                       truth_hz=settings.sim.truth_hz if args.truth_hz is None else args.truth_hz,
+                       disturb_endpoint=settings.sim.disturb_endpoint if args.disturb_endpoint is None else args.disturb_endpoint)
     # both only set the stop flag, which `serve` checks every loop iteration (at most ~one render long),
     # so the sockets are closed in the `finally` below instead of a KeyboardInterrupt landing anywhere
     for signum in (signal.SIGTERM, signal.SIGINT):

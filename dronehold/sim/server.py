@@ -23,6 +23,11 @@ line in `truth_file`. Clock: the daemon stamps everything with host `time.monoto
 `time.monotonic() - start`, so `Truth.t = start + drone.time` is the same clock as the
 States it is scored against (`Truth.sim_t` keeps the simulator's own time). On one host
 CLOCK_MONOTONIC is shared by all processes, so no offset needs estimating.
+
+Disturbances (a push by hand, the camera covered, navdata or video lost, wind) can
+be sent while it flies, on a loopback ZeroMQ PULL (`disturb_endpoint`,
+`dronehold.sim.disturb`): what a person or the weather does to a real drone, for
+the benchmarks that fly the process runtime.
 Keeping real time on a starved machine (one loop iteration, each at most ~one render long):
 drain the AT and navdata sockets completely (stamping each datagram with its arrival
 time before any simulation work), then advance the drone by at most `MAX_CATCHUP_S`
@@ -50,6 +55,7 @@ from dronehold import messages
 from dronehold.errors import DroneholdError
 from dronehold.transport.endpoints import check_local_endpoint
 from dronehold.sim.core import DT_S, SimDrone
+from dronehold.sim.disturb import DisturbInbox
 
 log = logging.getLogger(__name__)
 
@@ -150,7 +156,7 @@ class _TcpClient:
 class SimServer:
     def __init__(self, drone: SimDrone, host: str = "127.0.0.1", *, at_port: int = 5556, navdata_port: int = 5554,
                  video_port: int = 5555, control_port: int = 5559, truth_endpoint: str = "",
-                 truth_file: str = "", truth_hz: float = 50.0) -> None:
+                 truth_file: str = "", truth_hz: float = 50.0, disturb_endpoint: str = "") -> None:
         self.drone = drone
         self.host = host
         self.counters = ServerCounters()
@@ -174,6 +180,7 @@ class SimServer:
         self._next_truth_t = 0.0
         self._last_truth_t = -1.0          # simulated time of the last sample (each instant once)
         self._zmq_ctx = self._zmq_pub = None
+        self._disturb: DisturbInbox | None = None
         self._truth_fh = None
         try:
             self._at = self._bind(socket.SOCK_DGRAM, at_port, "AT commands (UDP)")
@@ -190,6 +197,8 @@ class SimServer:
                     self._zmq_pub.bind(truth_endpoint)
                 except zmq.ZMQError as exc:
                     raise DroneholdError(f"cannot bind the truth endpoint {truth_endpoint}: {exc}") from None
+            if disturb_endpoint:
+                self._disturb = DisturbInbox(disturb_endpoint)
             if truth_file:
                 try:
                     self._truth_fh = open(truth_file, "w", encoding="utf-8")
@@ -252,6 +261,8 @@ class SimServer:
                 except OSError as exc:
                     self.counters.socket_errors += 1
                     log.warning("socket error on %s: %s", key.data, exc)
+            if self._disturb is not None:
+                self._disturb.apply(self.drone)
             self._pump()
             # truth is due on the simulated clock (the state it describes): behind real time the
             # drone advances a few ms per iteration, and a wall-clock schedule would publish the same
@@ -439,6 +450,9 @@ class SimServer:
         if self._truth_fh is not None:
             self._truth_fh.close()
             self._truth_fh = None
+        if self._disturb is not None:
+            self._disturb.close()
+            self._disturb = None
 
     def __enter__(self) -> "SimServer":
         return self
