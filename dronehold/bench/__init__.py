@@ -18,6 +18,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "recorder": ("dronehold.bench.recorder", "recording overhead and lockstep replay speed"),
     "tui": ("dronehold.bench.tui", "TUI frames drawn per second under a 10 Hz telemetry feed"),
     "link": ("dronehold.bench.link", "link cost per navdata packet and per video frame at real rates"),
+    "chaos": ("dronehold.bench.chaos", "faults at random during a process-runtime HOLD (kills, hangs, dropouts, garbage, floods); soak"),
     "fuzz": ("dronehold.bench.fuzz", "mutated navdata, PaVE, AT, config dump, messages, API requests: crashes, hangs, rejections"),
 }
 
