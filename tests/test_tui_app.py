@@ -251,7 +251,7 @@ async def test_start_screen_then_flight_keys():
         assert isinstance(app.screen, StartScreen)
         # typed into the name field (replacing the pre-filled name), not flown
         await pilot.press("d", "a", "y", "Q", "2")
-        await pilot.press("enter", "enter")         # the seed's double Enter
+        await pilot.press("enter")                  # one Enter accepts from the name field
         await pilot.pause()
         assert not isinstance(app.screen, StartScreen)
         assert chosen == [StartChoice("flight", "dayQ2")] and client.requests == []
@@ -270,6 +270,22 @@ async def test_start_screen_replay_choice():
         await pilot.click("#ok")
         await pilot.pause()
         assert chosen == [StartChoice("replay", S.application.replay_file)]
+
+
+@pytest.mark.parametrize("keys,mode", [
+    (("shift+tab", "enter"), "flight"),                    # Enter in the mode list accepts, it does not toggle
+    (("shift+tab", "down", "space", "enter"), "replay"),   # Space picks the highlighted mode, Enter accepts
+    (("tab", "enter"), "flight"),                          # Enter on OK
+], ids=["mode-list", "pick-replay", "ok-button"])
+async def test_one_enter_accepts_the_start_screen_from_any_field(keys, mode):
+    chosen = []
+    app, client, _ = make_app(interactive=True, start=StartChoice("flight", "noon"), on_start=chosen.append)
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.pause()
+        await pilot.press(*keys)
+        await pilot.pause()
+        assert not isinstance(app.screen, StartScreen)
+        assert chosen == [StartChoice(mode, "noon")] and client.requests == []
 
 
 async def test_escape_on_start_screen_keeps_the_prefilled_choice_and_does_not_quit():

@@ -2,8 +2,8 @@
 recording. On the command line it is `--record NAME` / `--replay FILE`; without
 `--no-interactive` (or `[application] no_interactive = true`) the TUI first
 shows this screen, pre-filled from those options and from
-`[application] replay_file`. Enter in the name field, then Enter on OK (the
-seed's "double Enter") starts; Esc skips with the pre-filled choice.
+`[application] replay_file`. Space (or a click) picks the mode, Enter accepts
+the dialog from any field, Esc takes the pre-filled choice.
 
 The choice itself is a `StartChoice`; the TUI shows it in its header and hands
 it to its `on_start` callback — whoever starts the daemon or the replay
@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 from textual import events
 from textual.app import App, ComposeResult
+from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
 from textual.screen import ModalScreen
 from textual.widgets import Button, Input, Label, RadioButton, RadioSet
@@ -56,6 +57,9 @@ class StartScreen(ModalScreen[StartChoice]):
     StartScreen Horizontal { height: auto; }
     StartScreen RadioSet { width: 100%; }
     """
+    # priority: the focused widget must not take Enter first (the name field
+    # would only submit, the mode list would only toggle its highlighted row)
+    BINDINGS = [Binding("enter", "accept", "Start", priority=True, show=False)]
 
     def __init__(self, initial: StartChoice) -> None:
         super().__init__()
@@ -80,8 +84,8 @@ class StartScreen(ModalScreen[StartChoice]):
         name = self.query_one("#name", Input).value.strip() or self.initial.name
         return StartChoice(mode, name)
 
-    def on_input_submitted(self, event: Input.Submitted) -> None:
-        self.query_one("#ok", Button).focus()
+    def action_accept(self) -> None:
+        self.dismiss(self.current())
 
     def on_button_pressed(self, event: Button.Pressed) -> None:
         self.dismiss(self.current())
