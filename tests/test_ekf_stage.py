@@ -94,7 +94,9 @@ def test_new_map_resets_scale_and_reports_it():
     stage = run.stage
     assert stage.scale > 1.1
     out = stage.handle(MapUpdate(t=8.0, map_id=2, reset=True, world_from_map=flight.anchor.to_list()))
-    assert stage.scale == 1.0 and stage.map_id == 2 and stage.scale_confidence == 0.0
+    assert stage.scale == 1.0 and stage.map_id == 2
+    # back to the init move's prior: 30 % sigma, so little confidence of being within 3 %
+    assert stage.effective_scale()["scale_sigma"] == pytest.approx(0.3) and stage.scale_confidence < 0.1
     assert any(isinstance(e, Event) and e.name == "map_changed" for e in out)
 
 

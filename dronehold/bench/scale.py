@@ -162,6 +162,7 @@ def fly(settings: config.Settings, scene_file: Path, profile: str, seed: int) ->
         "true_scale_goto_legs": truth_legs,
         "scale_10s": r10[1] if r10 else None,
         "sigma_10s": r10[2] if r10 else None,
+        "events": f.watch.events[-30:],
         "calibration": {
             "hit_rate_3pct": sum(1 for r in calib if error_pct(r) <= 3.0) / len(calib) if calib else None,
             "mean_confidence": statistics.fmean(r[3] for r in calib) if calib else None,
