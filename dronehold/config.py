@@ -180,7 +180,7 @@ class MapperSettings:
     ba_iterations: int = setting(20, min=1, max=200)
     ba_slice_units: int = setting(80000, min=1000, doc="work units (~0.25 us of CPU each) of global BA per mapper tick (mapper/ba.py)")
     map_file: str = setting("", doc="load this map at start and save to it at shutdown")
-    scale_manoeuvre: bool = setting(True, doc="the first HOLD after a map initialisation starts with a climb and descent of scale_manoeuvre_m (the sonar then fixes the metric scale within seconds; without it, the flow's scale error of a few % stays in every distance)")
+    scale_manoeuvre: bool = setting(False, doc="the first HOLD after a map initialisation starts with a climb and descent of scale_manoeuvre_m, so the sonar measures the map's vertical scale within seconds (off by default: in the simulated scenes the map's vertical scale differs from its horizontal one by 5-45 %, docs/scale.md)")
     scale_manoeuvre_m: float = setting(0.3, min=0.05, max=1.0, doc="height of the scale manoeuvre's climb")
 
 

@@ -28,7 +28,7 @@ Measured against the simulator's truth:
                                they agree), and z_rms = RMS of error / sigma (1 = honest)
 
 Figures per scene-profile are medians over the seeds, "worst" the largest over all
-flights. Run: `dronehold bench scale [--seeds 1-5] [--json]`.
+flights. Run: `dronehold bench scale [--seeds 1-5] [--manoeuvre on|off] [--json]`.
 """
 
 from __future__ import annotations
@@ -240,10 +240,14 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--scenes", default="", help="comma-separated scene names (default: every shipped scene)")
     ap.add_argument("--profiles", default=",".join(PROFILES), help="comma-separated subset of " + ",".join(PROFILES))
     ap.add_argument("--config", default=None, help="settings file (default etc/dronehold.toml)")
+    ap.add_argument("--manoeuvre", choices=("config", "on", "off"), default="config",
+                    help="the scale manoeuvre at the first HOLD ([mapper] scale_manoeuvre; default: as configured)")
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
     args = ap.parse_args(argv)
     try:
         settings = config.load(args.config) if args.config else config.load(config.DEFAULT_CONFIG)
+        if args.manoeuvre != "config":
+            settings = settings.replace(mapper={"scale_manoeuvre": args.manoeuvre == "on"})
         seeds = parse_seeds(args.seeds)
         profiles = [p for p in args.profiles.split(",") if p]
         for p in profiles:
