@@ -14,7 +14,7 @@ from dronehold.bench.scale import _ScaleLog, true_scale
 
 
 @pytest.mark.slow
-def test_scale_within_3_percent_10_s_after_map_init():
+def test_scale_within_6_percent_10_s_after_map_init():
     settings = config.load(config.DEFAULT_CONFIG).replace(mapper={"scale_manoeuvre": True})
     log = _ScaleLog()
     f = hold.take_off_and_hold(settings, config.SCENES_DIR / "room.toml", hold.PROFILES["calm"], "dronehold", 1,
