@@ -6,7 +6,7 @@ Scripts, the TUI and teleop talk to the daemon through this module only:
     with Client() as c:                     # endpoints from etc/dronehold.toml
         c.call("takeoff")
         c.call("hold", on=True)
-        tel = c.next_telemetry(1.0)         # Telemetry | Event | None
+        tel = c.next_telemetry(1.0)         # Telemetry | MapView | Event | None
 
 `Client.request(action, timeout_s=1.0, **args)` sends one OperatorRequest as
 one frame from a DEALER to the daemon's ROUTER and waits for the
@@ -38,7 +38,7 @@ import zmq.asyncio
 from dronehold import config, messages
 from dronehold.transport import curve as curve_keys
 from dronehold.errors import ConfigError, DroneholdError, MessageError
-from dronehold.messages import Event, OperatorReply, OperatorRequest, Telemetry
+from dronehold.messages import Event, MapView, OperatorReply, OperatorRequest, Telemetry
 from dronehold.transport import endpoints as paths
 
 
@@ -108,12 +108,12 @@ class _Base:
         return reply if reply is not None and reply.request_id == request_id else None
 
     @staticmethod
-    def _telemetry(frame: bytes) -> Telemetry | Event | None:
+    def _telemetry(frame: bytes) -> Telemetry | MapView | Event | None:
         try:
             msg = messages.decode(frame)
         except MessageError:
             return None
-        return msg if isinstance(msg, (Telemetry, Event)) else None
+        return msg if isinstance(msg, (Telemetry, MapView, Event)) else None
 
     def _unreachable(self, action: str, timeout_s: float) -> DroneholdError:
         return DroneholdError(f"daemon not reachable at {self.api_endpoint} within {timeout_s:g} s "
@@ -153,8 +153,8 @@ class Client(_Base):
     def call(self, action: str, timeout_s: float = 1.0, **args) -> dict:
         return self._checked(self.request(action, timeout_s, **args), action)
 
-    def next_telemetry(self, timeout_s: float) -> Telemetry | Event | None:
-        """The next Telemetry or Event, or None when nothing came within timeout_s."""
+    def next_telemetry(self, timeout_s: float) -> Telemetry | MapView | Event | None:
+        """The next Telemetry, MapView or Event, or None when nothing came within timeout_s."""
         if self._tel is None:
             raise DroneholdError("this client was opened without telemetry")
         deadline = time.monotonic() + timeout_s
@@ -230,7 +230,7 @@ class AsyncClient(_Base):
     async def call(self, action: str, timeout_s: float = 1.0, **args) -> dict:
         return self._checked(await self.request(action, timeout_s, **args), action)
 
-    async def next_telemetry(self, timeout_s: float) -> Telemetry | Event | None:
+    async def next_telemetry(self, timeout_s: float) -> Telemetry | MapView | Event | None:
         if self._tel is None:
             raise DroneholdError("this client was opened without telemetry")
         deadline = time.monotonic() + timeout_s

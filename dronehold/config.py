@@ -235,6 +235,8 @@ class RuntimeSettings:
     restart_backoff_s: float = setting(0.5, min=0.0, max=60.0)
     restart_backoff_max_s: float = setting(10.0, min=0.0, max=600.0)
     telemetry_hz: float = setting(10.0, min=0.5, max=60.0)
+    map_view_hz: float = setting(2.0, min=0.0, max=10.0, doc="map summaries for the TUI's map view at most this often (only when the map changed); 0 = none")
+    map_view_points: int = setting(2000, min=0, max=20000, doc="map points in a map summary at most (a stable subset of a bigger map)")
     remote_stages: tuple[str, ...] = setting((), doc="stages the daemon does not start because they run on another host")
     stage_hung_s: float = setting(5.0, min=0.1, max=600.0, doc="a running stage silent this long is killed and restarted")
     land_timeout_s: float = setting(8.0, min=0.0, max=120.0, doc="on SIGTERM/SIGINT while flying: wait this long for the landing before stopping")

@@ -17,7 +17,7 @@ Flow (see README, ARCHITECTURE):
   mapper    -> MapUpdate (to the tracker's replica), Event
   ekf       -> State (now), PredictedState (now + control delay)
   controller-> Command (to the link), Event
-  api       -> OperatorRequest (to stages), Telemetry (to operators); OperatorReply back
+  api       -> OperatorRequest (to stages), Telemetry and MapView (to operators); OperatorReply back
   every stage -> Heartbeat
 """
 
@@ -277,6 +277,30 @@ class Telemetry(Message):
     thumbnail: bytes = b""                                     # small gray camera image
     thumbnail_size: list[int] = field(default_factory=list)    # [width, height]
     stages: dict = field(default_factory=dict)                 # name -> {"alive", "cpu", "rate_hz", ...}
+
+
+@dataclass(frozen=True, kw_only=True)
+class MapView(Message):
+    """The operator's picture of the map (api -> operators and the recorder),
+    made by `dronehold.mapview.MapSummarizer`: at most `[runtime] map_view_points`
+    points, sent at most `map_view_hz` and only when the map changed, as deltas on
+    the previous summary (`number` - 1) with a full one every few seconds for
+    clients that join late. Points are in the map frame, float32 little-endian
+    x y z per id; keyframe poses are float32 3x4 rows of T_map_from_cam;
+    `world_from_map` (8 numbers, see dronehold.frames) and the EKF's `scale` put
+    both into the world frame."""
+    TYPE: ClassVar[str] = "map_view"
+    map_id: int = 0
+    number: int = 0                     # summaries of this map so far; a delta applies to number - 1
+    full: bool = False                  # True: replaces what the client holds
+    point_ids: list[int] = field(default_factory=list)      # added or moved points
+    point_xyz: bytes = b""
+    removed_point_ids: list[int] = field(default_factory=list)
+    keyframe_ids: list[int] = field(default_factory=list)   # every keyframe shown (always complete)
+    keyframe_poses: bytes = b""
+    world_from_map: list[float] = field(default_factory=list)
+    scale: float = 1.0
+    points_total: int = 0               # points in the map (more than shown when over the bound)
 
 
 # ------------------------------------------------------------------------------ health

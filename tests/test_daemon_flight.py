@@ -26,7 +26,7 @@ import pytest
 
 from dronehold import config
 from dronehold.client import Client
-from dronehold.messages import Event
+from dronehold.messages import Event, Telemetry
 from dronehold.app.demo import FLYING, DemoStack, Truth, wait_for
 
 pytestmark = pytest.mark.slow
@@ -72,7 +72,7 @@ def _hold_for(client: Client, truth: Truth, p0: list[float], seconds: float) -> 
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         msg = client.next_telemetry(0.2)
-        if msg is not None and not isinstance(msg, Event):
+        if isinstance(msg, Telemetry):
             modes.add(msg.mode)
         x, y, _ = _truth_xyz(truth)
         worst = max(worst, math.dist(p0[:2], (x, y)))

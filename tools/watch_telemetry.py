@@ -11,7 +11,7 @@ import argparse
 
 from dronehold import config
 from dronehold.client import Client
-from dronehold.messages import Event
+from dronehold.messages import Event, Telemetry
 from dronehold.app.demo import status_line
 
 
@@ -28,7 +28,7 @@ def main() -> int:
                     print("(no telemetry for 2 s: is the daemon running?)")
                 elif isinstance(msg, Event):
                     print(f"EVENT {msg.source}/{msg.kind}/{msg.name} {'on' if msg.active else 'off'}: {msg.text}")
-                elif not args.events_only:
+                elif isinstance(msg, Telemetry) and not args.events_only:
                     print(status_line(msg))
         except KeyboardInterrupt:
             pass

@@ -7,8 +7,9 @@ is decoded (anything malformed gets an error reply, never a crash), stamped
 with the receipt time and a request id when it has none, and handed to the
 stage. Its OperatorReply goes back to that identity; forwarded requests go on
 the bus, and an emergency also straight to the link's PULL socket so it
-never queues behind bus traffic. Telemetry from `tick` and every Event from
-the bus go out on the PUB as single frames (`messages.encode`).
+never queues behind bus traffic. Telemetry and MapView from `tick` and every
+Event from the bus go out on the PUB as single frames (`messages.encode`);
+MapView also goes on the bus (the recorder keeps it).
 
 tcp endpoints use CURVE when `[runtime] curve_keys_dir` is set (clients must
 hold a key in its `authorized/` folder); a non-loopback tcp endpoint without
@@ -25,7 +26,7 @@ import zmq
 from dronehold import messages
 from dronehold.config import Settings
 from dronehold.errors import ConfigError, DroneholdError, MessageError
-from dronehold.messages import Event, Message, OperatorReply, OperatorRequest, Telemetry
+from dronehold.messages import Event, MapView, Message, OperatorReply, OperatorRequest, Telemetry
 from dronehold.transport.curve import secure_server, stop_authenticator
 from dronehold.transport.endpoints import bind
 from dronehold.runtime.process import MAX_BATCH, StageRunner
@@ -118,6 +119,9 @@ class ApiRunner(StageRunner):
                 self.msgs_out += 1
         elif isinstance(msg, Telemetry):
             self._pub(msg)
+        elif isinstance(msg, MapView):       # to the operators, and on the bus for the recorder
+            self._pub(msg)
+            self.send_bus(msg)
         else:
             if isinstance(msg, OperatorRequest) and msg.action == "emergency":
                 try:

@@ -13,7 +13,9 @@ sockets and no clock of its own.
 - every other input is aggregated: the newest State/PredictedState/VisualPose/
   Navdata/Frame, Events (failsafes on/off), Heartbeats (per-stage CPU, rates,
   drops; the supervisor's heartbeat adds restarts; the link's adds latency),
-  MapUpdate counts. `tick(now)` at telemetry_hz emits one `Telemetry`.
+  MapUpdate counts. `tick(now)` at telemetry_hz emits one `Telemetry`, and
+  a `MapView` when the map summary (dronehold.mapview, for the TUI's map
+  view) is due.
 - "status" answers from the same aggregate (`status(now)`).
 """
 
@@ -26,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from dronehold.config import Settings
+from dronehold.mapview import MapSummarizer
 from dronehold.messages import (REQUEST_ACTIONS, Command, Event, Frame, Heartbeat, MapUpdate, Message,
                                 Navdata, OperatorReply, OperatorRequest, PredictedState, State, Telemetry,
                                 VisualPose)
@@ -125,6 +128,7 @@ class ApiStage(Stage):
         self._traj_t = -math.inf
         self.hold_history: list[float] = []
         self.map_updates = 0
+        self.map_summary = MapSummarizer(settings.runtime.map_view_points, settings.runtime.map_view_hz)
         self.requests = 0
         self.rejected = 0
         self._last_now = 0.0
@@ -137,6 +141,7 @@ class ApiStage(Stage):
             self.predicted = msg
         elif isinstance(msg, State):
             self.state = msg
+            self.map_summary.set_scale(msg.scale)
             if msg.t - self._traj_t >= 1.0 / self.settings.runtime.telemetry_hz:
                 self._traj_t = msg.t
                 self.trajectory.append((msg.x, msg.y))
@@ -152,6 +157,7 @@ class ApiStage(Stage):
             self.mode = msg.mode
         elif isinstance(msg, MapUpdate):
             self.map_updates += 1
+            self.map_summary.apply(msg)
         elif isinstance(msg, Event):
             self._event(msg)
         elif isinstance(msg, Heartbeat):
@@ -305,7 +311,8 @@ class ApiStage(Stage):
 
     def tick(self, now: float) -> list[Message]:
         self._last_now = now
-        return [self.telemetry(now)]
+        view = self.map_summary.summary(now)
+        return [self.telemetry(now)] + ([view] if view is not None else [])
 
     def info(self) -> dict:
         return {"requests": self.requests, "rejected": self.rejected, "clients_events": len(self.events)}
