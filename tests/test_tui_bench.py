@@ -18,3 +18,9 @@ def test_bench_prints_frame_rate(capsys):
 def test_ten_hz_feed_is_fully_processed():
     r = asyncio.run(bench.measure(10.0, 1.0, (80, 24)))
     assert r["taken"] == r["fed"] == 10 and r["backlog"] == 0 and r["view_updates"] == r["fed"]
+
+
+def test_map_layout_feed_is_fully_processed_with_the_whole_map_shown():
+    r = asyncio.run(bench.measure(10.0, 1.0, (80, 24), layout="map", map_points=2000))
+    assert r["fed"] == 10 and r["taken"] == 12 and r["backlog"] == 0 and r["map_shown"] == 2000
+    assert r["map_fps"] > 0

@@ -10,6 +10,15 @@ the cost of drawing one frame of each pane at 80x24 and 160x48 sizes. Frames
 are counted over the whole run (feed + draining the queue), so a feed that is
 kept up with shows one frame per message. Figures only, no assertions (tests
 never time things). Mind the machine's load when reading them.
+
+`--layout map|split --map-points N` shows the 3D map view (key M) with an
+N-point map summary (`fake.sample_map_view`, the daemon's own summarizer)
+fed at 2 Hz beside the telemetry, and counts the map pane's frames. `--api`
+adds what the map summary costs the daemon: lockstep hold flights (the real
+mapper, seeds 1-3) with the API stage's map view on and off — its CPU (thread
+time, load-independent) per simulated second and the telemetry bytes per
+second, the encoding included as the api process does it — and the same with a
+synthetic 5000-point map that grows by 50 points five times a second.
 """
 
 from __future__ import annotations
@@ -20,22 +29,30 @@ import time
 
 import numpy as np
 
-from dronehold import config
+from dronehold import config, messages
+from dronehold.api.stage import ApiStage
+from dronehold.mapview import MapScene
+from dronehold.messages import MapUpdate, MapView, Message, State
 from dronehold.tui.app import OperatorApp
 from dronehold.tui.camera_view import CameraView, render_camera
-from dronehold.tui.fake import FakeClient, sample_telemetry
+from dronehold.tui.fake import MAP_EVERY, FakeClient, sample_map_update, sample_map_view, sample_telemetry
 from dronehold.tui.indicators import render_indicators
+from dronehold.tui.map_view import MapPane, Orbit, render_map, scene_from
 from dronehold.tui.trajectory import TrajectoryView, render_trajectory
 
 
-async def measure(hz: float, seconds: float, size: tuple[int, int]) -> dict:
+async def measure(hz: float, seconds: float, size: tuple[int, int], layout: str = "camera",
+                  map_points: int = 0) -> dict:
     client = FakeClient()
     app = OperatorApp(config.Settings(), client=client)
+    map_view = sample_map_view(map_points) if map_points else None
     async with app.run_test(size=size) as pilot:
         loop = asyncio.get_running_loop()
         traj, cam = app.query_one(TrajectoryView), app.query_one(CameraView)
+        app.set_map_layout(layout)
+        mp = app.query_one("#map_split" if layout == "split" else "#map_side", MapPane)
         await pilot.pause()
-        r_traj, r_cam, cpu0 = traj.renders, cam.renders, time.process_time()
+        r_traj, r_cam, r_map, cpu0 = traj.renders, cam.renders, mp.renders, time.process_time()
         t0 = loop.time()
         step = 0
         while True:
@@ -45,6 +62,8 @@ async def measure(hz: float, seconds: float, size: tuple[int, int]) -> dict:
                 break
             if due > now:
                 await asyncio.sleep(due - now)
+            if map_view is not None and step % MAP_EVERY == 0:
+                client.feed(map_view)       # made once: building it is the daemon's work, not the TUI's
             client.feed(sample_telemetry(step, hz))
             step += 1
         for _ in range(500):            # let the app take what is still queued
@@ -59,23 +78,96 @@ async def measure(hz: float, seconds: float, size: tuple[int, int]) -> dict:
         return {"hz": hz, "fed": step, "taken": len(client.t_taken), "backlog": client.pending(),
                 "view_updates": app.view.n_telemetry, "frames": frames, "elapsed_s": elapsed,
                 "traj_fps": frames / elapsed, "cam_fps": (cam.renders - r_cam) / elapsed,
+                "map_fps": (mp.renders - r_map) / elapsed, "map_shown": app.view.map.n_points,
                 "delay_p50_ms": float(np.median(delays) * 1e3),
                 "delay_max_ms": float(delays.max() * 1e3), "cpu_pct": 100.0 * cpu / elapsed}
 
 
-def pane_costs(repeat: int = 50) -> list[str]:
+def pane_costs(repeat: int = 50, map_points: int = 2000) -> list[str]:
     tel = sample_telemetry(200)
+    scene = MapScene()
+    scene.apply(sample_map_view(map_points))
+    trail = [(float(x), float(y), 1.0) for x, y in zip(tel.trajectory[::2], tel.trajectory[1::2])]
+    map_scene = scene_from(scene, trail, tel)
+    orbit = Orbit()
     out = []
-    for name, (tw, th, iw, cw, ch) in {"80x24": (37, 18, 42, 42, 8), "160x48": (95, 42, 64, 64, 27)}.items():
+    # pane sizes in cells: trajectory, indicators width, camera, map (in the camera's place at 80x24,
+    # beside the trajectory at 160x48)
+    for name, (tw, th, iw, cw, ch, mw, mh) in {"80x24": (37, 18, 42, 42, 8, 42, 8),
+                                               "160x48": (95, 42, 64, 64, 27, 47, 42)}.items():
         costs = []
         for fn in (lambda: render_trajectory(tw, th, tel), lambda: render_indicators(iw, tel, 10.0),
-                   lambda: render_camera(cw, ch, tel, True)):
-            t = time.perf_counter()
+                   lambda: render_camera(cw, ch, tel, True), lambda: render_map(mw, mh, map_scene, orbit)):
+            t = time.thread_time()         # CPU time: a loaded machine does not inflate it
             for _ in range(repeat):
                 fn()
-            costs.append((time.perf_counter() - t) / repeat * 1e3)
+            costs.append((time.thread_time() - t) / repeat * 1e3)
         out.append(f"  {name:>7}: trajectory {costs[0]:.2f} ms, indicators {costs[1]:.2f} ms, "
-                   f"camera {costs[2]:.2f} ms per frame")
+                   f"camera {costs[2]:.2f} ms, map ({map_points} points) {costs[3]:.2f} ms per frame")
+    return out
+
+
+class _MeasuredApi(ApiStage):
+    """The API stage with its outputs encoded as the api process does, bytes counted per type."""
+
+    def __init__(self, settings: config.Settings) -> None:
+        super().__init__(settings)
+        self.bytes_out: dict[str, int] = {}
+
+    def tick(self, now: float) -> list[Message]:
+        out = super().tick(now)
+        for msg in out:
+            self.bytes_out[msg.TYPE] = self.bytes_out.get(msg.TYPE, 0) + len(messages.encode(msg))
+        return out
+
+
+def _api_flight(settings: config.Settings, seed: int, seconds: float) -> dict:
+    from dronehold.bench import hold as bench_hold
+    from dronehold.runtime.lockstep import DEFAULT_STAGES
+
+    api = _MeasuredApi(bench_hold.variant_settings(settings, "dronehold"))
+    stages = [s for s in DEFAULT_STAGES if not s.endswith(":ApiStage")] + [api]
+    trace = bench_hold.fly(settings, config.SCENES_DIR / "room.toml", bench_hold.PROFILES["calm"], "dronehold",
+                           seed, push_m=0.0, push_dir_deg=90.0, duration_s=seconds, stages=stages)
+    frames = trace.compute.get("pipeline", {}).get("frames", 0)
+    cpu_ms = trace.compute["api"]["cpu_ms_per_frame"] * frames
+    return {"cpu_pct": cpu_ms / 10.0 / trace.sim_s, "kb_s": {k: v / 1e3 / trace.sim_s for k, v in api.bytes_out.items()},
+            "points": len(api.map_summary.points), "summaries": api.map_summary.summaries}
+
+
+def _api_synthetic(settings: config.Settings, seconds: float = 60.0) -> dict:
+    """A 5000-point map growing by 50 points at 5 Hz, telemetry at 10 Hz: the bound at work."""
+    api = _MeasuredApi(settings)
+    api.handle(sample_map_update(5000))
+    rng = np.random.default_rng(5)
+    next_id = 5000
+    cpu0 = time.thread_time()
+    for k in range(int(seconds * 10)):
+        now = k / 10.0
+        api.handle(State(t=now, scale=1.0 + 0.002 * k))
+        if k % 2 == 0:
+            ids = list(range(next_id, next_id + 50))
+            next_id += 50
+            api.handle(MapUpdate(t=now, map_id=1, point_ids=ids, point_xyz=rng.uniform(-4, 4, 150).tolist()))
+        api.tick(now)
+    cpu = time.thread_time() - cpu0
+    return {"cpu_pct": 100.0 * cpu / seconds, "kb_s": {k: v / 1e3 / seconds for k, v in api.bytes_out.items()},
+            "points": len(api.map_summary.points), "summaries": api.map_summary.summaries}
+
+
+def api_costs(seeds: list[int], seconds: float) -> list[str]:
+    out = []
+    for label, hz in (("map view on ", 2.0), ("map view off", 0.0)):
+        settings = config.Settings().replace(runtime={"map_view_hz": hz})
+        for seed in seeds:
+            r = _api_flight(settings, seed, seconds)
+            out.append(f"  flight seed {seed}, {label}: api CPU {r['cpu_pct']:.2f} % of a core, "
+                       f"telemetry {r['kb_s'].get('telemetry', 0.0):.1f} kB/s, map_view {r['kb_s'].get('map_view', 0.0):.2f} kB/s "
+                       f"({r['summaries']} summaries, map {r['points']} points)")
+        r = _api_synthetic(settings)
+        out.append(f"  synthetic 5000+ points, {label}: api CPU {r['cpu_pct']:.2f} % of a core, "
+                   f"telemetry {r['kb_s'].get('telemetry', 0.0):.1f} kB/s, map_view {r['kb_s'].get('map_view', 0.0):.2f} kB/s "
+                   f"({r['summaries']} summaries, map {r['points']} points)")
     return out
 
 
@@ -84,17 +176,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--rates", type=float, nargs="+", default=[10.0, 30.0, 60.0])
     ap.add_argument("--size", default="160x48", help="terminal size COLSxROWS")
+    ap.add_argument("--layout", default="camera", choices=("camera", "map", "split"),
+                    help="map: the 3D map in the camera's place; split: beside the trajectory")
+    ap.add_argument("--map-points", type=int, default=2000, help="points of the fake map summary (0 = none)")
+    ap.add_argument("--api", action="store_true", help="also the map summary's cost in the API stage (lockstep flights)")
+    ap.add_argument("--api-seconds", type=float, default=20.0, help="HOLD seconds per --api flight")
     args = ap.parse_args(argv)
     cols, rows = (int(v) for v in args.size.lower().split("x"))
-    print(f"TUI frame rate under a fake telemetry feed, headless {cols}x{rows}, {args.seconds:g} s per rate")
+    print(f"TUI frame rate under a fake telemetry feed, headless {cols}x{rows}, layout {args.layout}, "
+          f"{args.map_points}-point map, {args.seconds:g} s per rate")
     for hz in args.rates:
-        r = asyncio.run(measure(hz, args.seconds, (cols, rows)))
+        r = asyncio.run(measure(hz, args.seconds, (cols, rows), args.layout, args.map_points))
+        map_fps = f"map {r['map_fps']:5.1f} fps ({r['map_shown']} points), " if args.layout != "camera" else ""
         print(f"  feed {r['hz']:5.1f} Hz: {r['frames']} frames for {r['taken']} messages in {r['elapsed_s']:.2f} s: "
-              f"trajectory {r['traj_fps']:5.1f} fps, camera {r['cam_fps']:5.1f} fps, "
+              f"trajectory {r['traj_fps']:5.1f} fps, camera {r['cam_fps']:5.1f} fps, {map_fps}"
               f"processed {r['taken']}/{r['fed']} (backlog {r['backlog']}), "
               f"queue delay p50 {r['delay_p50_ms']:.1f} ms max {r['delay_max_ms']:.1f} ms, CPU {r['cpu_pct']:.0f} %")
-    print("pane drawing cost (pure renderers):")
-    print("\n".join(pane_costs()))
+    print("pane drawing cost (pure renderers, CPU time per frame):")
+    print("\n".join(pane_costs(map_points=max(args.map_points, 1))))
+    if args.api:
+        print("map summary in the API stage (lockstep, room scene, calm; CPU is thread time):")
+        print("\n".join(api_costs([1, 2, 3], args.api_seconds)))
     return 0
 
 

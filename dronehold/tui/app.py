@@ -6,8 +6,11 @@ tests pass `dronehold.tui.fake.FakeClient`). It never talks to the drone.
 Layout (usable at 80x24 over SSH, roomier from 120 columns): a status line;
 the top-down trajectory (trajectory.py) beside the indicators (indicators.py)
 and the camera (camera_view.py); the event log (event_log.py); a footer with
-the keys, emergency first. Keys come from keys.py and are handled by the app
-before any widget or screen, so they work with the help overlay open.
+the keys, emergency first. Key M switches the layout: the camera (default),
+the 3D map (map_view.py) in the camera's place, or the map as a third pane
+beside the trajectory with the camera kept. Keys come from keys.py and are
+handled by the app before any widget or screen, so they work with the help
+overlay open.
 
 Requests go out one at a time over the client's single DEALER socket (the
 client matches replies by id and would drop a reply another coroutine was
@@ -37,18 +40,20 @@ from textual.widgets import Static
 
 from dronehold import config
 from dronehold.errors import DroneholdError
-from dronehold.messages import Telemetry
+from dronehold.messages import MapView, Telemetry
 from dronehold.tui import keys
 from dronehold.tui.camera_view import CameraView
 from dronehold.tui.event_log import EventLog
 from dronehold.tui.help import HelpScreen
 from dronehold.tui.indicators import Indicators
+from dronehold.tui.map_view import TURN_STEP_DEG, ZOOM_STEP, MapPane, Orbit, scene_from
 from dronehold.tui.start import StartChoice, StartScreen, choice_from_options
 from dronehold.tui.trajectory import TrajectoryView
 from dronehold.tui.view import LogEntry, OperatorView
 
 WIDE_COLUMNS = 120          # from here on the side column and the log grow
 TICK_S = 0.05               # release / disconnect checks
+MAP_LAYOUTS = ("camera", "map", "split")   # key M cycles: camera | map in the camera's place | map beside the trajectory
 
 
 class OperatorApp(App[None]):
@@ -61,6 +66,11 @@ class OperatorApp(App[None]):
     #side { width: 42; max-width: 55%; }
     #indicators { height: auto; }
     #camera { height: 1fr; }
+    #map_side { height: 1fr; display: none; }
+    #map_split { width: 1fr; display: none; border-right: solid $primary-darken-2; }
+    Screen.layout-map #camera { display: none; }
+    Screen.layout-map #map_side { display: block; }
+    Screen.layout-split #map_split { display: block; }
     #log { height: 4; border-top: solid $primary-darken-2; }
     #footer { height: 1; }
     Screen.wide #side { width: 64; }
@@ -101,6 +111,8 @@ class OperatorApp(App[None]):
         self._closing = False
         self.rtt_ms: float | None = None     # round trip of the last answered request
         self.startup_error = ""              # why the client could not be created (main reports it)
+        self.orbit = Orbit()                 # shared by both map panes
+        self.map_layout = "camera"
 
     def _write_log(self, entry: LogEntry) -> None:
         """The event log, also to the --log file (a record of the session; scripts grep it)."""
@@ -117,10 +129,12 @@ class OperatorApp(App[None]):
         yield Static(id="status")
         with Horizontal(id="main"):
             yield TrajectoryView(id="trajectory")
+            yield MapPane(self.orbit, id="map_split")
             with Vertical(id="side"):
                 yield Indicators(id="indicators")
                 yield CameraView((self.settings.camera.width, self.settings.camera.height),
                                  self.settings.tui.show_points, id="camera")
+                yield MapPane(self.orbit, id="map_side")
         yield EventLog(id="log")
         yield Static(self._footer(), id="footer")
 
@@ -191,7 +205,7 @@ class OperatorApp(App[None]):
 
     def handle_message(self, msg: object) -> None:
         self.view.on_message(msg, self.clock())
-        self.refresh_view(telemetry=isinstance(msg, Telemetry))
+        self.refresh_view(telemetry=isinstance(msg, Telemetry), map_changed=isinstance(msg, MapView))
 
     def tick(self) -> None:
         """Periodic: zero teleop after the last repeat; the disconnect check."""
@@ -203,19 +217,23 @@ class OperatorApp(App[None]):
         if connected != self._shown_connected or not connected or self.view.n_logged != self._shown_logged:
             self.refresh_view()
 
-    def refresh_view(self, telemetry: bool = False) -> None:
+    def refresh_view(self, telemetry: bool = False, map_changed: bool = False) -> None:
         """Push the view into the panes. Panes redraw only when their input changed."""
         if not self.is_mounted or self._closing:
             return
         now = self.clock()
         connected = self.view.connected(now)
         live = self.view.live(now)
-        if telemetry or connected != self._shown_connected:
+        if telemetry or map_changed or connected != self._shown_connected:
             status = "" if connected else self._disconnected_text(now)
-            self.query_one(TrajectoryView).show(live, status)
-            self.query_one(Indicators).show(live, self.view.rate_hz(), self.rtt_ms)
-            self.query_one(CameraView).show(live, "DISCONNECTED" if self.view.t_received is not None
-                                            else "WAITING FOR TELEMETRY")
+            if telemetry or connected != self._shown_connected:
+                self.query_one(TrajectoryView).show(live, status)
+                self.query_one(Indicators).show(live, self.view.rate_hz(), self.rtt_ms)
+                self.query_one(CameraView).show(live, "DISCONNECTED" if self.view.t_received is not None
+                                                else "WAITING FOR TELEMETRY")
+            scene = scene_from(self.view.map, list(self.view.trail3d), live) if live is not None else None
+            for pane in self.query(MapPane):
+                pane.show(scene, status)
             self._shown_connected = connected
         if self.view.n_logged != self._shown_logged:
             self.query_one(EventLog).show(list(self.view.log))
@@ -273,6 +291,8 @@ class OperatorApp(App[None]):
             shown = self.query_one(CameraView).toggle_points()
             self.view.add_log(now, "info", "tui", f"tracked points {'shown' if shown else 'hidden'}")
             self.refresh_view()
+        elif binding.command.startswith("map_"):
+            self._map_key(binding)
         elif binding.motion:
             _, args = keys.request_for(binding, self.settings)
             self._motion_active = True
@@ -285,6 +305,30 @@ class OperatorApp(App[None]):
             else:
                 self._commands.append((action, args))
             self._wake.set()
+
+    def _map_key(self, binding: keys.Binding) -> None:
+        if binding.command == "map_layout":
+            self.set_map_layout(MAP_LAYOUTS[(MAP_LAYOUTS.index(self.map_layout) + 1) % len(MAP_LAYOUTS)])
+            return
+        if binding.command == "map_turn":
+            step = binding.sign * TURN_STEP_DEG
+            self.orbit.turn(step if binding.axis == "az" else 0.0, step if binding.axis == "el" else 0.0)
+        elif binding.command == "map_zoom":
+            self.orbit.zoom_by(ZOOM_STEP if binding.sign > 0 else 1.0 / ZOOM_STEP)
+        elif binding.command == "map_reset":
+            self.orbit.reset()
+        for pane in self.query(MapPane):
+            pane.refresh()
+
+    def set_map_layout(self, layout: str) -> None:
+        """camera | map (in the camera's place) | split (map beside the trajectory)."""
+        if layout not in MAP_LAYOUTS:
+            raise ValueError(f"map layout {layout!r} is not one of {', '.join(MAP_LAYOUTS)}")
+        self.map_layout = layout
+        for name in MAP_LAYOUTS:
+            self.screen.set_class(name == layout, f"layout-{name}")
+        self.view.add_log(self.clock(), "info", "tui", f"layout: {layout}")
+        self.refresh_view(map_changed=True)
 
     async def action_quit(self) -> None:
         self.exit()
@@ -393,7 +437,7 @@ def _run(args: argparse.Namespace, settings: config.Settings, choice: StartChoic
          log_file: TextIO | None) -> int:
     if args.fake:
         from dronehold.tui.fake import FakeClient
-        app = OperatorApp(settings, client=FakeClient(autofeed_hz=settings.runtime.telemetry_hz),
+        app = OperatorApp(settings, client=FakeClient(autofeed_hz=settings.runtime.telemetry_hz, map_points=2000),
                           start=choice, interactive=interactive, log_file=log_file)
     else:
         from dronehold.client import AsyncClient

@@ -6,7 +6,9 @@ and trying the TUI without a daemon (`dronehold tui --fake`).
 (and answers ok, or times out with DroneholdError while `silent`), and
 `next_telemetry` returns what `feed()` queued. `sample_telemetry(step)` is a
 deterministic flight: a drone circling out from the start with a HOLD point,
-a synthetic camera image and tracked points.
+a synthetic camera image and tracked points; `sample_map_view(n)` a map of `n`
+points on the walls and floor of a room with six keyframes, as the daemon's
+map summary (made by the daemon's own MapSummarizer).
 """
 
 from __future__ import annotations
@@ -17,14 +19,18 @@ import math
 import numpy as np
 
 from dronehold.errors import DroneholdError
-from dronehold.messages import Event, OperatorReply, Telemetry
+from dronehold.geometry import T_world_from_cam
+from dronehold.mapview import MapSummarizer
+from dronehold.messages import Event, MapUpdate, MapView, OperatorReply, Telemetry
 
 THUMB_W, THUMB_H = 80, 45
+MAP_EVERY = 5                       # autofeed: one map summary every 5 telemetries (2 Hz at 10 Hz)
 
 
 class FakeClient:
-    def __init__(self, autofeed_hz: float = 0.0) -> None:
+    def __init__(self, autofeed_hz: float = 0.0, map_points: int = 0) -> None:
         self.autofeed_hz = autofeed_hz   # > 0: next_telemetry makes sample_telemetry at this rate itself
+        self.map_points = map_points     # > 0: the autofeed adds sample_map_view(map_points) summaries
         self._step = 0
         self.requests: list[tuple[str, dict]] = []
         self.silent = False             # True: every request times out (a dead daemon)
@@ -39,7 +45,7 @@ class FakeClient:
             self._queue = asyncio.Queue()
         return self._queue
 
-    def feed(self, msg: Telemetry | Event) -> None:
+    def feed(self, msg: Telemetry | MapView | Event) -> None:
         self.t_fed.append(asyncio.get_running_loop().time())
         self._q().put_nowait(msg)
 
@@ -55,10 +61,12 @@ class FakeClient:
             return OperatorReply(request_id=str(len(self.requests)), ok=False, error=self.refuse[action])
         return OperatorReply(request_id=str(len(self.requests)), ok=True)
 
-    async def next_telemetry(self, timeout_s: float) -> Telemetry | Event | None:
+    async def next_telemetry(self, timeout_s: float) -> Telemetry | MapView | Event | None:
         if self.autofeed_hz > 0 and self._q().empty():
             await asyncio.sleep(1.0 / self.autofeed_hz)
             self._step += 1
+            if self.map_points and self._step % MAP_EVERY == 1:
+                self._q().put_nowait(sample_map_view(self.map_points, self._step / self.autofeed_hz))
             return sample_telemetry(self._step, self.autofeed_hz)
         try:
             msg = await asyncio.wait_for(self._q().get(), timeout_s)
@@ -112,3 +120,32 @@ def sample_telemetry(step: int, hz: float = 10.0) -> Telemetry:
         map_points=400 + step, keyframes=5 + step // 50, points_2d=pts, battery_pct=max(100 - step // 60, 0),
         link_ok=True, latency_ms={"frame_to_command_p50": 182.0}, failsafes=[],
         thumbnail=sample_thumbnail(step), thumbnail_size=[THUMB_W, THUMB_H])
+
+
+def sample_map_update(n_points: int, map_id: int = 1) -> MapUpdate:
+    """A full map of `n_points` points (fixed seed) on the four walls and the floor
+    of an 8 x 8 x 3 m room centred on the start, and six keyframes at 1 m height
+    around the start looking outwards, in a map frame equal to the world frame."""
+    rng = np.random.default_rng(19)
+    wall = rng.integers(0, 5, n_points)                # 0..3 walls, 4 floor
+    u, v = rng.uniform(-4.0, 4.0, n_points), rng.uniform(0.0, 3.0, n_points)
+    xyz = np.select([wall[:, None] == k for k in range(5)],
+                    [np.stack([u, np.full(n_points, 4.0), v], 1), np.stack([u, np.full(n_points, -4.0), v], 1),
+                     np.stack([np.full(n_points, 4.0), u, v], 1), np.stack([np.full(n_points, -4.0), u, v], 1),
+                     np.stack([u, rng.uniform(-4.0, 4.0, n_points), np.zeros(n_points)], 1)])
+    kfs = []
+    for i in range(6):
+        T = T_world_from_cam(np.array([0.3 * math.sin(i), 0.3 * math.cos(i), 1.0]), 0.0, 0.0, math.radians(60 * i), 0.2)
+        kfs.append({"id": i, "T_map_from_cam": [float(v) for v in T.ravel()], "width": 0, "height": 0, "image": b""})
+    return MapUpdate(t=0.0, map_id=map_id, version=1, reset=True, keyframes=kfs,
+                     point_ids=list(range(n_points)), point_xyz=[float(v) for v in xyz.ravel()],
+                     world_from_map=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+
+
+def sample_map_view(n_points: int, t: float = 0.0) -> MapView:
+    """The daemon's full map summary of `sample_map_update(n_points)` at time t."""
+    summarizer = MapSummarizer(max_points=max(n_points, 1))
+    summarizer.apply(sample_map_update(n_points))
+    view = summarizer.summary(t)
+    assert view is not None
+    return view

@@ -6,7 +6,9 @@ controller leaves HOLD on any teleop); Q/Y up/down (Z is an alias of Y for
 QWERTZ/QWERTY confusion, as the seed itself uses both); Shift-Q take off;
 Shift-Y (Shift-Z) land; E/R yaw left/right; Shift-E emergency, with SPACE as a
 second, big emergency key; T flat trim; K keyframe; I initialise the map; Esc
-quit; ? or F1 help. P toggles the tracked points on the camera view.
+quit; ? or F1 help. P toggles the tracked points on the camera view. The map
+view (map_view.py): M switches the layout (camera, map in its place, map beside
+the trajectory), the arrows turn the map, +/- zoom it, 0 resets the view.
 
 A key is identified by a *token*: the character it types ("w", "Q", " ") or, for
 keys that type nothing, a name ("escape", "f1"). `token_from_textual` and the
@@ -26,7 +28,7 @@ from dataclasses import dataclass
 from dronehold.config import Settings
 
 # Commands handled by the client itself, not sent to the daemon.
-LOCAL_COMMANDS = ("quit", "help", "toggle_points")
+LOCAL_COMMANDS = ("quit", "help", "toggle_points", "map_layout", "map_turn", "map_zoom", "map_reset")
 
 
 @dataclass(frozen=True)
@@ -34,8 +36,8 @@ class Binding:
     tokens: tuple[str, ...]     # key tokens that trigger it
     command: str                # an API action (messages.REQUEST_ACTIONS) or a LOCAL_COMMANDS entry
     label: str                  # what the help overlay says
-    axis: str = ""              # teleop only: "roll" | "pitch" | "gaz" | "yaw"
-    sign: float = 0.0           # teleop only: direction on that axis
+    axis: str = ""              # teleop: "roll" | "pitch" | "gaz" | "yaw"; map_turn: "az" | "el"
+    sign: float = 0.0           # teleop, map_turn, map_zoom: direction on that axis
     hold_on: bool = True        # hold only
 
     @property
@@ -67,6 +69,14 @@ BINDINGS: tuple[Binding, ...] = (
     Binding(("k",), "keyframe", "add a keyframe to the map"),
     Binding(("i",), "init_map", "initialise the map (press, move ~10 cm sideways, press)"),
     Binding(("p",), "toggle_points", "show/hide tracked points on the camera view"),
+    Binding(("m",), "map_layout", "map view: camera / map in its place / map beside the trajectory"),
+    Binding(("left",), "map_turn", "map: turn left (or drag with the mouse)", axis="az", sign=-1.0),
+    Binding(("right",), "map_turn", "map: turn right", axis="az", sign=+1.0),
+    Binding(("up",), "map_turn", "map: look from higher", axis="el", sign=+1.0),
+    Binding(("down",), "map_turn", "map: look from lower", axis="el", sign=-1.0),
+    Binding(("+", "="), "map_zoom", "map: zoom in (or the mouse wheel)", sign=+1.0),
+    Binding(("-",), "map_zoom", "map: zoom out", sign=-1.0),
+    Binding(("0",), "map_reset", "map: reset the view"),
     Binding(("?", "f1"), "help", "this help"),
     Binding(("escape",), "quit", "quit the client (the daemon keeps flying)"),
 )
@@ -75,7 +85,8 @@ _BY_TOKEN: dict[str, Binding] = {tok: b for b in BINDINGS for tok in b.tokens}
 assert len(_BY_TOKEN) == sum(len(b.tokens) for b in BINDINGS), "a key is bound twice"
 
 # How the help and the footer spell a token.
-_TOKEN_NAMES = {" ": "SPACE", "escape": "Esc", "f1": "F1", "?": "?"}
+_TOKEN_NAMES = {" ": "SPACE", "escape": "Esc", "f1": "F1", "?": "?", "left": "←", "right": "→", "up": "↑",
+                "down": "↓"}
 
 
 def token_name(token: str) -> str:
@@ -135,5 +146,5 @@ def help_lines() -> list[str]:
     return [f"{k:<{width}}  {text}" for k, text in rows]
 
 
-FOOTER = "X hold WASD tilt Q/Y ↑↓ ⇧Q takeoff ⇧Y land E/R yaw ? help"
+FOOTER = "X hold WASD tilt Q/Y ↑↓ ⇧Q takeoff ⇧Y land E/R yaw M map ? help"
 FOOTER_EMERGENCY = "SPACE/⇧E EMERGENCY"

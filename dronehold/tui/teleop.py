@@ -113,8 +113,8 @@ class TeleopSession:
             self.quit = True
         elif binding.command == "help":
             self.help_requested = True
-        elif binding.command == "toggle_points":
-            self.last_result = "no camera view in teleop (use dronehold tui)"
+        elif binding.local:         # camera and map keys: only the textual TUI has those views
+            self.last_result = "no camera or map view in teleop (use dronehold tui)"
         elif binding.motion:
             _, args = keys.request_for(binding, self.settings)
             self._motion_active = True

@@ -1,7 +1,8 @@
 """What the operator currently knows, independent of how it is drawn.
 
 `OperatorView` folds the daemon's Telemetry and Event messages into the latest
-picture plus an event log, and decides when that picture is stale (no telemetry
+picture plus an event log (and MapView summaries into `map`, a MapScene, with
+the drone's 3D trail in `trail3d` for the map view), and decides when that picture is stale (no telemetry
 for `settings.tui.no_telemetry_s` -> disconnected: the TUI must then blank its
 indicators instead of showing an old picture that looks alive). The textual TUI
 (`dronehold.tui.app`) and the raw teleop (`dronehold.tui.teleop`) both use it;
@@ -16,7 +17,11 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Callable
 
-from dronehold.messages import Event, Telemetry
+from dronehold.mapview import MapScene
+from dronehold.messages import Event, MapView, Telemetry
+
+
+TRAIL3D_POINTS = 600      # the map view's trail: 60 s of telemetry at 10 Hz
 
 
 @dataclass(frozen=True)
@@ -50,6 +55,8 @@ class OperatorView:
         self._seen_events: deque[tuple] = deque(maxlen=256)   # telemetry repeats its newest events
         self._was_connected = False
         self._rate_times: deque[float] = deque(maxlen=21)
+        self.map = MapScene()
+        self.trail3d: deque[tuple[float, float, float]] = deque(maxlen=TRAIL3D_POINTS)
 
     # ---------------------------------------------------------------- inputs
 
@@ -58,6 +65,8 @@ class OperatorView:
             self.on_telemetry(msg, now)
         elif isinstance(msg, Event):
             self.on_event(msg.t, msg.source, msg.kind, msg.name, msg.active, msg.text, msg.severity, now)
+        elif isinstance(msg, MapView):
+            self.map.apply(msg)
 
     def on_telemetry(self, tel: Telemetry, now: float) -> None:
         if not self._was_connected:
@@ -68,6 +77,8 @@ class OperatorView:
         self.t_received = now
         self.n_telemetry += 1
         self._rate_times.append(now)
+        if isinstance(tel.state, dict) and tel.state:
+            self.trail3d.append((state_value(tel, "x"), state_value(tel, "y"), state_value(tel, "z")))
         for ev in tel.events:
             if isinstance(ev, dict):
                 self.on_event(_num(ev.get("t")), str(ev.get("source", "")), str(ev.get("kind", "")),
