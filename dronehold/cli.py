@@ -25,7 +25,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "config": ("dronehold.config", "validate a configuration file and print the effective settings"),
     "inspect": ("dronehold.link.inspect", "decode a navdata packet file or a PaVE video capture"),
     "replay": ("dronehold.app.replay", "feed a recorded flight back into the pipeline"),
-    "log": ("dronehold.recorder.logtool", "summarise or export a recording (info, export --tum/--csv)"),
+    "log": ("dronehold.recorder.logtool", "summarise, export or plot a recording (info, export --tum/--csv/--foxglove, plot)"),
     "bench": ("dronehold.bench", "benchmarks: ekf, tracker, hold, sim, recorder, tui, link"),
     "vo": ("dronehold.app.vo", "run tracker + mapper offline on an image folder, write a TUM trajectory"),
     "calibrate": ("dronehold.app.calibrate", "chessboard calibration of the front camera"),

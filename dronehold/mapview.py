@@ -65,7 +65,6 @@ class MapSummarizer:
         self._new_map = False
         self._last_t = -math.inf
         self._last_full_t = -math.inf
-        self.bytes_sent = 0
         self.summaries = 0
 
     # ------------------------------------------------------------------ inputs
@@ -135,7 +134,6 @@ class MapSummarizer:
         if full:
             self._last_full_t = now
         self.summaries += 1
-        self.bytes_sent += len(view.point_xyz) + len(view.keyframe_poses) + 9 * (len(changed) + len(removed))
         return view
 
 

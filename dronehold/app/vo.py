@@ -50,6 +50,7 @@ from dronehold.geometry import quat_from_R
 from dronehold.mapper.align import path_length, umeyama_sim3
 from dronehold.mapper.stage import MapperStage
 from dronehold.messages import Event, Frame, Keyframe, MapUpdate, Message, OperatorRequest, VisualPose
+from dronehold.progress import Progress
 from dronehold.tracker.stage import TrackerStage
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp", ".tif", ".tiff")
@@ -288,12 +289,14 @@ def main(argv: list[str]) -> int:
     times = read_times(args.times, files) if args.times else [i / args.fps for i in range(len(files))]
     gt = read_tum(args.gt) if args.gt else None
 
-    def progress(i: int, r: VoResult) -> None:
-        if not args.quiet and (i % 30 == 29 or i == len(files) - 1):
-            print(f"frame {i + 1}/{len(files)}: before map {r.before_map}, good {r.good}, bad {r.bad}, lost {r.lost}, "
-                  f"keyframes {r.keyframes}", file=sys.stderr, flush=True)
+    bar = Progress("vo", enabled=not args.quiet)
 
-    res = run_vo(iter_images(files, camera, flip), times, camera, settings, progress)
+    def progress(i: int, r: VoResult) -> None:
+        bar.update((i + 1) / max(len(files), 1), f"frame {i + 1}/{len(files)}: before map {r.before_map}, "
+                   f"good {r.good}, bad {r.bad}, lost {r.lost}, keyframes {r.keyframes}")
+
+    with bar:
+        res = run_vo(iter_images(files, camera, flip), times, camera, settings, progress)
     write_tum(args.out, res.times, res.T_world_from_cam)
     print(f"frames {res.frames}: {res.before_map} before the map was initialised, then tracked good {res.good}, "
           f"bad {res.bad}, lost {res.lost}; poses written {len(res.times)} to {args.out}")

@@ -455,52 +455,29 @@ def format_table(result: dict) -> str:
 
 
 def plot(traces: list[Trace], path: Path, push_dir_deg: float) -> None:
-    """Top-down path (left) and deviation over time (right), one colour per variant."""
-    import cv2
+    """Top-down path (left) and deviation over time (right), one colour per variant,
+    drawn by the flight report's panels (dronehold.recorder.plot)."""
     import numpy as np
 
-    colours = {"dronehold": (40, 160, 40), "seed": (200, 120, 0), "firmware": (40, 40, 220)}
-    W, H = 1200, 560
-    img = np.full((H, W, 3), 255, np.uint8)
-    # left: top-down, metres around the hold point, +-0.5 m
-    cx, cy, scale = 280, 290, 450.0 / 1.0
-    for r in (0.05, 0.1, 0.2, 0.4):
-        cv2.circle(img, (cx, cy), int(r * scale), (220, 220, 220), 1)
-    cv2.putText(img, "top-down (0.05/0.1/0.2/0.4 m rings), x right, y up", (20, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    from dronehold.recorder.plot import Line, deviation_panel, figure, save, top_down_panel
+
+    colours = {"dronehold": "tab:green", "seed": "tab:orange", "firmware": "tab:red"}
+    fig, axes = figure((13.0, 5.6), 1, 2)
+    paths, deviations = [], []
     for tr in traces:
-        rx, ry = tr.ref_xy
-        pts = np.array([[cx + (x - rx) * scale, cy - (y - ry) * scale] for x, y in tr.xy], np.int32)
-        if len(pts) > 1:
-            cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, colours.get(tr.variant, (0, 0, 0)), 1, cv2.LINE_AA)
-    cv2.rectangle(img, (cx - 4, cy - 4), (cx + 4, cy + 4), (0, 150, 0), 2)
-    # right: deviation over time
-    x0, y0, w, h = 600, 60, 560, 440
-    cv2.rectangle(img, (x0, y0), (x0 + w, y0 + h), (0, 0, 0), 1)
-    dmax = max([0.1] + [max(math.hypot(x - tr.ref_xy[0], y - tr.ref_xy[1]) for x, y in tr.xy) for tr in traces if tr.xy])
-    # time axis relative to each flight's push, so the variants line up
-    t_min = min(tr.t[0] - tr.t_push for tr in traces if tr.t)
-    t_max = max(tr.t[-1] - tr.t_push for tr in traces if tr.t)
-    span = max(1e-6, t_max - t_min)
-    cv2.putText(img, f"deviation from hold point (m, top = {dmax:.2f}) vs time, push at the red line", (x0, 40),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
-    for tr in traces:
-        pts = np.array([[x0 + (ti - tr.t_push - t_min) / span * w,
-                         y0 + h - math.hypot(x - tr.ref_xy[0], y - tr.ref_xy[1]) / dmax * h]
-                        for ti, (x, y) in zip(tr.t, tr.xy)], np.int32)
-        if len(pts) > 1:
-            cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, colours.get(tr.variant, (0, 0, 0)), 1, cv2.LINE_AA)
-    xp = int(x0 + (0.0 - t_min) / span * w)
-    cv2.line(img, (xp, y0), (xp, y0 + h), (0, 0, 255), 1)
-    x20 = int(x0 + (20.0 - t_min) / span * w)
-    cv2.line(img, (x20, y0), (x20, y0 + h), (150, 150, 150), 1)
-    cv2.putText(img, "+20 s", (x20 - 20, y0 - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (100, 100, 100), 1)
-    y_band = int(y0 + h - RETURN_BAND_M / dmax * h)
-    cv2.line(img, (x0, y_band), (x0 + w, y_band), (180, 180, 180), 1)
-    for i, tr in enumerate(traces):
-        cv2.putText(img, tr.variant, (x0 + 10 + 130 * i, y0 + h + 30), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
-                    colours.get(tr.variant, (0, 0, 0)), 2)
-    if not cv2.imwrite(str(path), img):
-        raise DroneholdError(f"bench hold: cannot write {path}")
+        if not tr.xy:
+            continue
+        xy = np.asarray(tr.xy, float) - np.asarray(tr.ref_xy, float)
+        style = {"color": colours.get(tr.variant, "black"), "lw": 1.0}
+        paths.append(Line(tr.variant, xy[:, 0], xy[:, 1], style))
+        # time relative to each flight's push, so the variants line up
+        deviations.append(Line(tr.variant, np.asarray(tr.t) - tr.t_push, np.hypot(xy[:, 0], xy[:, 1]), style))
+    top_down_panel(axes[0, 0], paths, [(0.0, 0.0, "hold point")],
+                   title=f"top-down around the hold point, true path (push toward {push_dir_deg:.0f} deg)")
+    holds = [(tr.t_hold - tr.t_push, tr.t[-1] - tr.t_push) for tr in traces if tr.t][:1]
+    deviation_panel(axes[0, 1], deviations, holds, title="true deviation from the hold point (HOLD shaded)",
+                    vlines=[(0.0, "push"), (20.0, "+20 s")], band_m=RETURN_BAND_M)
+    save(fig, path)
 
 
 def main(argv: list[str]) -> int:

@@ -1,4 +1,5 @@
-"""`dronehold log info FILE` and `dronehold log export FILE --tum OUT [--truth OUT] [--csv OUT]`.
+"""`dronehold log info FILE`, `dronehold log export FILE --tum OUT [--truth OUT] [--csv OUT]
+[--foxglove OUT.mcap]` and `dronehold log plot FILE --out report.png`.
 
 info: what a recording holds (duration, messages per type and link channel,
 rates, metadata, whether it was closed cleanly).
@@ -6,7 +7,9 @@ export: the estimated trajectory (EKF `State`, body pose in the world frame) in
 TUM format `t tx ty tz qx qy qz qw` for `evo_ape tum gt.txt est.txt -as`; the
 simulator's ground truth (`Truth`) the same way when the recording has it (on
 the same clock as the States: host monotonic from a daemon run, simulated in
-lockstep); or a CSV of every State field for spreadsheets.
+lockstep); a CSV of every State field for spreadsheets; or a Foxglove file
+(recorder/foxglove.py: JSON channels with Foxglove's schemas).
+plot: the flight report PNG (recorder/plot.py).
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from pathlib import Path
 
 from dronehold import messages as m
 from dronehold.geometry import R_world_from_body, quat_from_R
+from dronehold.progress import Progress
 from dronehold.recorder.report import print_mapping
 from dronehold.recorder.mcapfile import RecordingError, read_messages, read_metadata
 
@@ -119,14 +123,33 @@ def main(argv: list[str]) -> int:
     e.add_argument("--tum", help="estimated body trajectory (TUM format)")
     e.add_argument("--truth", help="simulator ground truth (TUM format)")
     e.add_argument("--csv", dest="csv_out", help="every State field as CSV")
+    e.add_argument("--foxglove", metavar="OUT.mcap", help="JSON channels with Foxglove's schemas (opens with nothing to set up)")
+    e.add_argument("--image-hz", type=float, default=10.0, help="--foxglove: camera images per second at most (0 = none)")
+    pl = sub.add_parser("plot", help="the flight report: path, deviation, scale, quality and failsafes")
+    pl.add_argument("file")
+    pl.add_argument("--out", required=True, metavar="PNG")
     args = ap.parse_args(argv)
     if args.action == "info":
         s = summarise(args.file)
         print_mapping(s, args.json)
         return 0
-    if not (args.tum or args.truth or args.csv_out):
-        print("dronehold log export: give --tum, --truth and/or --csv", file=sys.stderr)
+    if args.action == "plot":
+        from dronehold.recorder.flight import load_flight
+        from dronehold.recorder.plot import flight_report
+        flight_report(load_flight(args.file, video=False), args.out)
+        print(f"report -> {args.out}")
+        return 0
+    if not (args.tum or args.truth or args.csv_out or args.foxglove):
+        print("dronehold log export: give --tum, --truth, --csv and/or --foxglove", file=sys.stderr)
         return 2
-    for kind, (out, n) in export(args.file, args.tum, args.truth, args.csv_out).items():
-        print(f"{kind}: {n} poses -> {out}")
+    if args.tum or args.truth or args.csv_out:
+        for kind, (out, n) in export(args.file, args.tum, args.truth, args.csv_out).items():
+            print(f"{kind}: {n} poses -> {out}")
+    if args.foxglove:
+        from dronehold.recorder.foxglove import export_foxglove
+        with Progress("export") as bar:
+            counts = export_foxglove(args.file, args.foxglove, args.image_hz, progress=bar.update)
+        print(f"foxglove: {sum(counts.values())} messages on {len(counts)} channels -> {args.foxglove}")
+        for topic, n in counts.items():
+            print(f"  {topic}: {n}")
     return 0

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import bisect
 import logging
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -27,6 +26,7 @@ from pathlib import Path
 
 from dronehold import config
 from dronehold import messages as m
+from dronehold.progress import Progress
 from dronehold.recorder.mcapfile import RecordingError, read_messages
 from dronehold.runtime.process import LinkRunner, StageSpec
 
@@ -229,11 +229,6 @@ class ReplayLinkRunner(LinkRunner):
         return ReplayLinkIO(settings, core, spec.replay_file, spec.replay_slowdown or None)
 
 
-def _progress(frac: float, width: int = 40) -> str:
-    n = int(frac * width)
-    return "[" + "#" * n + "." * (width - n) + f"] {frac * 100:5.1f}%"
-
-
 def replay_lockstep(path: str | Path, settings: config.Settings, show_progress: bool = True) -> dict:
     """Replay as fast as possible in lockstep; returns outputs computed now and a comparison."""
     from dronehold.runtime.lockstep import Lockstep
@@ -250,6 +245,7 @@ def replay_lockstep(path: str | Path, settings: config.Settings, show_progress: 
     step = 0.5
     t = 0.0
     ri = 0
+    bar = Progress("replay", enabled=show_progress)
     while t < source.t_end + 0.2:
         t += step
         while ri < len(requests) and requests[ri].t + source.offset <= t:
@@ -258,11 +254,8 @@ def replay_lockstep(path: str | Path, settings: config.Settings, show_progress: 
             runtime.request(r.action, **r.args)
             ri += 1
         runtime.run_until(t)
-        if show_progress:
-            sys.stderr.write("\r" + _progress(source.progress))
-            sys.stderr.flush()
-    if show_progress:
-        sys.stderr.write("\n")
+        bar.update(source.progress, f"{min(t, source.t_end):.1f} of {source.t_end:.1f} s")
+    bar.close()
     wall = time.perf_counter() - wall0
     compute = runtime.compute_stats()
     runtime.close()

@@ -2,7 +2,8 @@
 
 Recorded: raw navdata datagrams, PaVE records and AT datagrams (`LinkBytes`),
 operator requests, plus the pipeline's outputs (commands, states, visual poses,
-events) so a replay can be compared with what the flight computed, and the
+events) so a replay can be compared with what the flight computed, the API's
+map summaries (`MapView`, ≤ 2 Hz: the map for `log export --foxglove`), and the
 simulator's `Truth` when there is one: in lockstep the runtime routes it
 (`Lockstep(truth_hz=...)`); in the daemon `[recorder] truth_endpoint` names the
 simulator's truth PUB (`[sim] truth_endpoint`, set by `dronehold demo`), which
@@ -47,7 +48,7 @@ def truth_endpoint(settings: Settings) -> str:
 class RecorderStage(Stage):
     name = "recorder"
     inputs = (m.LinkBytes, m.OperatorRequest, m.Command, m.State, m.PredictedState, m.VisualPose,
-              m.Event, m.Truth)
+              m.Event, m.Truth, m.MapView)
     tick_hz = 1.0 / FLUSH_PERIOD_S
 
     def __init__(self, settings: Settings, path: str | Path | None = None) -> None:
