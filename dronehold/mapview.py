@@ -109,7 +109,7 @@ class MapSummarizer:
 
     def summary(self, now: float) -> MapView | None:
         """The next MapView if one is due at `now`, else None."""
-        if self.map_id is None or now - self._last_t < self.min_interval_s:
+        if self.map_id is None or math.isinf(self.min_interval_s) or now - self._last_t < self.min_interval_s:
             return None
         full = self._new_map or now - self._last_full_t >= self.full_period_s
         if not (full or self._dirty):

@@ -351,11 +351,20 @@ class Truth(Message):
 
 # ----------------------------------------------------------------------------- codec
 
+_WIRE_NUMBERS = {float: (int, float), int: (int,)}   # what msgpack gives for a float / int field
+
+
 def _valid(tp: Any, value: Any) -> bool:
     origin = typing.get_origin(tp)
     if origin is list:
         (item,) = typing.get_args(tp) or (Any,)
-        return isinstance(value, list) and all(_valid(item, v) for v in value)
+        if not isinstance(value, list):
+            return False
+        # fast path for number lists (covariances, point arrays): exact wire types, no per-item recursion
+        exact = _WIRE_NUMBERS.get(item)
+        if exact is not None and all(type(v) in exact for v in value):
+            return True
+        return all(_valid(item, v) for v in value)
     if origin is dict or tp is dict:
         return isinstance(value, dict) and all(isinstance(k, str) for k in value)
     if tp is Any:

@@ -29,6 +29,16 @@ def ardrone_data() -> Path:
     return _find_shared() / "data" / "ardrone2"
 
 
+@pytest.fixture(scope="session")
+def recorded_flight(tmp_path_factory):
+    """A simulated flight (take off, the seed's map initialisation, 3 s HOLD) recorded
+    in lockstep, once per session: the replay and the views tests share it (read only)."""
+    from dronehold.bench.recorder import record_flight
+    path = tmp_path_factory.mktemp("flight") / "flight.mcap"
+    rec = record_flight(config.Settings(), path, hold_s=3.0)
+    return path, rec
+
+
 @pytest.fixture
 def settings() -> config.Settings:
     return config.load(config.DEFAULT_CONFIG)

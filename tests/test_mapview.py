@@ -93,3 +93,9 @@ def test_api_stage_emits_bounded_map_views_from_the_mappers_updates():
     assert len(views) == 1                              # the map did not change: nothing more until the full refresh
     scene = MapScene()
     assert scene.apply(views[0]) and len(scene.keyframe_poses_world()) == 6
+
+
+def test_rate_zero_sends_nothing():
+    s = MapSummarizer(hz=0.0)
+    s.apply(MapUpdate(map_id=1, reset=True, **_points(0, 10)))
+    assert all(s.summary(t) is None for t in (0.0, 10.0, 100.0))

@@ -73,15 +73,6 @@ def _poses(result) -> list[tuple]:
 import pytest  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def recorded_flight(tmp_path_factory):
-    """A simulated flight (take off, the seed's map initialisation, 3 s HOLD) recorded in lockstep."""
-    from dronehold.bench.recorder import record_flight
-    path = tmp_path_factory.mktemp("flight") / "flight.mcap"
-    rec = record_flight(config.Settings(), path, hold_s=3.0)
-    return path, rec
-
-
 @pytest.mark.slow
 def test_simulated_flight_recorded_and_replayed_twice_is_deterministic(recorded_flight):
     from dronehold.recorder.logtool import summarise

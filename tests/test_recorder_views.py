@@ -31,12 +31,9 @@ TRUTH_OFFSET = (0.05, -0.02, 0.01)
 
 
 @pytest.fixture(scope="module")
-def flight_with_truth(tmp_path_factory):
-    from dronehold.bench.recorder import record_flight
-    d = tmp_path_factory.mktemp("views")
-    plain = d / "flight.mcap"
-    record_flight(config.Settings(), plain, hold_s=3.0)
-    path = d / "flight_truth.mcap"
+def flight_with_truth(recorded_flight, tmp_path_factory):
+    plain, _ = recorded_flight
+    path = tmp_path_factory.mktemp("views") / "flight_truth.mcap"
     w = RecordingWriter(path, config.Settings())
     for msg in read_messages(plain):
         w.write(msg)
@@ -74,6 +71,7 @@ def _check(schema: dict, value) -> None:
             base64.b64decode(value, validate=True)
 
 
+@pytest.mark.slow
 def test_foxglove_export_has_every_channel_with_its_schema(flight_with_truth, tmp_path):
     out = tmp_path / "fox.mcap"
     counts = export_foxglove(flight_with_truth, out)
@@ -120,6 +118,7 @@ def test_foxglove_export_has_every_channel_with_its_schema(flight_with_truth, tm
     assert counts["/estimate/pose"] == len(flight.states) and counts["/truth/pose"] == len(flight.truth)
 
 
+@pytest.mark.slow
 def test_log_plot_draws_the_four_panels(flight_with_truth, tmp_path, capsys):
     out = tmp_path / "report.png"
     assert logtool.main(["plot", str(flight_with_truth), "--out", str(out)]) == 0
@@ -139,6 +138,7 @@ def test_log_plot_draws_the_four_panels(flight_with_truth, tmp_path, capsys):
                       "EKF scale and its confidence", "tracking quality and failsafes (red bars)"]
 
 
+@pytest.mark.slow
 def test_export_command_prints_channels_and_plain_progress_off_a_terminal(flight_with_truth, tmp_path, capsys):
     out = tmp_path / "cli.mcap"
     assert logtool.main(["export", str(flight_with_truth), "--foxglove", str(out), "--image-hz", "2"]) == 0

@@ -14,11 +14,11 @@ never time things). Mind the machine's load when reading them.
 `--layout map|split --map-points N` shows the 3D map view (key M) with an
 N-point map summary (`fake.sample_map_view`, the daemon's own summarizer)
 fed at 2 Hz beside the telemetry, and counts the map pane's frames. `--api`
-adds what the map summary costs the daemon: lockstep hold flights (the real
-mapper, seeds 1-3) with the API stage's map view on and off — its CPU (thread
-time, load-independent) per simulated second and the telemetry bytes per
-second, the encoding included as the api process does it — and the same with a
-synthetic 5000-point map that grows by 50 points five times a second.
+adds what the map summary costs the daemon: the API stage with the map view
+on and off — its CPU (thread time, load-independent) per second and the
+telemetry bytes per second, the encoding included as the api process does it —
+under a synthetic 5000-point map that grows by 50 points five times a second,
+and with `--api-seeds` in lockstep hold flights (the real mapper).
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ async def measure(hz: float, seconds: float, size: tuple[int, int], layout: str 
             if due > now:
                 await asyncio.sleep(due - now)
             if map_view is not None and step % MAP_EVERY == 0:
-                client.feed(map_view)       # made once: building it is the daemon's work, not the TUI's
+                client.feed(map_view)       # building it is the daemon's work, not the TUI's
             client.feed(sample_telemetry(step, hz))
             step += 1
         for _ in range(500):            # let the app take what is still queued
@@ -155,19 +155,25 @@ def _api_synthetic(settings: config.Settings, seconds: float = 60.0) -> dict:
             "points": len(api.map_summary.points), "summaries": api.map_summary.summaries}
 
 
+def _api_line(label: str, r: dict) -> str:
+    return (f"  {label}: api CPU {r['cpu_pct']:.2f} % of a core, telemetry {r['kb_s'].get('telemetry', 0.0):.1f} kB/s, "
+            f"map_view {r['kb_s'].get('map_view', 0.0):.2f} kB/s ({r['summaries']} summaries, map {r['points']} points)")
+
+
 def api_costs(seeds: list[int], seconds: float) -> list[str]:
+    """The API stage with the map view on and off: a synthetic growing map, then
+    lockstep flights for `seeds` (each flight is a full pipeline run: slow)."""
     out = []
-    for label, hz in (("map view on ", 2.0), ("map view off", 0.0)):
+    runs = {}
+    for label, hz in (("on ", 2.0), ("off", 0.0)):
         settings = config.Settings().replace(runtime={"map_view_hz": hz})
-        for seed in seeds:
-            r = _api_flight(settings, seed, seconds)
-            out.append(f"  flight seed {seed}, {label}: api CPU {r['cpu_pct']:.2f} % of a core, "
-                       f"telemetry {r['kb_s'].get('telemetry', 0.0):.1f} kB/s, map_view {r['kb_s'].get('map_view', 0.0):.2f} kB/s "
-                       f"({r['summaries']} summaries, map {r['points']} points)")
-        r = _api_synthetic(settings)
-        out.append(f"  synthetic 5000+ points, {label}: api CPU {r['cpu_pct']:.2f} % of a core, "
-                   f"telemetry {r['kb_s'].get('telemetry', 0.0):.1f} kB/s, map_view {r['kb_s'].get('map_view', 0.0):.2f} kB/s "
-                   f"({r['summaries']} summaries, map {r['points']} points)")
+        runs[label] = _api_synthetic(settings)
+        out.append(_api_line(f"synthetic 5000 points +250/s, map view {label}", runs[label]))
+    out.append(f"  map view's share: {runs['on ']['cpu_pct'] - runs['off']['cpu_pct']:.2f} % of a core")
+    for seed in seeds:
+        for label, hz in (("on ", 2.0), ("off", 0.0)):
+            settings = config.Settings().replace(runtime={"map_view_hz": hz})
+            out.append(_api_line(f"flight seed {seed}, map view {label}", _api_flight(settings, seed, seconds)))
     return out
 
 
@@ -179,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--layout", default="camera", choices=("camera", "map", "split"),
                     help="map: the 3D map in the camera's place; split: beside the trajectory")
     ap.add_argument("--map-points", type=int, default=2000, help="points of the fake map summary (0 = none)")
-    ap.add_argument("--api", action="store_true", help="also the map summary's cost in the API stage (lockstep flights)")
+    ap.add_argument("--api", action="store_true", help="also the map summary's cost in the API stage")
+    ap.add_argument("--api-seeds", type=int, nargs="*", default=[], help="--api: also lockstep flights with these seeds")
     ap.add_argument("--api-seconds", type=float, default=20.0, help="HOLD seconds per --api flight")
     args = ap.parse_args(argv)
     cols, rows = (int(v) for v in args.size.lower().split("x"))
@@ -195,8 +202,8 @@ def main(argv: list[str] | None = None) -> int:
     print("pane drawing cost (pure renderers, CPU time per frame):")
     print("\n".join(pane_costs(map_points=max(args.map_points, 1))))
     if args.api:
-        print("map summary in the API stage (lockstep, room scene, calm; CPU is thread time):")
-        print("\n".join(api_costs([1, 2, 3], args.api_seconds)))
+        print("map summary in the API stage (CPU is thread time, encoding included; flights: lockstep, room, calm):")
+        print("\n".join(api_costs(args.api_seeds, args.api_seconds)))
     return 0
 
 

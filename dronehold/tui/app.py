@@ -36,6 +36,7 @@ from rich.text import Text
 from textual import events
 from textual.app import App, ComposeResult
 from textual.containers import Horizontal, Vertical
+from textual.css.query import NoMatches
 from textual.widgets import Static
 
 from dronehold import config
@@ -221,6 +222,10 @@ class OperatorApp(App[None]):
         """Push the view into the panes. Panes redraw only when their input changed."""
         if not self.is_mounted or self._closing:
             return
+        try:
+            status_line = self.query_one("#status", Static)
+        except NoMatches:        # a late timer while the screen is torn down at exit
+            return
         now = self.clock()
         connected = self.view.connected(now)
         live = self.view.live(now)
@@ -238,7 +243,7 @@ class OperatorApp(App[None]):
         if self.view.n_logged != self._shown_logged:
             self.query_one(EventLog).show(list(self.view.log))
             self._shown_logged = self.view.n_logged
-        self.query_one("#status", Static).update(self._status_line(now, live))
+        status_line.update(self._status_line(now, live))
 
     def _disconnected_text(self, now: float) -> str:
         if self.view.t_received is None:

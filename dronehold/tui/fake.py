@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from functools import lru_cache
 
 import numpy as np
 
@@ -144,8 +145,14 @@ def sample_map_update(n_points: int, map_id: int = 1) -> MapUpdate:
 
 def sample_map_view(n_points: int, t: float = 0.0) -> MapView:
     """The daemon's full map summary of `sample_map_update(n_points)` at time t."""
+    return _full_summary(n_points).replace(t=t)
+
+
+@lru_cache(maxsize=4)
+def _full_summary(n_points: int) -> MapView:
+    """Made once per size: `tui --fake` and the benchmark feed it every half second."""
     summarizer = MapSummarizer(max_points=max(n_points, 1))
     summarizer.apply(sample_map_update(n_points))
-    view = summarizer.summary(t)
+    view = summarizer.summary(0.0)
     assert view is not None
     return view
