@@ -7,7 +7,8 @@ the unflushed tail. Each dronehold message type is one MCAP channel (topic =
 message TYPE, e.g. "link_bytes", "command"), message_encoding "msgpack", the
 payload exactly `dronehold.messages.encode(msg)` — the same bytes the stages
 exchange. (Foxglove does not decode msgpack channels; `dronehold log export`
-turns a recording into TUM/CSV for other tools.)
+turns a recording into TUM/CSV for other tools, or with --foxglove into JSON
+channels with Foxglove's schemas: recorder/foxglove.py.)
 
 Metadata records: "dronehold" (software version, schema version, start time),
 "config" (the effective settings as TOML), "camera" (the calibration file text).
