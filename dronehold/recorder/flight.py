@@ -8,8 +8,11 @@ both start from `load_flight`.
 HOLD intervals come from the controller's `Command`s: mode HOLD with a target
 (x, y, z, yaw_deg) — the hold point — from the first such command to the first
 command in another mode or with another target. The deviation is measured for
-the truth (the figure that counts, in simulator recordings) and for the
-estimate (what the controller saw), horizontally and in 3D.
+the truth (the figure that counts, in simulator recordings: the true distance
+from where the drone truly was when HOLD engaged, as `bench hold` and `demo
+--script` measure it — the EKF's hold point is in its own, slightly wrong,
+frame) and for the estimate (the estimate's distance from the controller's hold
+point: what the controller saw), horizontally and in 3D.
 """
 
 from __future__ import annotations
@@ -63,22 +66,30 @@ class Flight:
         xyz = np.array([v.position_m[:3] for v in g], float).reshape(-1, 3)
         return {"t": np.array([v.t for v in g]), "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]}
 
-    def hold_target(self, t: np.ndarray) -> np.ndarray:
+    def hold_points(self, source: str) -> list[np.ndarray]:
+        """Per HOLD interval: the controller's hold point ("estimate"), or the true
+        position when HOLD engaged ("truth", interpolated in the truth series)."""
+        if source != "truth":
+            return [np.asarray(h.target[:3], float) for h in self.holds]
+        g = self.truth_series()
+        if not len(g["t"]):
+            return [np.full(3, np.nan) for _ in self.holds]
+        return [np.array([np.interp(h.t0, g["t"], g[k]) for k in "xyz"]) for h in self.holds]
+
+    def hold_target(self, t: np.ndarray, source: str = "estimate") -> np.ndarray:
         """(N, 3) hold point in force at each time, NaN outside HOLD."""
         out = np.full((len(t), 3), np.nan)
-        for h in self.holds:
-            sel = (t >= h.t0) & (t <= h.t1)
-            out[sel] = h.target[:3]
+        for h, p in zip(self.holds, self.hold_points(source)):
+            out[(t >= h.t0) & (t <= h.t1)] = p
         return out
 
     def deviation(self, source: str) -> dict[str, np.ndarray]:
-        """Distance from the hold point during HOLD ("truth" or "estimate"): t, horizontal, 3D (NaN outside HOLD)."""
+        """Distance from the hold point during HOLD ("truth" or "estimate"): t, dx dy dz,
+        horizontal, 3D (NaN outside HOLD)."""
         s = self.truth_series() if source == "truth" else self.state_series()
-        if not len(s["t"]):
-            return {"t": s["t"], "xy_m": s["t"], "xyz_m": s["t"]}
-        p = np.stack([s["x"], s["y"], s["z"]], axis=1)
-        d = p - self.hold_target(s["t"])
-        return {"t": s["t"], "xy_m": np.hypot(d[:, 0], d[:, 1]), "xyz_m": np.linalg.norm(d, axis=1)}
+        p = np.stack([s["x"], s["y"], s["z"]], axis=1).reshape(-1, 3)
+        d = p - self.hold_target(s["t"], source)
+        return {"t": s["t"], "d": d, "xy_m": np.hypot(d[:, 0], d[:, 1]), "xyz_m": np.linalg.norm(d, axis=1)}
 
     def quality_series(self) -> dict[str, np.ndarray]:
         p = self.poses

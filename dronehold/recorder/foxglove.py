@@ -14,7 +14,7 @@ the recording's clock, host monotonic or simulated in lockstep):
 | /map/points         | foxglove.PointCloud      | every map summary (MapView): x y z float32, world frame |
 | /map/keyframes      | foxglove.PosesInFrame    | the keyframes' camera poses with each map summary |
 | /events             | foxglove.Log             | every Event (failsafes on/off, keyframes, errors) |
-| /hold/deviation     | dronehold.HoldDeviation  | distance to the hold point during HOLD, truth and estimate |
+| /hold/deviation     | dronehold.HoldDeviation  | distance to the hold point during HOLD (source truth / estimate, see flight.py) |
 | /estimate/scale     | dronehold.Scale          | the EKF's metres per map unit and its confidence |
 | /tracking/quality   | dronehold.TrackingQuality| the tracker's quality (2 good, 1 bad, 0 lost) and counts |
 | /latency            | dronehold.Latency        | frame arrival -> command and state -> command, ms |
@@ -197,17 +197,13 @@ def _write_poses(out: _Out, f: Flight) -> None:
 
 
 def _write_deviation(out: _Out, f: Flight) -> None:
-    for source, series in (("truth", f.truth_series()), ("estimate", f.state_series())):
-        if not len(series["t"]):
-            continue
-        target = f.hold_target(series["t"])
-        d = np.stack([series["x"], series["y"], series["z"]], axis=1) - target
-        for t, (dx, dy, dz) in zip(series["t"].tolist(), d.tolist()):
-            if not math.isfinite(dx):
-                continue            # not in HOLD
-            out.write("/hold/deviation", t, {"timestamp": _time(t), "source": source, "xy_m": math.hypot(dx, dy),
-                                             "xyz_m": math.sqrt(dx * dx + dy * dy + dz * dz),
-                                             "dx_m": dx, "dy_m": dy, "dz_m": dz})
+    for source in ("truth", "estimate"):
+        dev = f.deviation(source)
+        for t, (dx, dy, dz), xy, xyz in zip(dev["t"].tolist(), dev["d"].tolist(), dev["xy_m"].tolist(),
+                                            dev["xyz_m"].tolist()):
+            if math.isfinite(xy):       # in HOLD
+                out.write("/hold/deviation", t, {"timestamp": _time(t), "source": source, "xy_m": xy, "xyz_m": xyz,
+                                                 "dx_m": dx, "dy_m": dy, "dz_m": dz})
 
 
 def _write_tracking(out: _Out, f: Flight) -> None:

@@ -58,8 +58,8 @@ def top_down_panel(ax, lines: list[Line], marks: list[tuple[float, float, str]] 
             ax.plot(ln.x, ln.y, label=ln.label, **ln.style)
     for i, (x, y, label) in enumerate(marks):
         ax.plot([x], [y], marker="s" if label == "start" else "X", ms=8, ls="none",
-                color="tab:green" if label != "start" else "grey", label=label if label not in
-                [m[2] for m in marks[:i]] else None)
+                color={"start": "grey", "true hold point": "black"}.get(label, "tab:green"),
+                label=label if label not in [m[2] for m in marks[:i]] else None)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
@@ -122,7 +122,8 @@ def flight_report(f: Flight, out: str | Path) -> list[str]:
     fig, axes = figure(REPORT_SIZE_IN, 2, 2)
     t0 = f.t0
     truth, est = f.truth_series(), f.state_series()
-    marks = [(h.target[0], h.target[1], "hold point") for h in f.holds]
+    marks = [(p[0], p[1], "hold point") for p in f.hold_points("estimate")]
+    marks += [(p[0], p[1], "true hold point") for p in f.hold_points("truth") if np.isfinite(p).all()]
     start = truth if len(truth["t"]) else est
     if len(start["t"]):
         marks.insert(0, (float(start["x"][0]), float(start["y"][0]), "start"))
