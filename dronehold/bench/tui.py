@@ -80,7 +80,10 @@ async def measure(hz: float, seconds: float, size: tuple[int, int], layout: str 
                 "traj_fps": frames / elapsed, "cam_fps": (cam.renders - r_cam) / elapsed,
                 "map_fps": (mp.renders - r_map) / elapsed, "map_shown": app.view.map.n_points,
                 "delay_p50_ms": float(np.median(delays) * 1e3),
-                "delay_max_ms": float(delays.max() * 1e3), "cpu_pct": 100.0 * cpu / elapsed}
+                "delay_max_ms": float(delays.max() * 1e3), "cpu_pct": 100.0 * cpu / elapsed,
+                # the whole app's CPU (messages, every pane, textual's compositing) per frame drawn:
+                # what a loaded machine cannot inflate much, and 1000 / it = the frame rate one free core allows
+                "cpu_ms_per_frame": 1e3 * cpu / max(frames, 1)}
 
 
 def pane_costs(repeat: int = 50, map_points: int = 2000) -> list[str]:
@@ -198,7 +201,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  feed {r['hz']:5.1f} Hz: {r['frames']} frames for {r['taken']} messages in {r['elapsed_s']:.2f} s: "
               f"trajectory {r['traj_fps']:5.1f} fps, camera {r['cam_fps']:5.1f} fps, {map_fps}"
               f"processed {r['taken']}/{r['fed']} (backlog {r['backlog']}), "
-              f"queue delay p50 {r['delay_p50_ms']:.1f} ms max {r['delay_max_ms']:.1f} ms, CPU {r['cpu_pct']:.0f} %")
+              f"queue delay p50 {r['delay_p50_ms']:.1f} ms max {r['delay_max_ms']:.1f} ms, CPU {r['cpu_pct']:.0f} %, "
+              f"{r['cpu_ms_per_frame']:.1f} ms CPU per frame")
     print("pane drawing cost (pure renderers, CPU time per frame):")
     print("\n".join(pane_costs(map_points=max(args.map_points, 1))))
     if args.api:
