@@ -32,7 +32,7 @@ import numpy as np
 from dronehold import config, messages
 from dronehold.api.stage import ApiStage
 from dronehold.mapview import MapScene
-from dronehold.messages import MapUpdate, MapView, Message, State
+from dronehold.messages import MapUpdate, Message, State
 from dronehold.tui.app import OperatorApp
 from dronehold.tui.camera_view import CameraView, render_camera
 from dronehold.tui.fake import MAP_EVERY, FakeClient, sample_map_update, sample_map_view, sample_telemetry

@@ -37,7 +37,6 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from dronehold import __version__
-from dronehold import messages as m
 from dronehold.errors import DroneholdError, ProtocolError
 from dronehold.geometry import R_world_from_body, quat_from_R
 from dronehold.link.video import H264Decoder
