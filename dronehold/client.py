@@ -280,7 +280,7 @@ def format_status(result: dict) -> str:
 
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="dronehold status", description="Print the daemon's stages, rates, CPU, latency and last failsafes.")
-    ap.add_argument("--config", default=None, help="configuration file (default etc/dronehold.toml)")
+    ap.add_argument("--config", default=None, help="configuration file (default: the shipped configuration)")
     ap.add_argument("--api", default=None, help="API endpoint (default from the configuration)")
     ap.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for the reply")
     ap.add_argument("--json", action="store_true", help="print the raw reply as JSON")

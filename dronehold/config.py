@@ -1,4 +1,5 @@
-"""Typed, frozen settings loaded from `etc/dronehold.toml`.
+"""Typed, frozen settings loaded from a TOML file (the shipped default is
+`etc/dronehold.toml`, inside the package as `dronehold/data/dronehold.toml`).
 
 Every section is a frozen dataclass below; every field has a default, a type and
 (where it has one) a range, declared with `setting(...)`. `load(path)` reads TOML
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.resources
 import os
 import sys
 import tomllib
@@ -27,8 +29,22 @@ from typing import Any
 from dronehold.errors import ConfigError
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_CONFIG = REPO_ROOT / "etc" / "dronehold.toml"
-SCENES_DIR = REPO_ROOT / "etc" / "scenes"
+# The default configuration and the scenes are package data, so a wheel installed
+# anywhere finds them (in the source tree they are symlinks to etc/, the copy
+# operators start from). A regular install is a folder on disk, so the resource
+# is a real path that scene files can resolve their textures against.
+PACKAGE_DATA = Path(str(importlib.resources.files("dronehold") / "data"))
+DEFAULT_CONFIG = PACKAGE_DATA / "dronehold.toml"
+SCENES_DIR = PACKAGE_DATA / "scenes"
+
+
+def scene_path(scene: str | os.PathLike) -> Path:
+    """A scene file given as a path, or by the name of a shipped scene
+    (`room`, `facade`, `corridor`: what `SCENES_DIR` holds)."""
+    p = Path(scene).expanduser()
+    if not p.exists() and p.parent == Path(".") and (SCENES_DIR / f"{p.stem}.toml").exists():
+        return SCENES_DIR / f"{p.stem}.toml"
+    return p
 
 
 def setting(default: Any, *, min: float | None = None, max: float | None = None,
@@ -378,7 +394,7 @@ def _check_cross(s: Settings, where: str) -> None:
 
 
 def load(path: str | os.PathLike | None = None) -> Settings:
-    """Load settings from `path` (default: $DRONEHOLD_CONFIG or etc/dronehold.toml).
+    """Load settings from `path` (default: $DRONEHOLD_CONFIG or the shipped default).
     A missing default file means built-in defaults; a missing named file is an error."""
     explicit = path is not None or "DRONEHOLD_CONFIG" in os.environ
     p = Path(path if path is not None else os.environ.get("DRONEHOLD_CONFIG", DEFAULT_CONFIG))
@@ -431,7 +447,7 @@ def render_toml(settings: Settings) -> str:
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="dronehold config", description="Validate a configuration file and print the effective settings.")
     sub = ap.add_subparsers(dest="action", required=True)
-    chk = sub.add_parser("check", help="validate FILE (default etc/dronehold.toml) and print the effective settings")
+    chk = sub.add_parser("check", help="validate FILE (default: the shipped configuration) and print the effective settings")
     chk.add_argument("file", nargs="?", default=None)
     args = ap.parse_args(argv)
     try:

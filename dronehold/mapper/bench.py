@@ -29,7 +29,6 @@ import argparse
 import copy
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -67,7 +66,7 @@ def _map_rms_px(maker) -> float:
 def room_costs(sizes=(5, 10, 20), seed: int = 0) -> dict:
     """{"insertion": {N: {...}}, "global_ba": {N: {...}}} on the room (see the module docstring)."""
     from dronehold.camera import Camera
-    from dronehold.config import Settings
+    from dronehold.config import SCENES_DIR, Settings
     from dronehold.mapper.mapper import MapMaker
     from dronehold.mapper.stage import MapperStage
     from dronehold.mapper.synthetic import hover_pose
@@ -76,7 +75,7 @@ def room_costs(sizes=(5, 10, 20), seed: int = 0) -> dict:
 
     settings = Settings()
     cam = Camera.from_settings(settings.camera)
-    renderer = Renderer(Scene.load(Path(__file__).resolve().parents[2] / "etc" / "scenes" / "room.toml"), cam)
+    renderer = Renderer(Scene.load(SCENES_DIR / "room.toml"), cam)
     sizes = sorted({int(n) for n in sizes})
     path = lawnmower_path(max(sizes) + NEXT_KEYFRAMES)
     T_w_c1 = hover_pose(0.0)

@@ -505,13 +505,13 @@ def plot(traces: list[Trace], path: Path, push_dir_deg: float) -> None:
 
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="dronehold bench hold", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--scene", default=str(config.SCENES_DIR / "room.toml"), help="scene file (default etc/scenes/room.toml)")
+    ap.add_argument("--scene", default="room", help="scene file, or a shipped scene's name: room (default), facade, corridor")
     ap.add_argument("--profile", default="calm", choices=tuple(PROFILES), help="disturbance profile")
     ap.add_argument("--push", type=float, default=0.2, metavar="M", help="push distance, m (default 0.2)")
     ap.add_argument("--push-direction", type=float, default=90.0, metavar="DEG", help="world heading of the push (90 = +x, right)")
     ap.add_argument("--duration", type=float, default=25.0, metavar="S", help="seconds of holding after the push (>= 20.5)")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--config", default=None, help="settings file (default etc/dronehold.toml)")
+    ap.add_argument("--config", default=None, help="settings file (default: the shipped configuration)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset of " + ",".join(VARIANTS))
     ap.add_argument("--all", action="store_true", help="every shipped scene x every profile")
     ap.add_argument("--json", action="store_true", help="print JSON instead of tables")
@@ -524,7 +524,7 @@ def main(argv: list[str]) -> int:
     if args.all:
         runs = [(p, prof) for p in sorted(config.SCENES_DIR.glob("*.toml")) for prof in PROFILES]
     else:
-        runs = [(Path(args.scene), args.profile)]
+        runs = [(config.scene_path(args.scene), args.profile)]
     results = []
     for scene_file, prof in runs:
         wall0 = time.perf_counter()

@@ -87,7 +87,7 @@ def stage_specs(settings: config.Settings, only: list[str] | None = None) -> lis
 
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="dronehold daemon", description="Run the controller daemon: one supervised process per stage over ZeroMQ.")
-    ap.add_argument("--config", default=None, help="configuration file (default etc/dronehold.toml or $DRONEHOLD_CONFIG)")
+    ap.add_argument("--config", default=None, help="configuration file (default $DRONEHOLD_CONFIG, else the shipped configuration)")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override one setting (repeatable)")
     ap.add_argument("--stages", default="", help="comma-separated subset of stages to run (default all)")
     ap.add_argument("--join", default="", metavar="STAGE", help="run only STAGE in the foreground, connected to the configured (tcp) bus")

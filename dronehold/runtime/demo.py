@@ -383,8 +383,8 @@ def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] 
 
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="dronehold demo", description="Start the simulated drone, the daemon and the TUI together.")
-    ap.add_argument("--config", default=None, help="configuration file (default etc/dronehold.toml)")
-    ap.add_argument("--scene", default=None, help="scene file for the simulator (default etc/scenes/room.toml)")
+    ap.add_argument("--config", default=None, help="configuration file (default: the shipped configuration)")
+    ap.add_argument("--scene", default=None, help="scene file, or a shipped scene's name: room (default), facade, corridor")
     ap.add_argument("--seed", type=int, default=1, help="simulator seed")
     ap.add_argument("--seconds", type=float, default=0.0, help="stop by itself after this many seconds (landing first)")
     ap.add_argument("--headless", action="store_true", help="no TUI: print a status line every second")

@@ -20,8 +20,8 @@ def build_parser() -> argparse.ArgumentParser:
         "Run a simulated Parrot AR.Drone 2 on real sockets: AT commands, navdata, H.264 video and "
         "config like the real drone. Point `dronehold run` (or any AR.Drone client) at its address."))
     ap.add_argument("--config", default=None, help="dronehold configuration file (ports, camera, video fps)")
-    ap.add_argument("--scene", default=str(config.SCENES_DIR / "room.toml"),
-                    help="scene file (default etc/scenes/room.toml; also facade.toml, corridor.toml)")
+    ap.add_argument("--scene", default="room",
+                    help="scene file, or the name of a shipped scene: room (default), facade, corridor")
     ap.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     ap.add_argument("--at-port", type=int, default=None, help="UDP port for AT commands (default [drone] at_port, 5556)")
     ap.add_argument("--navdata-port", type=int, default=None, help="UDP navdata port (default 5554)")
@@ -53,7 +53,8 @@ def main(argv: list[str]) -> int:
             raise DroneholdError(f"--{name.replace('_', '-')} {v} is not a port number")
     if not 0.0 < args.battery <= 100.0:
         raise DroneholdError(f"--battery {args.battery} must be within (0, 100]")
-    scene = Scene.load(args.scene)
+    scene_file = config.scene_path(args.scene)
+    scene = Scene.load(scene_file)
     drone = SimDrone(scene, settings, seed=args.seed, video_fps=args.fps, battery_pct=args.battery)
     server = SimServer(drone, args.host,
                        at_port=d.at_port if args.at_port is None else args.at_port,
@@ -68,7 +69,7 @@ def main(argv: list[str]) -> int:
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: server.stop())
     p = server.ports
-    print(f"dronehold sim: scene {scene.name!r} ({args.scene}), seed {args.seed}; listening on {args.host}: "
+    print(f"dronehold sim: scene {scene.name!r} ({scene_file}), seed {args.seed}; listening on {args.host}: "
           f"AT udp/{p['at']}, navdata udp/{p['navdata']}, video tcp/{p['video']}, config tcp/{p['control']}",
           flush=True)
     try:

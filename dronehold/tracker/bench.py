@@ -24,7 +24,6 @@ import json
 import math
 import os
 import time
-from pathlib import Path
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
@@ -39,7 +38,7 @@ from dronehold.tracker.replica import MapReplica  # noqa: E402
 from dronehold.tracker.tracker import Tracker  # noqa: E402
 
 STEPS = ("pyramid", "projection", "search", "pose")
-SCENE = Path(__file__).resolve().parents[2] / "etc" / "scenes" / "room.toml"
+SCENE = config.SCENES_DIR / "room.toml"
 
 
 def hover_poses(n: int, seed: int = 0, altitude_m: float = 1.0) -> list[np.ndarray]:

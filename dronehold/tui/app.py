@@ -364,7 +364,7 @@ def build_parser(prog: str = "dronehold tui") -> argparse.ArgumentParser:
                                  "(keys as the seed: X hold, WASD tilt, Shift-Q take off, SPACE/Shift-E emergency).")
     ap.add_argument("--connect", metavar="ENDPOINT", help="the daemon's operator API (default from the config)")
     ap.add_argument("--telemetry", metavar="ENDPOINT", help="the daemon's telemetry PUB (default from the config)")
-    ap.add_argument("--config", metavar="FILE", help="configuration file (default etc/dronehold.toml)")
+    ap.add_argument("--config", metavar="FILE", help="configuration file (default: the shipped configuration)")
     ap.add_argument("--replay", metavar="FILE", help="start choice: replay this recording (seed's start dialog)")
     ap.add_argument("--record", metavar="NAME", help="start choice: fly and record under NAME")
     ap.add_argument("--no-interactive", action="store_true", help="skip the start screen")

@@ -250,7 +250,7 @@ def main(argv: list[str]) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--connect", metavar="ENDPOINT", help="the daemon's operator API (default from the config)")
     ap.add_argument("--telemetry", metavar="ENDPOINT", help="the daemon's telemetry PUB (default from the config)")
-    ap.add_argument("--config", metavar="FILE", help="configuration file (default etc/dronehold.toml)")
+    ap.add_argument("--config", metavar="FILE", help="configuration file (default: the shipped configuration)")
     args = ap.parse_args(argv)
     try:
         fd_in = sys.stdin.fileno()
