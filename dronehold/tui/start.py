@@ -2,8 +2,9 @@
 recording. On the command line it is `--record NAME` / `--replay FILE`; without
 `--no-interactive` (or `[application] no_interactive = true`) the TUI first
 shows this screen, pre-filled from those options and from
-`[application] replay_file`. Space (or a click) picks the mode, Enter accepts
-the dialog from any field, Esc takes the pre-filled choice.
+`[application] replay_file`. Enter accepts the dialog from any field; in the
+mode list the arrows move and Space (or a click) picks the mode; Esc takes the
+pre-filled choice.
 
 The choice itself is a `StartChoice`; the TUI shows it in its header and hands
 it to its `on_start` callback — whoever starts the daemon or the replay
