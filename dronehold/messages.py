@@ -4,7 +4,8 @@ A message is a frozen dataclass. On the wire it is one msgpack map (one ZeroMQ
 frame, images included as bytes — CONFLATE subscribers would lose the header of
 a multipart message) holding `v` (schema version), `type` (the class's TYPE),
 `t` (capture time on the host monotonic clock, seconds; in lockstep the
-simulator's clock), `seq` (per-publisher counter) and the payload fields.
+simulator's clock), `seq` (per-publisher counter, stamped by the process
+runtime per message type; stages leave it 0) and the payload fields.
 
 `decode(data)` validates the version, the type and every field's type; anything
 malformed raises `MessageError` — never another exception — so a stage can
@@ -41,7 +42,7 @@ _REGISTRY: dict[str, type["Message"]] = {}
 class Message:
     TYPE: ClassVar[str] = ""
     t: float = 0.0          # capture time, host monotonic seconds (simulated time in lockstep)
-    seq: int = 0            # per-publisher sequence number
+    seq: int = 0            # per-publisher sequence number (the runtime's to stamp)
 
     def __init_subclass__(cls, **kw: Any) -> None:
         super().__init_subclass__(**kw)

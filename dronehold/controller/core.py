@@ -74,7 +74,6 @@ class Controller:
         self.last_step_t: float | None = None
         self.dt_s = 0.0
         self.override: str | None = None    # failsafe action applied at the last step
-        self.seq = 0
         self.commands = 0
 
     # ------------------------------------------------------------- flight status
@@ -242,7 +241,6 @@ class Controller:
 
     def _command(self, kind: str, roll: float = 0.0, pitch: float = 0.0, gaz: float = 0.0, yaw: float = 0.0,
                  cause: str = "", send_now: bool = False) -> Command:
-        self.seq += 1
         self.commands += 1
         target = self.mode.target()
         s = self.steer
@@ -250,7 +248,7 @@ class Controller:
         # navdata's capture time, not t = that + horizon), so the link's latency meter
         # finds the navdata behind the command and not a newer one
         state_t = 0.0 if s is None else s.t - s.horizon_s if isinstance(s, PredictedState) else s.t
-        return Command(t=self.now, seq=self.seq, kind=kind, roll=roll, pitch=pitch, gaz=gaz, yaw=yaw,
+        return Command(t=self.now, kind=kind, roll=roll, pitch=pitch, gaz=gaz, yaw=yaw,
                        mode=self.mode.name, cause=cause, state_t=state_t,
                        frame_t_arrival=self.frame_t_arrival, target=target.as_list() if target else [],
                        send_now=send_now)

@@ -95,7 +95,6 @@ class EkfStage(Stage):
         self._last_event_t: dict[str, float] = {}
         self._scale_reported = 1.0
         self.duplicates = 0
-        self._seq = 0                        # our publisher sequence number
         self._navdata_us: list[float] = []
         self._vision_us: list[float] = []
 
@@ -345,7 +344,7 @@ class EkfStage(Stage):
 
     # ------------------------------------------------------------- output
     def _state_fields(self, x: np.ndarray, P: np.ndarray, nav: Navdata, t: float) -> dict:
-        return dict(t=t, seq=self._next_seq(), x=float(x[X]), y=float(x[Y]), z=float(x[Z]), vx=float(x[DX]),
+        return dict(t=t, x=float(x[X]), y=float(x[Y]), z=float(x[Z]), vx=float(x[DX]),
                     vy=float(x[DY]), vz=float(x[DZ]), roll_deg=float(x[ROLL]), pitch_deg=float(x[PITCH]),
                     yaw_deg=float(x[YAW]), yaw_rate_deg_s=float(x[DYAW]), covariance=P.ravel().tolist(),
                     vision=self._vision_state(nav.t), scale=float(self.scale),
@@ -377,12 +376,8 @@ class EkfStage(Stage):
         self._last_event_t[name] = t
         severity = "warning" if name in ("vision_reanchor", "self_anchor", "anchor_rejected", "map_inconsistent",
                                          "vision_altitude_rejected") else "info"
-        self._events.append(Event(t=t, seq=self._next_seq(), source=self.name, kind="info", name=name, text=text,
+        self._events.append(Event(t=t, source=self.name, kind="info", name=name, text=text,
                                   severity=severity))
-
-    def _next_seq(self) -> int:
-        self._seq += 1
-        return self._seq
 
     def _take_events(self) -> list[Message]:
         out, self._events = self._events, []

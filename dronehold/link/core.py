@@ -116,7 +116,6 @@ class LinkCore:
         self.framer = pave.PaveFramer()
         self.decoder = H264Decoder(settings.link.video_threads)
         self._outputs: list[Message] = []
-        self._out_seq = 0
         self._counts: dict[str, int] = {}
         self._event_last_t: dict[str, float] = {}
         self._now = 0.0                        # newest time seen (for Events outside a call that carries one)
@@ -164,10 +163,6 @@ class LinkCore:
     def _count(self, name: str, n: int = 1) -> None:
         self._counts[name] = self._counts.get(name, 0) + n
 
-    def _next_seq(self) -> int:
-        self._out_seq += 1
-        return self._out_seq
-
     def _event(self, t: float, name: str, text: str, severity: str = "warning", kind: str = "error",
                active: bool = True, rate_limited: bool = True) -> list[Message]:
         """An Event for a problem, at most one per name per EVENT_INTERVAL_S."""
@@ -179,7 +174,7 @@ class LinkCore:
         if total > 1:
             text = f"{text} ({total} so far)"
         (log.warning if severity in ("warning", "error", "critical") else log.info)("link %s: %s", name, text)
-        return [Event(t=t, seq=self._next_seq(), source="link", kind=kind, name=name, active=active,
+        return [Event(t=t, source="link", kind=kind, name=name, active=active,
                       text=text, severity=severity)]
 
     def _problem(self, t: float, name: str, text: str, severity: str = "warning") -> list[Message]:
@@ -194,7 +189,7 @@ class LinkCore:
 
     def on_navdata(self, data: bytes, t_arrival: float) -> list[Message]:
         self._now = max(self._now, t_arrival)
-        out: list[Message] = [LinkBytes(t=t_arrival, seq=self._next_seq(), channel="navdata", data=bytes(data))]
+        out: list[Message] = [LinkBytes(t=t_arrival, channel="navdata", data=bytes(data))]
         self._count("navdata_packets")
         try:
             pkt = nd.parse(data)
@@ -257,7 +252,7 @@ class LinkCore:
         arrival = t_arrival
         if pkt.drone_time_s is not None:
             arrival = min(t_arrival, self._navdata_clock.arrival(pkt.drone_time_s, t_arrival))
-        return Navdata(t=arrival - self.settings.delays.navdata_s, seq=self._next_seq(), t_arrival=t_arrival,
+        return Navdata(t=arrival - self.settings.delays.navdata_s, t_arrival=t_arrival,
                        drone_seq=pkt.sequence, state=pkt.state, ctrl_state=d.ctrl_state,
                        battery_pct=max(0, min(100, d.battery_pct)),
                        roll_deg=d.phi_mdeg / 1000.0, pitch_deg=d.theta_mdeg / 1000.0,
@@ -290,7 +285,7 @@ class LinkCore:
                                f"({self.framer.discarded_bytes} bytes discarded so far)")
         for header, payload, raw_header in records:
             self._count("video_records")
-            out.append(LinkBytes(t=t_arrival, seq=self._next_seq(), channel="video", data=raw_header + payload))
+            out.append(LinkBytes(t=t_arrival, channel="video", data=raw_header + payload))
             if self._last_frame_number is not None and header.frame_number > self._last_frame_number + 1:
                 self._count("video_frames_lost", header.frame_number - self._last_frame_number - 1)
             self._last_frame_number = header.frame_number
@@ -306,7 +301,7 @@ class LinkCore:
                 continue
             h, w = image.shape
             self._count("video_frames")
-            out.append(Frame(t=t_capture, seq=self._next_seq(), t_arrival=t_arrival,
+            out.append(Frame(t=t_capture, t_arrival=t_arrival,
                              frame_number=header.frame_number, drone_timestamp_ms=header.timestamp_ms,
                              width=w, height=h, image=image.tobytes()))
         return out
@@ -511,7 +506,7 @@ class LinkCore:
         """Bytes from the control port (TCP 5559): a `LinkBytes("control")` for the recorder and,
         once a whole dump is in, an Event saying whether the drone holds the values the link sent."""
         self._now = max(self._now, t_arrival)
-        out: list[Message] = [LinkBytes(t=t_arrival, seq=self._next_seq(), channel="control", data=bytes(data))]
+        out: list[Message] = [LinkBytes(t=t_arrival, channel="control", data=bytes(data))]
         self._count("control_bytes", len(data))
         reported = self._dump.feed(data)
         if reported is None:
@@ -580,7 +575,7 @@ class LinkCore:
             self._unsent = None
         datagrams = at.pack_datagrams(commands)
         for d in datagrams:
-            self._outputs.append(LinkBytes(t=now, seq=self._next_seq(), channel="at", data=d))
+            self._outputs.append(LinkBytes(t=now, channel="at", data=d))
         self._count("at_datagrams", len(datagrams))
         return datagrams
 

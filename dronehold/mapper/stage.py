@@ -89,7 +89,6 @@ class MapperStage(Stage):
         self.world_from_map: WorldFromMap | None = WorldFromMap()
         self.map_created_t = -math.inf
         self.version = 0
-        self.seq = 0
         self.counts = {"keyframes_in": 0, "init_failures": 0, "keyframes_rejected": 0, "global_ba_runs": 0,
                        "refined_observations": 0, "unanchored_maps": 0}
         self.last_ba_rms_px = 0.0
@@ -105,12 +104,8 @@ class MapperStage(Stage):
                 self._send_reset = True
 
     # ------------------------------------------------------------------ messages
-    def _next_seq(self) -> int:
-        self.seq += 1
-        return self.seq
-
     def _event(self, t: float, kind: str, name: str, text: str, severity: str = "info") -> Event:
-        return Event(t=t, seq=self._next_seq(), source=self.name, kind=kind, name=name, text=text, severity=severity)
+        return Event(t=t, source=self.name, kind=kind, name=name, text=text, severity=severity)
 
     def _update(self, t: float, d: Delta) -> MapUpdate:
         m = self.maker.map
@@ -133,7 +128,7 @@ class MapperStage(Stage):
             records.append({"id": k, "T_map_from_cam": pose16(kf.T_map_from_cam), "width": int(kf.image.shape[1]),
                             "height": int(kf.image.shape[0]), "image": kf.image.tobytes()})
         ids, xyz, src, lv, uv = m.point_arrays(point_ids)
-        return MapUpdate(t=t, seq=self._next_seq(), map_id=m.map_id, version=self.version, reset=d.reset,
+        return MapUpdate(t=t, map_id=m.map_id, version=self.version, reset=d.reset,
                          keyframes=records, keyframe_poses=poses, point_ids=ids.tolist(), point_xyz=xyz.reshape(-1).tolist(),
                          point_keyframe=src.tolist(), point_level=lv.tolist(), point_uv=uv.reshape(-1).tolist(),
                          removed_point_ids=removed,

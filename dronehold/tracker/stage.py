@@ -81,7 +81,6 @@ class TrackerStage(Stage):
         self.replica = MapReplica(self.camera, ts.levels, ts.fast_thresholds)
         self.tracker = Tracker(self.camera, self.replica, ts)
         self.states: deque[State] = deque()
-        self.seq = 0
         # initialisation: "idle" (no init running), "following" (first init keyframe sent,
         # KLT running), "waiting" (second sent, waiting for the map)
         self.init_phase = "idle"
@@ -106,17 +105,13 @@ class TrackerStage(Stage):
         self._ms: deque[float] = deque(maxlen=100)
 
     # ------------------------------------------------------------------ helpers
-    def _next_seq(self) -> int:
-        self.seq += 1
-        return self.seq
-
     def _event(self, t: float, name: str, text: str, kind: str = "info", severity: str = "info") -> Event:
-        return Event(t=t, seq=self._next_seq(), source=self.name, kind=kind, name=name, text=text, severity=severity)
+        return Event(t=t, source=self.name, kind=kind, name=name, text=text, severity=severity)
 
     def _keyframe(self, frame: Frame, reason: str, res: TrackResult | None) -> Keyframe:
         T = res.T_map_from_cam if res is not None else None
         self.counts["keyframes_sent" if reason != "init" else "init_keyframes"] += 1
-        return Keyframe(t=frame.t, seq=self._next_seq(), frame_number=frame.frame_number, reason=reason,
+        return Keyframe(t=frame.t, frame_number=frame.frame_number, reason=reason,
                         width=frame.width, height=frame.height, image=frame.image,
                         T_map_from_cam=_pose16(T) if T is not None else [],
                         quality=res.quality if res is not None else "lost")
@@ -215,7 +210,7 @@ class TrackerStage(Stage):
         ok = res is not None and res.quality != "lost" and res.T_map_from_cam is not None
         pts = res.points_2d[:MAX_POINTS_2D] if res is not None else np.zeros((0, 2))
         return VisualPose(
-            t=frame.t, seq=self._next_seq(), frame_number=frame.frame_number, t_arrival=frame.t_arrival,
+            t=frame.t, frame_number=frame.frame_number, t_arrival=frame.t_arrival,
             quality=res.quality if res is not None else "lost",
             T_map_from_cam=_pose16(res.T_map_from_cam) if ok else [],
             covariance=[float(v) for v in res.covariance.reshape(36)] if ok else [],
