@@ -294,6 +294,14 @@ class Event(Message):
     severity: str = "info"      # info | warning | error | critical
 
 
+def event(source: str, t: float, name: str, text: str, *, kind: str = "info", severity: str = "info",
+          active: bool = True) -> Event:
+    """The one way to build an Event: who, when, which, what; the rest by keyword
+    (positional kind/severity came in a different order in every stage). `seq` is
+    the runtime's to stamp."""
+    return Event(t=t, source=source, kind=kind, name=name, active=active, text=text, severity=severity)
+
+
 @dataclass(frozen=True, kw_only=True)
 class Heartbeat(Message):
     TYPE: ClassVar[str] = "heartbeat"

@@ -13,6 +13,15 @@ def test_round_trip_every_type():
         assert back == msg and back.TYPE == name
 
 
+def test_event_builder_fills_the_fields_it_is_given():
+    ev = m.event("mapper", 2.5, "init_failed", "too little parallax", kind="error", severity="warning")
+    assert ev == m.Event(t=2.5, source="mapper", kind="error", name="init_failed", active=True,
+                         text="too little parallax", severity="warning")
+    assert m.event("link", 1.0, "command_stale", "commands resumed", active=False).active is False
+    with pytest.raises(TypeError):
+        m.event("link", 1.0, "x", "y", "error")     # kind and severity only by keyword  # type: ignore[misc]
+
+
 def test_frame_is_one_part_with_image_bytes():
     img = bytes(range(256)) * 900
     f = m.Frame(t=2.0, width=640, height=360, image=img, frame_number=7)

@@ -32,7 +32,7 @@ from dronehold.controller import modes
 from dronehold.controller.failsafe import Failsafes
 from dronehold.controller.position import PositionController, Target
 from dronehold.errors import DroneholdError
-from dronehold.messages import Command, Event, Heartbeat, Message, Navdata, OperatorRequest, PredictedState, State, VisualPose
+from dronehold.messages import Command, Event, Heartbeat, Message, Navdata, OperatorRequest, PredictedState, State, VisualPose, event
 
 # ctrl_state major values (ardrone2-protocol.md)
 CTRL_LANDED = 2
@@ -151,8 +151,8 @@ class Controller:
                 return self._request(msg)
             except DroneholdError as exc:
                 # same shape as the process runtime's report of a stage refusing a request
-                return [self._event("error", "request_refused", f"{msg.action} ({msg.request_id or '?'}): {exc}",
-                                    severity="warning")]
+                return [event("controller", self.now, "request_refused", f"{msg.action} ({msg.request_id or '?'}): {exc}",
+                              kind="error", severity="warning")]
         return []
 
     def _take_pose(self, state_nav_t: float) -> None:
@@ -223,13 +223,10 @@ class Controller:
                 raise
             except Exception as exc:
                 raise DroneholdError(str(exc)) from None
-            return [self._event("gains", str(args.get("axis")), f"gains now {self.position.gains()}")]
+            return [event("controller", self.now, str(args.get("axis")), f"gains now {self.position.gains()}", kind="gains")]
         return []           # keyframe, init_map, status, ping: other stages' business
 
     # --------------------------------------------------------------------- modes
-    def _event(self, kind: str, name: str, text: str, severity: str = "info", active: bool = True) -> Event:
-        return Event(t=self.now, source="controller", kind=kind, name=name, text=text, severity=severity, active=active)
-
     def _switch(self, mode: modes.Mode, why: str) -> list[Message]:
         old = self.mode.name
         self.mode = mode
@@ -237,7 +234,7 @@ class Controller:
         mode.enter(self)
         target = mode.target()
         text = f"{old} -> {mode.name}: {why}" + (f" target {[round(v, 3) for v in target.as_list()]}" if target else "")
-        return [self._event("mode", mode.name, text)]
+        return [event("controller", self.now, mode.name, text, kind="mode")]
 
     def _command(self, kind: str, roll: float = 0.0, pitch: float = 0.0, gaz: float = 0.0, yaw: float = 0.0,
                  cause: str = "", send_now: bool = False) -> Command:

@@ -42,7 +42,7 @@ import math
 from dataclasses import dataclass
 
 from dronehold.config import FailsafeSettings
-from dronehold.messages import Event
+from dronehold.messages import Event, event
 
 ACTION_RANK = {"coast": 1, "hover": 2, "land": 3}
 STEERING_MODES = ("HOLD", "GOTO")           # modes that steer on the state
@@ -176,11 +176,11 @@ class Failsafes:
         for name in FAILSAFES:
             was, now_on = name in self.active, name in on
             if now_on and not was:
-                events.append(Event(t=now, source="controller", kind="failsafe", name=name, active=True,
-                                    text=on[name], severity="warning" if FAILSAFES[name] != "land" else "error"))
+                events.append(event("controller", now, name, on[name], kind="failsafe",
+                                    severity="warning" if FAILSAFES[name] != "land" else "error"))
             elif was and not now_on:
-                events.append(Event(t=now, source="controller", kind="failsafe", name=name, active=False,
-                                    text=f"cleared ({self.active[name]})", severity="info"))
+                events.append(event("controller", now, name, f"cleared ({self.active[name]})", kind="failsafe",
+                                    active=False))
         self.active = on
         names = tuple(n for n in FAILSAFES if n in on)
         action = None

@@ -19,7 +19,7 @@ from typing import ClassVar, Protocol
 from dronehold.config import ControlSettings
 from dronehold.controller.position import PositionController, Target
 from dronehold.geometry import wrap_deg
-from dronehold.messages import Event, State
+from dronehold.messages import Event, State, event
 
 
 @dataclass(frozen=True)
@@ -151,8 +151,8 @@ class Goto(_SteerTo):
         dist_m = math.sqrt((w.x - s.x) ** 2 + (w.y - s.y) ** 2 + (w.z - s.z) ** 2)
         dyaw_deg = abs(wrap_deg(w.yaw_deg - s.yaw_deg))
         if dist_m <= ctx.control.goto_tolerance_m and dyaw_deg <= ctx.control.goto_tolerance_deg:
-            out.events.append(Event(t=now, source="controller", kind="goto", name="reached",
-                                    text=f"waypoint {w.as_list()} reached: {dist_m:.3f} m, {dyaw_deg:.1f} deg off"))
+            out.events.append(event("controller", now, "reached",
+                                    f"waypoint {w.as_list()} reached: {dist_m:.3f} m, {dyaw_deg:.1f} deg off", kind="goto"))
             out.next = Hold(w)
         return out
 

@@ -39,7 +39,7 @@ from dronehold.ekf.scale import ScaleEstimator
 from dronehold.errors import MessageError
 from dronehold.frames import WorldFromMap
 from dronehold.geometry import R_world_from_body, T_world_from_cam, body_from_camera_pose
-from dronehold.messages import Command, Event, MapUpdate, Message, Navdata, PredictedState, State, VisualPose
+from dronehold.messages import Command, Event, MapUpdate, Message, Navdata, PredictedState, State, VisualPose, event
 from dronehold.stage import Stage
 
 FLYING_CTRL_MAJOR = (3, 4, 6, 7, 8)   # flying, hovering, taking off, go-to-fix, landing
@@ -376,8 +376,7 @@ class EkfStage(Stage):
         self._last_event_t[name] = t
         severity = "warning" if name in ("vision_reanchor", "self_anchor", "anchor_rejected", "map_inconsistent",
                                          "vision_altitude_rejected") else "info"
-        self._events.append(Event(t=t, source=self.name, kind="info", name=name, text=text,
-                                  severity=severity))
+        self._events.append(event(self.name, t, name, text, severity=severity))
 
     def _take_events(self) -> list[Message]:
         out, self._events = self._events, []

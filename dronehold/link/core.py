@@ -81,7 +81,7 @@ from dronehold.link.dejitter import DroneClock
 from dronehold.link.latency import LatencyMeter
 from dronehold.link.readback import ConfigDump, compare
 from dronehold.link.video import H264Decoder
-from dronehold.messages import COMMAND_KINDS, Command, Event, Frame, LinkBytes, Message, Navdata, OperatorRequest
+from dronehold.messages import COMMAND_KINDS, Command, Frame, LinkBytes, Message, Navdata, OperatorRequest, event
 from dronehold.protocol import at, navdata as nd, pave
 
 log = logging.getLogger(__name__)
@@ -163,7 +163,7 @@ class LinkCore:
     def _count(self, name: str, n: int = 1) -> None:
         self._counts[name] = self._counts.get(name, 0) + n
 
-    def _event(self, t: float, name: str, text: str, severity: str = "warning", kind: str = "error",
+    def _event(self, t: float, name: str, text: str, *, severity: str = "warning", kind: str = "error",
                active: bool = True, rate_limited: bool = True) -> list[Message]:
         """An Event for a problem, at most one per name per EVENT_INTERVAL_S."""
         last = self._event_last_t.get(name)
@@ -174,12 +174,11 @@ class LinkCore:
         if total > 1:
             text = f"{text} ({total} so far)"
         (log.warning if severity in ("warning", "error", "critical") else log.info)("link %s: %s", name, text)
-        return [Event(t=t, source="link", kind=kind, name=name, active=active,
-                      text=text, severity=severity)]
+        return [event("link", t, name, text, kind=kind, severity=severity, active=active)]
 
     def _problem(self, t: float, name: str, text: str, severity: str = "warning") -> list[Message]:
         self._count(name)
-        return self._event(t, name, text, severity)
+        return self._event(t, name, text, severity=severity)
 
     # ------------------------------------------------------------------ navdata
 
@@ -214,7 +213,7 @@ class LinkCore:
         if not self._seen_navdata:
             self._seen_navdata = True
             out += self._event(t_arrival, "navdata_started", f"navdata arriving (state 0x{pkt.state:08x})",
-                               "info", kind="info", rate_limited=False)
+                               severity="info", kind="info", rate_limited=False)
         if pkt.state & nd.StateBits.EMERGENCY and self._emergency_sends_left:
             self._emergency_sends_left = 0       # the drone took it: stop toggling
         if not pkt.state & nd.StateBits.EMERGENCY and self._reset_sends_left:
@@ -360,7 +359,7 @@ class LinkCore:
                 # the firmware ignores take-off while in emergency: toggle it off first
                 self._reset_sends_left = self.settings.link.emergency_max_sends
                 self._outputs += self._event(t, "emergency_reset", "take-off requested while in emergency: "
-                                             "resetting the emergency first", "info", kind="info",
+                                             "resetting the emergency first", severity="info", kind="info",
                                              rate_limited=False)
         elif msg.kind == "land":
             self._flying = False
@@ -378,12 +377,12 @@ class LinkCore:
         if self._state & nd.StateBits.EMERGENCY:
             # already cut: toggling bit 8 now would clear the emergency instead
             self._outputs += self._event(t, "emergency", f"emergency requested ({why}); the drone is already "
-                                         "in emergency", "critical", kind="failsafe", rate_limited=False)
+                                         "in emergency", severity="critical", kind="failsafe", rate_limited=False)
             return
         self._emergency_sends_left = self.settings.link.emergency_max_sends
         self.urgent = True
         self.urgent_gap_s = 0.0
-        self._outputs += self._event(t, "emergency", f"EMERGENCY: motors cut ({why})", "critical",
+        self._outputs += self._event(t, "emergency", f"EMERGENCY: motors cut ({why})", severity="critical",
                                      kind="failsafe", rate_limited=False)
 
     # --------------------------------------------------------------- config
@@ -473,7 +472,7 @@ class LinkCore:
                     self._config_phase = "done"
                     self._readback, self._readback_tries = "request", 0
                     self._outputs += self._event(now, "config_done", f"drone configured ({len(self._config_done)} "
-                                                 f"keys, {len(self._config_failed)} failed)", "info", kind="info",
+                                                 f"keys, {len(self._config_failed)} failed)", severity="info", kind="info",
                                                  rate_limited=False)
                 return []
             key, value = self._config_queue[0]
@@ -496,7 +495,7 @@ class LinkCore:
             self._outputs += self._event(now, "config_readback", "the drone sent no configuration dump on "
                                          f"TCP {self.settings.drone.control_port} after {self._readback_tries} "
                                          "requests: the configured values are acknowledged but not verified",
-                                         "warning", rate_limited=False)
+                                         severity="warning", rate_limited=False)
             return []
         self._readback, self._readback_t = "waiting", now
         self._readback_tries += 1
@@ -519,14 +518,14 @@ class LinkCore:
         if self._readback_mismatches:
             self._readback = "mismatch"
             out += self._event(t_arrival, "config_mismatch", "the drone does not hold the configured values: "
-                               + "; ".join(self._readback_mismatches), "error", rate_limited=False)
+                               + "; ".join(self._readback_mismatches), severity="error", rate_limited=False)
         else:
             self._readback = "verified"
             absent = f" ({len(self._readback_missing)} not in its dump: {', '.join(self._readback_missing)})" \
                 if self._readback_missing else ""
             out += self._event(t_arrival, "config_verified", f"the drone's configuration dump confirms "
                                f"{len(sent) - len(self._readback_missing)} of {len(sent)} keys{absent}",
-                               "info", kind="info", rate_limited=False)
+                               severity="info", kind="info", rate_limited=False)
         return out
 
     # ----------------------------------------------------------------- sending
@@ -566,7 +565,7 @@ class LinkCore:
                 self._count("command_stale")
             self._outputs += self._event(now, "command_stale",
                                          f"no command for {self.settings.link.command_stale_s:g} s: hovering"
-                                         if stale else "commands resumed", "warning" if stale else "info",
+                                         if stale else "commands resumed", severity="warning" if stale else "info",
                                          kind="failsafe", active=stale, rate_limited=False)
         flag, roll, pitch, gaz, yaw = (0, 0.0, 0.0, 0.0, 0.0) if stale else self._pcmd
         commands.append(self.encoder.pcmd(flag, roll, pitch, gaz, yaw))

@@ -38,7 +38,7 @@ from collections import deque
 
 from dronehold.config import Settings
 from dronehold.link.core import LinkCore
-from dronehold.messages import Command, Event, Message, OperatorRequest
+from dronehold.messages import Command, Message, OperatorRequest, event
 
 log = logging.getLogger(__name__)
 
@@ -205,8 +205,8 @@ class LinkIO:
             self._event_last[name] = now
         full = text if n == 1 else f"{text} ({n} so far)"
         (log.info if severity == "info" else log.warning)("link %s: %s", name, full)
-        self._emit([Event(t=now, source="link", kind="error" if severity != "info" else "info", name=name,
-                          active=active, text=full, severity=severity)])
+        self._emit([event("link", now, name, full, kind="error" if severity != "info" else "info", severity=severity,
+                          active=active)])
 
     # --------------------------------------------------------------- send loop
 

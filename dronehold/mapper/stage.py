@@ -49,7 +49,7 @@ from dronehold.frames import WorldFromMap, camera_pose_of
 from dronehold.mapper.mapfile import load_map, save_map
 from dronehold.mapper.mapper import Delta, MapMaker
 from dronehold.mapper.twoview import InitError
-from dronehold.messages import Event, Keyframe, MapUpdate, Message, OperatorRequest, State
+from dronehold.messages import Event, Keyframe, MapUpdate, Message, OperatorRequest, State, event
 from dronehold.stage import Stage
 from dronehold.vision.pyramid import as_gray_image
 
@@ -104,9 +104,6 @@ class MapperStage(Stage):
                 self._send_reset = True
 
     # ------------------------------------------------------------------ messages
-    def _event(self, t: float, kind: str, name: str, text: str, severity: str = "info") -> Event:
-        return Event(t=t, source=self.name, kind=kind, name=name, text=text, severity=severity)
-
     def _update(self, t: float, d: Delta) -> MapUpdate:
         m = self.maker.map
         assert m is not None
@@ -147,7 +144,7 @@ class MapperStage(Stage):
             if msg.action == "init_map" and self.maker.initialised and msg.t - self.map_created_t > INIT_REQUEST_GRACE_S:
                 self.maker.reset()
                 self.pending_init = None
-                return [self._event(msg.t, "info", "map_reset", "map dropped for re-initialisation")]
+                return [event(self.name, msg.t, "map_reset", "map dropped for re-initialisation")]
             return []
         if isinstance(msg, Keyframe):
             return self._keyframe(msg)
@@ -175,11 +172,11 @@ class MapperStage(Stage):
                 if self.maker.initialised:
                     # the tracker started a new initialisation: the old map goes
                     self.maker.reset()
-                    out.append(self._event(kf.t, "info", "map_reset", "map dropped for re-initialisation"))
+                    out.append(event(self.name, kf.t, "map_reset", "map dropped for re-initialisation"))
                 self.pending_init = kf
                 self.init_states = [s for s in self.states if abs(s.t - kf.t) <= STATE_MATCH_S]
-                out.append(self._event(kf.t, "info", "init_keyframe", "first init keyframe taken: move the camera "
-                                       f"~{self.settings.mapper.init_baseline_m * 100:.0f} cm sideways and take the second"))
+                out.append(event(self.name, kf.t, "init_keyframe", "first init keyframe taken: move the camera "
+                                 f"~{self.settings.mapper.init_baseline_m * 100:.0f} cm sideways and take the second"))
                 return out
             first, self.pending_init = self.pending_init, None
             try:
@@ -189,7 +186,7 @@ class MapperStage(Stage):
                                             R21_prior=None if poses is None else poses[1][:3, :3].T @ poses[0][:3, :3])
             except InitError as exc:
                 self.counts["init_failures"] += 1
-                return [self._event(kf.t, "error", "init_failed", f"map initialisation failed: {exc}", "warning")]
+                return [event(self.name, kf.t, "init_failed", f"map initialisation failed: {exc}", kind="error", severity="warning")]
             self.world_from_map = self._anchor(first.t)
             self.init_states = []
             self.map_created_t = kf.t
@@ -197,23 +194,23 @@ class MapperStage(Stage):
             out = [self._update(kf.t, self.maker.take_delta())]
             if self.world_from_map is None:
                 self.counts["unanchored_maps"] += 1
-                out.append(self._event(kf.t, "info", "map_unanchored",
-                                       f"no EKF state within {STATE_MATCH_S} s of the first init keyframe: "
-                                       "the map goes out without a world anchor (the EKF anchors it)", "warning"))
-            out.append(self._event(kf.t, "info", "map_initialised",
-                                   f"map initialised with {rep.n_points} points (median parallax {rep.median_parallax_deg:.1f} deg, "
-                                   f"{rep.n_inliers}/{rep.n_matches} matches fit)"))
+                out.append(event(self.name, kf.t, "map_unanchored",
+                                 f"no EKF state within {STATE_MATCH_S} s of the first init keyframe: "
+                                 "the map goes out without a world anchor (the EKF anchors it)", severity="warning"))
+            out.append(event(self.name, kf.t, "map_initialised",
+                             f"map initialised with {rep.n_points} points (median parallax {rep.median_parallax_deg:.1f} deg, "
+                             f"{rep.n_inliers}/{rep.n_matches} matches fit)"))
             return out
         if not self.maker.initialised:
             self.counts["keyframes_rejected"] += 1
-            return [self._event(kf.t, "info", "keyframe_ignored", "keyframe ignored: no map yet (initialise first)", "warning")]
+            return [event(self.name, kf.t, "keyframe_ignored", "keyframe ignored: no map yet (initialise first)", severity="warning")]
         T = pose_from16(kf.T_map_from_cam)
         wanted, why = self.maker.keyframe_wanted(T, kf.t, kf.reason)
         if not wanted:
             self.counts["keyframes_rejected"] += 1
             if kf.reason == "auto":
                 return []
-            return [self._event(kf.t, "info", "keyframe_rejected", f"keyframe not added: {why}", "warning")]
+            return [event(self.name, kf.t, "keyframe_rejected", f"keyframe not added: {why}", severity="warning")]
         rep = self.maker.add_keyframe(img, T, kf.t, kf.frame_number)
         self.last_keyframe_ms = rep.timings_ms
         if rep.ba is not None:
@@ -221,9 +218,9 @@ class MapperStage(Stage):
         m = self.maker.map
         assert m is not None
         return [self._update(kf.t, self.maker.take_delta()),
-                self._event(kf.t, "keyframe", "keyframe_added",
-                            f"keyframe {rep.kf_id} added ({kf.reason}): {rep.n_found} points re-found, {rep.n_new} new; "
-                            f"map {len(m.keyframes)} keyframes, {len(m.points)} points")]
+                event(self.name, kf.t, "keyframe_added",
+                      f"keyframe {rep.kf_id} added ({kf.reason}): {rep.n_found} points re-found, {rep.n_new} new; "
+                      f"map {len(m.keyframes)} keyframes, {len(m.points)} points", kind="keyframe")]
 
     def _nearest_state(self, t: float, states) -> State | None:
         best = min(states, key=lambda s: abs(s.t - t), default=None)

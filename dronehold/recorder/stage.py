@@ -77,8 +77,8 @@ class RecorderStage(Stage):
             endpoint = truth_endpoint(settings)
         except ConfigError as exc:     # recording goes on without truth
             log.error("recorder: %s — recording without ground truth", exc)
-            self._pending.append(m.Event(source=self.name, kind="error", name="recorder_no_truth",
-                                         text=str(exc), severity="warning"))
+            self._pending.append(m.event(self.name, 0.0, "recorder_no_truth", str(exc), kind="error",
+                                         severity="warning"))
             endpoint = ""
         if endpoint:
             self.side_inputs = {endpoint: (m.Truth,)}
@@ -90,8 +90,7 @@ class RecorderStage(Stage):
     def _fail(self, why: str) -> None:
         self.error = why
         log.error("recorder: %s — recording stopped, flight control unaffected", why)
-        self._pending.append(m.Event(source=self.name, kind="error", name="recorder_failed",
-                                     text=why, severity="warning"))
+        self._pending.append(m.event(self.name, 0.0, "recorder_failed", why, kind="error", severity="warning"))
         if self.writer is not None:
             try:
                 self.writer.close()

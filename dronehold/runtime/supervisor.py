@@ -41,7 +41,7 @@ import zmq
 from dronehold.api.server import bind, secure_server, stop_authenticator
 from dronehold.config import Settings
 from dronehold.errors import ConfigError, DroneholdError, MessageError
-from dronehold.messages import Event, Heartbeat, Navdata, OperatorRequest
+from dronehold.messages import Heartbeat, Navdata, OperatorRequest, event
 from dronehold.runtime import bus as busmod
 from dronehold.runtime import paths
 from dronehold.runtime.notify import Notifier
@@ -246,8 +246,8 @@ class Supervisor:
         """Event(kind="stage"): the controller hovers at once when a stage it
         needs goes down, without waiting for the heartbeat timeout."""
         self._hb_seq += 1
-        ev = Event(t=time.monotonic(), seq=self._hb_seq, source="supervisor", kind="stage", name=name, active=up,
-                   text=f"{name} {text}", severity="info" if up else "warning")
+        ev = event("supervisor", time.monotonic(), name, f"{name} {text}", kind="stage", active=up,
+                   severity="info" if up else "warning").replace(seq=self._hb_seq)
         try:
             self.pub.send(busmod.pack(ev), zmq.NOBLOCK)
         except zmq.ZMQError:

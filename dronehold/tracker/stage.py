@@ -45,7 +45,7 @@ from dronehold.errors import DroneholdError, MessageError
 from dronehold.frames import camera_pose_of
 from dronehold.geometry import T_world_from_cam, invert, wrap_deg
 from dronehold.mapper.twoview import TwoViewParams, views_parallax_deg
-from dronehold.messages import Event, Frame, Keyframe, MapUpdate, Message, OperatorRequest, State, VisualPose
+from dronehold.messages import Event, Frame, Keyframe, MapUpdate, Message, OperatorRequest, State, VisualPose, event
 from dronehold.stage import Stage
 from dronehold.tracker.replica import MapReplica
 from dronehold.tracker.tracker import TrackResult, Tracker
@@ -105,9 +105,6 @@ class TrackerStage(Stage):
         self._ms: deque[float] = deque(maxlen=100)
 
     # ------------------------------------------------------------------ helpers
-    def _event(self, t: float, name: str, text: str, kind: str = "info", severity: str = "info") -> Event:
-        return Event(t=t, source=self.name, kind=kind, name=name, text=text, severity=severity)
-
     def _keyframe(self, frame: Frame, reason: str, res: TrackResult | None) -> Keyframe:
         T = res.T_map_from_cam if res is not None else None
         self.counts["keyframes_sent" if reason != "init" else "init_keyframes"] += 1
@@ -141,7 +138,7 @@ class TrackerStage(Stage):
             if msg.source == "mapper" and msg.kind == "error" and msg.name == "init_failed" and self.init_phase != "idle":
                 self.init_phase = "idle"
                 self.counts["init_failures"] += 1
-                return [self._event(msg.t, "init_restart", "map initialisation failed; waiting for init_map again")]
+                return [event(self.name, msg.t, "init_restart", "map initialisation failed; waiting for init_map again")]
             return []
         raise MessageError(f"tracker: unexpected message {type(msg).__name__}")
 
@@ -182,8 +179,8 @@ class TrackerStage(Stage):
             out += self._follow_init(frame, image)
         elif self.init_phase == "waiting" and frame.t - self.init_t > INIT_TIMEOUT_S:
             self.init_phase = "idle"
-            out.append(self._event(frame.t, "init_timeout", "no map from the mapper; waiting for init_map again",
-                                   severity="warning"))
+            out.append(event(self.name, frame.t, "init_timeout", "no map from the mapper; waiting for init_map again",
+                             severity="warning"))
 
         if self.replica.n_points == 0:
             pyr = build_pyramid(image, self.settings.tracker.levels, self.settings.tracker.fast_thresholds)
@@ -200,8 +197,8 @@ class TrackerStage(Stage):
             self.counts["relocalised"] += 1
         out.append(self._visual_pose(frame, res, res.corners_per_level))
         if res.quality != self.last_quality and (res.quality == "lost" or self.last_quality == "lost"):
-            out.append(self._event(frame.t, "tracking_lost" if res.quality == "lost" else "tracking_recovered",
-                                   f"visual tracking {res.quality} ({res.n_found}/{res.n_searched} points)"))
+            out.append(event(self.name, frame.t, "tracking_lost" if res.quality == "lost" else "tracking_recovered",
+                             f"visual tracking {res.quality} ({res.n_found}/{res.n_searched} points)"))
         self.last_quality = res.quality
         out += self._keyframe_rules(frame, res)
         return out
@@ -314,8 +311,8 @@ class TrackerStage(Stage):
         elif n_tracks < INIT_MIN_TRACKS and not self.init_second_requested:
             # the first view is gone (covered, turned away): the operator has to press init again
             self.init_phase = "idle"
-            out.append(self._event(frame.t, "init_lost", f"lost the first init keyframe's corners ({n_tracks} left); "
-                                   "press init again", severity="warning"))
+            out.append(event(self.name, frame.t, "init_lost", f"lost the first init keyframe's corners ({n_tracks} left); "
+                             "press init again", severity="warning"))
         return out
 
     # ------------------------------------------------------------------ keyframes
@@ -326,7 +323,7 @@ class TrackerStage(Stage):
         if self.user_keyframe_requested:
             self.user_keyframe_requested = False
             if res.quality == "lost" or res.T_map_from_cam is None:
-                return [self._event(frame.t, "keyframe_refused", "keyframe refused: tracking is lost", severity="warning")]
+                return [event(self.name, frame.t, "keyframe_refused", "keyframe refused: tracking is lost", severity="warning")]
             return [self._send_keyframe(frame, "user", res)]
         if not ms.auto_keyframes or res.quality != "good" or res.T_map_from_cam is None:
             return []
