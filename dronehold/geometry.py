@@ -18,6 +18,8 @@ import math
 
 import numpy as np
 
+from dronehold.errors import MessageError
+
 # camera axes expressed in the body frame: cam x = body +x (right), cam y = body -z
 # (down), cam z = body +y (forward)
 R_BODY_FROM_CAM = np.array([[1.0, 0.0, 0.0],
@@ -87,6 +89,25 @@ def invert(T: np.ndarray) -> np.ndarray:
     out[:3, :3] = R.T
     out[:3, 3] = -R.T @ t
     return out
+
+
+def pose16(T: np.ndarray) -> list[float]:
+    """A 4x4 pose as the 16 row-major floats a message carries."""
+    return [float(v) for v in np.asarray(T, float).reshape(16)]
+
+
+def pose_from16(v, what: str) -> np.ndarray:
+    """16 row-major numbers from a message -> a 4x4 rigid transform; a MessageError
+    naming `what` for anything else."""
+    if not isinstance(v, (list, tuple)) or len(v) != 16:
+        raise MessageError(f"{what} needs 16 numbers (row-major 4x4)")
+    try:
+        T = np.asarray(v, float).reshape(4, 4)
+    except (TypeError, ValueError):
+        raise MessageError(f"{what} holds non-numbers") from None
+    if not np.all(np.isfinite(T)) or abs(np.linalg.det(T[:3, :3]) - 1.0) > 1e-2:
+        raise MessageError(f"{what} is not a rigid transform")
+    return T
 
 
 def hat(w: np.ndarray) -> np.ndarray:

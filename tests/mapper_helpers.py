@@ -1,6 +1,6 @@
 """Helpers shared by the mapper tests (the room renderer is the `room_renderer` fixture in conftest.py)."""
 
-from dronehold.mapper.stage import pose16
+from dronehold.geometry import pose16
 from dronehold.messages import Keyframe
 
 

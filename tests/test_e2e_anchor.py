@@ -10,8 +10,8 @@ import pytest
 from dronehold.camera import Camera
 from dronehold.config import Settings
 from dronehold.frames import WorldFromMap
-from dronehold.geometry import T_world_from_cam
-from dronehold.mapper.stage import STATE_HISTORY_S, MapperStage, pose16
+from dronehold.geometry import T_world_from_cam, pose16
+from dronehold.mapper.stage import STATE_HISTORY_S, MapperStage
 from dronehold.mapper.synthetic import hover_pose
 from dronehold.messages import Keyframe, MapUpdate, Navdata, State, VisualPose
 from dronehold.ekf.stage import EkfStage

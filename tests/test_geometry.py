@@ -1,10 +1,12 @@
 import math
 
 import numpy as np
+import pytest
 
 from dronehold import geometry as g
 from dronehold.camera import Camera
 from dronehold.config import CameraSettings
+from dronehold.errors import MessageError
 from dronehold.frames import WorldFromMap
 
 
@@ -71,3 +73,14 @@ def test_calibration_file_round_trip(tmp_path):
     p.write_text("[camera]\nwidth = 640\n")
     with pytest.raises(ConfigError, match="camera.height"):
         load_calibration(p)
+
+
+def test_pose16_round_trip_and_refusals():
+    T = g.T_world_from_cam(np.array([0.3, -1.0, 1.2]), 0.1, -0.2, 0.7, 0.2)
+    v = g.pose16(T)
+    assert len(v) == 16 and all(type(x) is float for x in v)
+    np.testing.assert_array_equal(g.pose_from16(v, "pose"), T)
+    for bad, word in (([1.0] * 15, "16 numbers"), (["a"] * 16, "non-numbers"),
+                      (g.pose16(2.0 * T), "rigid"), ([float("nan")] * 16, "rigid")):
+        with pytest.raises(MessageError, match=word):
+            g.pose_from16(bad, "pose")

@@ -8,8 +8,9 @@ import pytest
 
 from dronehold.camera import Camera
 from dronehold.config import Settings
+from dronehold.geometry import pose16
 from dronehold.mapper.align import path_length, umeyama_sim3
-from dronehold.mapper.stage import MapperStage, pose16
+from dronehold.mapper.stage import MapperStage
 from dronehold.mapper.synthetic import room_flight
 from dronehold.messages import Keyframe, MapUpdate
 

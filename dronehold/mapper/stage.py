@@ -46,6 +46,7 @@ from dronehold.camera import Camera, camera_from_settings_or_file
 from dronehold.config import Settings, resolve_path
 from dronehold.errors import DroneholdError
 from dronehold.frames import WorldFromMap, camera_pose_of
+from dronehold.geometry import pose16, pose_from16
 from dronehold.mapper.mapfile import load_map, save_map
 from dronehold.mapper.mapper import Delta, MapMaker
 from dronehold.mapper.twoview import InitError
@@ -59,19 +60,6 @@ INIT_REQUEST_GRACE_S = 1.0
 EKF_BASELINE_RANGE = (0.5, 4.0)  # the EKF's init baseline is used within this x the assumed one
 # tracker events after which a held first init keyframe is stale
 TRACKER_INIT_ABANDONED = ("init_lost", "init_timeout")
-
-
-def pose16(T: np.ndarray) -> list[float]:
-    return [float(v) for v in np.asarray(T, float).reshape(16)]
-
-
-def pose_from16(v: list[float]) -> np.ndarray:
-    if len(v) != 16:
-        raise DroneholdError(f"a pose needs 16 numbers, got {len(v)}")
-    T = np.asarray(v, float).reshape(4, 4)
-    if not np.all(np.isfinite(T)):
-        raise DroneholdError("pose contains non-finite numbers")
-    return T
 
 
 class MapperStage(Stage):
@@ -204,7 +192,7 @@ class MapperStage(Stage):
         if not self.maker.initialised:
             self.counts["keyframes_rejected"] += 1
             return [event(self.name, kf.t, "keyframe_ignored", "keyframe ignored: no map yet (initialise first)", severity="warning")]
-        T = pose_from16(kf.T_map_from_cam)
+        T = pose_from16(kf.T_map_from_cam, "keyframe.T_map_from_cam")
         wanted, why = self.maker.keyframe_wanted(T, kf.t, kf.reason)
         if not wanted:
             self.counts["keyframes_rejected"] += 1

@@ -24,7 +24,7 @@ import numpy as np
 
 from dronehold.errors import MessageError
 from dronehold.frames import WorldFromMap
-from dronehold.geometry import invert
+from dronehold.geometry import invert, pose_from16
 from dronehold.messages import MapUpdate
 from dronehold.vision.patch import patch_plane_steps
 from dronehold.vision.pyramid import Pyramid, build_pyramid
@@ -48,18 +48,6 @@ class KeyframeRecord:
     @property
     def axis(self) -> np.ndarray:
         return self.T_map_from_cam[:3, 2]
-
-
-def _pose16(v, what: str) -> np.ndarray:
-    if not isinstance(v, (list, tuple)) or len(v) != 16:
-        raise MessageError(f"map_update: {what} needs 16 numbers (row-major 4x4)")
-    try:
-        T = np.asarray(v, float).reshape(4, 4)
-    except (TypeError, ValueError):
-        raise MessageError(f"map_update: {what} holds non-numbers") from None
-    if not np.all(np.isfinite(T)) or abs(np.linalg.det(T[:3, :3]) - 1.0) > 1e-2:
-        raise MessageError(f"map_update: {what} is not a rigid transform")
-    return T
 
 
 class MapReplica:
@@ -132,7 +120,7 @@ class MapReplica:
                 kid, w, h, img = int(rec["id"]), int(rec["width"]), int(rec["height"]), rec["image"]
             except (KeyError, TypeError, ValueError):
                 raise MessageError("map_update: a keyframe record needs id, T_map_from_cam, width, height, image") from None
-            T = _pose16(rec.get("T_map_from_cam"), f"keyframe {kid} T_map_from_cam")
+            T = pose_from16(rec.get("T_map_from_cam"), f"map_update: keyframe {kid} T_map_from_cam")
             if not isinstance(img, (bytes, bytearray)) or w <= 0 or h <= 0 or len(img) != w * h:
                 raise MessageError(f"map_update: keyframe {kid} image is not {w}x{h} gray bytes")
             new_kfs.append((kid, T, np.frombuffer(bytes(img), np.uint8).reshape(h, w)))
@@ -140,7 +128,7 @@ class MapReplica:
         for rec in update.keyframe_poses:
             if not isinstance(rec, dict) or "id" not in rec:
                 raise MessageError("map_update: keyframe_poses entries need id and T_map_from_cam")
-            poses.append((int(rec["id"]), _pose16(rec.get("T_map_from_cam"), f"keyframe {rec['id']} pose")))
+            poses.append((int(rec["id"]), pose_from16(rec.get("T_map_from_cam"), f"map_update: keyframe {rec['id']} pose")))
         xyz = np.asarray(update.point_xyz, float).reshape(-1, 3)
         uv = np.asarray(update.point_uv, float).reshape(-1, 2)
         lv = np.asarray(update.point_level, np.int64)

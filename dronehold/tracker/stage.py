@@ -43,7 +43,7 @@ from dronehold.camera import Camera, camera_from_settings_or_file
 from dronehold.config import Settings
 from dronehold.errors import DroneholdError, MessageError
 from dronehold.frames import camera_pose_of
-from dronehold.geometry import T_world_from_cam, invert, wrap_deg
+from dronehold.geometry import T_world_from_cam, invert, pose16, wrap_deg
 from dronehold.mapper.twoview import TwoViewParams, views_parallax_deg
 from dronehold.messages import Event, Frame, Keyframe, MapUpdate, Message, OperatorRequest, State, VisualPose, event
 from dronehold.stage import Stage
@@ -62,10 +62,6 @@ INIT_MIN_TRACKS = 30            # fewer KLT tracks than this: the init keyframe 
 INIT_TIMEOUT_S = 10.0           # waiting longer than this for the mapper's first map: start over
 PENDING_KEYFRAME_S = 3.0        # a sent keyframe counts as "in the map" for the distance rule this long
 MAX_POINTS_2D = 400             # matched points sent per VisualPose (for the operator's overlay)
-
-
-def _pose16(T: np.ndarray) -> list[float]:
-    return [float(v) for v in np.asarray(T, float).reshape(16)]
 
 
 class TrackerStage(Stage):
@@ -110,7 +106,7 @@ class TrackerStage(Stage):
         self.counts["keyframes_sent" if reason != "init" else "init_keyframes"] += 1
         return Keyframe(t=frame.t, frame_number=frame.frame_number, reason=reason,
                         width=frame.width, height=frame.height, image=frame.image,
-                        T_map_from_cam=_pose16(T) if T is not None else [],
+                        T_map_from_cam=pose16(T) if T is not None else [],
                         quality=res.quality if res is not None else "lost")
 
     # ------------------------------------------------------------------ handle
@@ -209,7 +205,7 @@ class TrackerStage(Stage):
         return VisualPose(
             t=frame.t, frame_number=frame.frame_number, t_arrival=frame.t_arrival,
             quality=res.quality if res is not None else "lost",
-            T_map_from_cam=_pose16(res.T_map_from_cam) if ok else [],
+            T_map_from_cam=pose16(res.T_map_from_cam) if ok else [],
             covariance=[float(v) for v in res.covariance.reshape(36)] if ok else [],
             n_found=res.n_found if res is not None else 0, n_searched=res.n_searched if res is not None else 0,
             map_id=self.replica.map_id, map_points=self.replica.n_points, keyframes=len(self.replica.keyframes),
