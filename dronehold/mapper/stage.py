@@ -37,7 +37,6 @@ as a reset on the first tick) and the map is saved on `close()`.
 from __future__ import annotations
 
 import math
-from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +51,7 @@ from dronehold.mapper.mapper import Delta, MapMaker
 from dronehold.mapper.twoview import InitError
 from dronehold.messages import Event, Keyframe, MapUpdate, Message, OperatorRequest, State, event
 from dronehold.stage import Stage
+from dronehold.state_history import StateHistory
 from dronehold.vision.pyramid import as_gray_image
 
 STATE_HISTORY_S = 5.0           # how much EKF history to keep for anchoring
@@ -71,9 +71,9 @@ class MapperStage(Stage):
         super().__init__(settings)
         self.camera = camera or camera_from_settings_or_file(settings)
         self.maker = MapMaker(self.camera, settings)
-        self.states: deque[State] = deque()
+        self.states = StateHistory(STATE_HISTORY_S)
         self.pending_init: Keyframe | None = None
-        self.init_states: list[State] = []   # States within STATE_MATCH_S of the held init keyframe
+        self.init_states = StateHistory(math.inf)   # States within STATE_MATCH_S of the held init keyframe
         self.world_from_map: WorldFromMap | None = WorldFromMap()
         self.map_created_t = -math.inf
         self.version = 0
@@ -122,11 +122,9 @@ class MapperStage(Stage):
     # ------------------------------------------------------------------ handle
     def handle(self, msg: Message) -> list[Message]:
         if isinstance(msg, State):
-            self.states.append(msg)
-            while self.states and self.states[0].t < msg.t - STATE_HISTORY_S:
-                self.states.popleft()
+            self.states.add(msg)
             if self.pending_init is not None and abs(msg.t - self.pending_init.t) <= STATE_MATCH_S:
-                self.init_states.append(msg)     # late or out-of-order States around keyframe 1
+                self.init_states.add(msg)        # States around keyframe 1 that came after it
             return []
         if isinstance(msg, OperatorRequest):
             if msg.action == "init_map" and self.maker.initialised and msg.t - self.map_created_t > INIT_REQUEST_GRACE_S:
@@ -140,7 +138,7 @@ class MapperStage(Stage):
             # the tracker abandoned an initialisation: its next init keyframe is a first one
             if msg.source == "tracker" and msg.name in TRACKER_INIT_ABANDONED and self.pending_init is not None:
                 self.pending_init = None
-                self.init_states = []
+                self.init_states.clear()
             return []
         return []
 
@@ -162,7 +160,7 @@ class MapperStage(Stage):
                     self.maker.reset()
                     out.append(event(self.name, kf.t, "map_reset", "map dropped for re-initialisation"))
                 self.pending_init = kf
-                self.init_states = [s for s in self.states if abs(s.t - kf.t) <= STATE_MATCH_S]
+                self.init_states = StateHistory(math.inf, self.states.between(kf.t - STATE_MATCH_S, kf.t + STATE_MATCH_S))
                 out.append(event(self.name, kf.t, "init_keyframe", "first init keyframe taken: move the camera "
                                  f"~{self.settings.mapper.init_baseline_m * 100:.0f} cm sideways and take the second"))
                 return out
@@ -176,7 +174,7 @@ class MapperStage(Stage):
                 self.counts["init_failures"] += 1
                 return [event(self.name, kf.t, "init_failed", f"map initialisation failed: {exc}", kind="error", severity="warning")]
             self.world_from_map = self._anchor(first.t)
-            self.init_states = []
+            self.init_states.clear()
             self.map_created_t = kf.t
             self.last_ba_rms_px = rep.ba.final_rms_px
             out = [self._update(kf.t, self.maker.take_delta())]
@@ -210,14 +208,11 @@ class MapperStage(Stage):
                       f"keyframe {rep.kf_id} added ({kf.reason}): {rep.n_found} points re-found, {rep.n_new} new; "
                       f"map {len(m.keyframes)} keyframes, {len(m.points)} points", kind="keyframe")]
 
-    def _nearest_state(self, t: float, states) -> State | None:
-        best = min(states, key=lambda s: abs(s.t - t), default=None)
-        return best if best is not None and abs(best.t - t) <= STATE_MATCH_S else None
-
     def _ekf_camera_poses(self, t1: float, t2: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The EKF's camera poses (T_world_from_cam) at the two init keyframes, or None."""
-        a = self._nearest_state(t1, [*self.init_states, *self.states])
-        b = self._nearest_state(t2, self.states)
+        # every State near keyframe 1 is in init_states (kept from the history when it came, added after)
+        a = self.init_states.nearest(t1, STATE_MATCH_S)
+        b = self.states.nearest(t2, STATE_MATCH_S)
         if a is None or b is None or a is b:
             return None
         offset = self.settings.camera.offset_m
@@ -239,10 +234,9 @@ class MapperStage(Stage):
     def _anchor(self, t: float) -> WorldFromMap | None:
         """The EKF's camera pose at time t as the map's world anchor: identity when no
         State was ever seen (offline), None when none is within STATE_MATCH_S of t."""
-        candidates = [*self.init_states, *self.states]
-        if not candidates:
+        if not self.init_states and not self.states:
             return WorldFromMap()
-        best = self._nearest_state(t, candidates)
+        best = self.init_states.nearest(t, STATE_MATCH_S)
         if best is None:
             return None
         T = camera_pose_of(best, self.settings.camera.offset_m)

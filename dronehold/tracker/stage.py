@@ -32,7 +32,6 @@ The stage never waits for the mapper.
 
 from __future__ import annotations
 
-import bisect
 import math
 from collections import deque
 
@@ -47,6 +46,7 @@ from dronehold.geometry import T_world_from_cam, invert, pose16, wrap_deg
 from dronehold.mapper.twoview import TwoViewParams, views_parallax_deg
 from dronehold.messages import Event, Frame, Keyframe, MapUpdate, Message, OperatorRequest, State, VisualPose, event
 from dronehold.stage import Stage
+from dronehold.state_history import StateHistory
 from dronehold.tracker.replica import MapReplica
 from dronehold.tracker.tracker import TrackResult, Tracker
 from dronehold.vision.pyramid import as_gray_image, build_pyramid
@@ -76,7 +76,7 @@ class TrackerStage(Stage):
         ts = settings.tracker
         self.replica = MapReplica(self.camera, ts.levels, ts.fast_thresholds)
         self.tracker = Tracker(self.camera, self.replica, ts)
-        self.states: deque[State] = deque()
+        self.states = StateHistory(STATE_HISTORY_S)
         # initialisation: "idle" (no init running), "following" (first init keyframe sent,
         # KLT running), "waiting" (second sent, waiting for the map)
         self.init_phase = "idle"
@@ -114,11 +114,7 @@ class TrackerStage(Stage):
         if isinstance(msg, Frame):
             return self._frame(msg)
         if isinstance(msg, State):
-            if self.states and msg.t < self.states[-1].t:
-                self.states.clear()            # time went back (EKF or replay restarted): keep the history ordered
-            self.states.append(msg)
-            while self.states and self.states[0].t < msg.t - STATE_HISTORY_S:
-                self.states.popleft()
+            self.states.add(msg)
             return []
         if isinstance(msg, MapUpdate):
             self.replica.apply(msg)       # MessageError on a malformed update (nothing changed)
@@ -216,16 +212,10 @@ class TrackerStage(Stage):
     def _ekf_prior(self, t: float) -> np.ndarray | None:
         """The EKF's camera pose at time t in the map frame (T_cam_from_map), or None."""
         anchor = self.replica.world_from_map
-        if anchor is None or not self.states:
+        pair = self.states.around(t) if anchor is not None else None
+        if pair is None:
             return None
-        states = self.states               # time-ordered (appended as they come, old ones dropped)
-        after = bisect.bisect_left(states, t, key=lambda s: s.t)     # first state at or after t
-        if after == len(states):
-            a = b = states[-1]
-        elif after == 0:
-            a = b = states[0]
-        else:
-            a, b = states[after - 1], states[after]
+        a, b = pair
         if min(abs(a.t - t), abs(b.t - t)) > STATE_MATCH_S:
             return None
         if a is b:
@@ -250,11 +240,8 @@ class TrackerStage(Stage):
     def _ekf_camera_rotation(self, t: float) -> np.ndarray | None:
         """R_world_from_cam by the EKF's attitude nearest t (no map needed: attitude comes from
         the IMU), or None. The init gate's two-view prior, like the mapper's."""
-        if not self.states:
-            return None
-        i = bisect.bisect_left(self.states, t, key=lambda s: s.t)
-        near = min((self.states[j] for j in (i - 1, i) if 0 <= j < len(self.states)), key=lambda s: abs(s.t - t))
-        if abs(near.t - t) > STATE_MATCH_S:
+        near = self.states.nearest(t, STATE_MATCH_S)
+        if near is None:
             return None
         return camera_pose_of(near, self.settings.camera.offset_m)[:3, :3]
 
