@@ -125,6 +125,8 @@ class Tracker:
         self._rows_et = np.zeros(0, np.float32)
         self._rows_t = np.zeros((0, PATCH_SIZE * PATCH_SIZE), np.float32)   # W[:, 2] kept contiguous (gathered per pair)
         self._pair_buf: tuple[np.ndarray, np.ndarray] | None = None      # reused gather buffers of `_search`
+        # the corner table of the frame being tracked: every search of one frame uses the same one
+        self._corners: tuple[Pyramid, _CornerTable] | None = None
 
     # ------------------------------------------------------------------ public
     def reset(self) -> None:
@@ -436,7 +438,7 @@ class Tracker:
         self._templates(slots, M, level)
         energy = self._rows_et[slots]
         max_ssd = self.s.max_ssd_per_pixel * PATCH_SIZE * PATCH_SIZE
-        table = _corner_table(pyr)
+        table = self._corner_table_of(pyr)
         # points grouped by level (stable), so the output keeps the per-level order
         pts = np.flatnonzero(energy >= MIN_TEMPLATE_ENERGY)
         pts = pts[np.argsort(level[pts], kind="stable")]
@@ -479,6 +481,11 @@ class Tracker:
         ok &= fin < max_ssd
         return s_sel[ok], from_level(pos[ok].astype(float), lv[ok]), lv[ok], uv0[sel[ok]]
 
+    def _corner_table_of(self, pyr: Pyramid) -> _CornerTable:
+        if self._corners is None or self._corners[0] is not pyr:
+            self._corners = (pyr, _corner_table(pyr))
+        return self._corners[1]
+
     def _pair_buffers(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         buf = self._pair_buf
         if buf is None or len(buf[0]) < n:
@@ -495,7 +502,7 @@ def _no_matches():
 
 @dataclass
 class _CornerTable:
-    """Every level's FAST corners in one table (made once per pyramid)."""
+    """Every level's FAST corners in one table (made once per pyramid: `Tracker._corner_table_of`)."""
     xy: np.ndarray          # (K, 2) float32 corner pixels in their own level
     level: np.ndarray       # (K,) level of each corner
     raw: np.ndarray         # (K, S*S) float32 patches at the corners
@@ -505,18 +512,14 @@ class _CornerTable:
 
 
 def _corner_table(pyr: Pyramid) -> _CornerTable:
-    table = pyr.__dict__.get("_corner_table")
-    if table is None:
-        raw = np.concatenate([extract_patches(lvl.image, lvl.corners) for lvl in pyr.levels])
-        total = raw.sum(axis=1)
-        table = _CornerTable(
-            xy=np.concatenate([lvl.corners for lvl in pyr.levels]).astype(np.float32).reshape(-1, 2),
-            level=np.concatenate([np.full(len(lvl.corners), L, np.int64) for L, lvl in enumerate(pyr.levels)]),
-            raw=raw, energy=np.einsum("ij,ij->i", raw, raw) - total * total / raw.shape[1],
-            width=np.array([lvl.image.shape[1] for lvl in pyr.levels]),
-            height=np.array([lvl.image.shape[0] for lvl in pyr.levels]))
-        pyr.__dict__["_corner_table"] = table
-    return table
+    raw = np.concatenate([extract_patches(lvl.image, lvl.corners) for lvl in pyr.levels])
+    total = raw.sum(axis=1)
+    return _CornerTable(
+        xy=np.concatenate([lvl.corners for lvl in pyr.levels]).astype(np.float32).reshape(-1, 2),
+        level=np.concatenate([np.full(len(lvl.corners), L, np.int64) for L, lvl in enumerate(pyr.levels)]),
+        raw=raw, energy=np.einsum("ij,ij->i", raw, raw) - total * total / raw.shape[1],
+        width=np.array([lvl.image.shape[1] for lvl in pyr.levels]),
+        height=np.array([lvl.image.shape[0] for lvl in pyr.levels]))
 
 
 def _pairs_within(pred: np.ndarray, pred_level: np.ndarray, table: _CornerTable, radius_L: np.ndarray):
