@@ -8,8 +8,8 @@ dronehold touches filterpy, so the library could be swapped here alone.
 
 filterpy's EKF predicts x = F x linearly; `_FlightEkf.predict_x` replaces that
 with the non-linear f, and `predict` then does P = F P F^T + Q. Update is
-filterpy's Joseph form with K = P H^T S^-1, S = H P H^T + R, and a residual that
-wraps the yaw row:
+filterpy's Joseph form (`_FlightEkf.update_with`: S inverted by numpy) with
+K = P H^T S^-1, S = H P H^T + R, and a residual that wraps the yaw row:
 
     y = z - h(x)  (yaw row wrapped to [-180, 180))
     x = x + K y,  P = (I - K H) P (I - K H)^T + K R K^T
@@ -18,23 +18,11 @@ wraps the yaw row:
 from __future__ import annotations
 
 import numpy as np
-import filterpy.kalman.EKF as _filterpy_ekf
 from filterpy.kalman import ExtendedKalmanFilter
 
 from dronehold.ekf.model import N_STATE, YAW, FlightModel
 from dronehold.ekf.sensors import Measurement
 from dronehold.geometry import wrap_deg
-
-
-class _NumpyInverse:
-    """filterpy's EKF inverts S with scipy.linalg.inv. scipy's own threaded OpenBLAS
-    stalls on a busy 2-core machine (6x6 inverse: median 8 us, p90 36 ms measured
-    at load 15), numpy's does not (4 us, p90 4.5 us). S is at most 6x6; its
-    inverse goes through numpy instead (filterpy uses linalg only for this)."""
-    inv = staticmethod(np.linalg.inv)
-
-
-_filterpy_ekf.linalg = _NumpyInverse
 
 
 class _FlightEkf(ExtendedKalmanFilter):
@@ -43,6 +31,22 @@ class _FlightEkf(ExtendedKalmanFilter):
     def predict_x(self, u=0):  # noqa: D401 - filterpy's hook
         # u carries the already computed x+ (the Jacobian had to be evaluated at x)
         self.x = u
+
+    def update_with(self, z: np.ndarray, H: np.ndarray, hx: np.ndarray, R: np.ndarray, residual) -> None:
+        """filterpy's `update` (the same products in the same order) but S inverted by
+        numpy: filterpy's calls scipy.linalg.inv, whose threaded OpenBLAS stalls on a busy
+        2-core machine (6x6 inverse: median 8 us, p90 36 ms measured at load 15), numpy's
+        does not (4 us, p90 4.5 us). Takes H and h(x) as arrays, not filterpy's callables;
+        z, x_post and P_post (copies nothing here reads) are not kept."""
+        PHT = np.dot(self.P, H.T)
+        self.S = np.dot(H, PHT) + R
+        self.SI = np.linalg.inv(self.S)
+        self.K = PHT.dot(self.SI)
+        self.y = residual(z, hx)
+        self.x = self.x + np.dot(self.K, self.y)
+        I_KH = self._I - np.dot(self.K, H)
+        self.P = np.dot(I_KH, self.P).dot(I_KH.T) + np.dot(self.K, R).dot(self.K.T)
+        self._log_likelihood = self._likelihood = self._mahalanobis = None   # filterpy's lazy figures: stale now
 
 
 class Ekf:
@@ -115,7 +119,7 @@ class Ekf:
                 y[yaw_row, 0] = wrap_deg(y[yaw_row, 0])
             return y
 
-        self._kf.update(m.z.reshape(k, 1), lambda _x: H, lambda _x: hx, R=m.R, residual=residual)
+        self._kf.update_with(m.z.reshape(k, 1), H, hx, m.R, residual)
         x = self._kf.x
         x[YAW, 0] = wrap_deg(x[YAW, 0])
         # keep P exactly symmetric: round-off would otherwise accumulate over replays
