@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings as hsettings, strategies as st
 
+from dronehold.config import Settings
 from dronehold.ekf import scenario as sc
 from dronehold.ekf.delay import DelayedFusion, NavEntry, NoiseModel, VisionEntry
 from dronehold.ekf.model import FlightModel
@@ -158,7 +159,8 @@ def test_relocalisation_into_a_shifted_map_reanchors():
 
 
 def _fusion():
-    return DelayedFusion(FlightModel(), NoiseModel(), 0.01, 1.0)
+    e = Settings().ekf
+    return DelayedFusion(FlightModel.from_settings(e), NoiseModel.from_settings(e), 0.01, 1.0)
 
 
 @hsettings(max_examples=40, deadline=None)
@@ -181,7 +183,7 @@ def test_covariance_stays_symmetric_positive_definite(seq):
         assert np.allclose(P, P.T, atol=1e-9)
         assert np.linalg.eigvalsh(P).min() > 0
         assert -180.0 <= f.ekf.x[8] < 180.0
-    xp, Pp = f.predict_ahead(0.1)
+    xp, Pp = f.predict_ahead(0.1, 0.025)
     assert np.linalg.eigvalsh(0.5 * (Pp + Pp.T)).min() > 0 and math.isfinite(xp[0])
 
 

@@ -28,7 +28,7 @@ def test_ml_scale_under_noise_is_close():
 
 def test_outlier_pairs_are_rejected():
     rng = np.random.default_rng(2)
-    est = ScaleEstimator(prior_sigma=10.0)
+    est = ScaleEstimator(window_s=2.0, sigma_p=0.05, sigma_m=0.1, z_weight=3.0, min_motion_m=0.1, prior_sigma=10.0)
     for i in range(30):
         d = rng.normal(size=3) * 0.5
         if i % 6 == 5:
@@ -40,7 +40,8 @@ def test_outlier_pairs_are_rejected():
 
 
 def test_window_pairs_and_reset():
-    est = ScaleEstimator(window_s=1.0, average=1, prior_sigma=10.0)
+    est = ScaleEstimator(window_s=1.0, sigma_p=0.05, sigma_m=0.1, z_weight=3.0, min_motion_m=0.1, prior_sigma=10.0,
+                         average=1)
     changed = [est.add(t, np.array([0, 0, t]), np.array([0, 0, 1.5 * t])) for t in np.arange(0.0, 5.01, 0.1)]
     assert sum(changed) >= 4
     assert est.estimate.scale == pytest.approx(1.5, rel=1e-4)   # (the weak prior pulls a hair)

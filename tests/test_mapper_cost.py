@@ -216,7 +216,7 @@ def test_vectorised_cull_drops_exactly_the_bad_points():
     rng = np.random.default_rng(4)
     img = rng.integers(0, 256, (CAM.height, CAM.width)).astype(np.uint8)
     maker = MapMaker(CAM, SETTINGS)
-    m = maker.map = Map(CAM)
+    m = maker.map = Map(CAM, 1, SETTINGS.tracker.levels, SETTINGS.tracker.fast_thresholds)
     k1 = m.add_keyframe(img, np.eye(4)).id
     T_side = np.eye(4)
     T_side[0, 3] = -0.1

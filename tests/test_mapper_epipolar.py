@@ -30,7 +30,7 @@ def _two_keyframes():
     tex = _texture()
     ref_img = np.ascontiguousarray(tex[:, 20:20 + 640])
     new_img = np.ascontiguousarray(tex[:, 20 + int(SHIFT_PX):20 + int(SHIFT_PX) + 640])
-    m = Map(CAM, levels=4, fast_thresholds=(10, 15, 15, 10))
+    m = Map(CAM, 1, levels=4, fast_thresholds=(10, 15, 15, 10))
     ref = m.add_keyframe(ref_img, np.eye(4))
     T_new = np.eye(4)
     T_new[0, 3] = BASELINE_M

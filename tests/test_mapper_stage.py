@@ -20,6 +20,7 @@ from mapper_helpers import keyframe_message
 REPO = Path(__file__).resolve().parent.parent
 SETTINGS = Settings()
 CAM = Camera.from_settings(SETTINGS.camera)
+LEVELS = (SETTINGS.tracker.levels, SETTINGS.tracker.fast_thresholds)
 
 
 def _of(out, cls):
@@ -166,13 +167,13 @@ def test_map_file_errors(tmp_path):
     from dronehold.mapper.mapfile import load_map
 
     with pytest.raises(DroneholdError, match="not found"):
-        load_map(tmp_path / "none.npz", CAM)
+        load_map(tmp_path / "none.npz", CAM, *LEVELS)
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     with pytest.raises(DroneholdError, match="not a dronehold map"):
-        load_map(tmp_path / "bad.npz", CAM)
+        load_map(tmp_path / "bad.npz", CAM, *LEVELS)
     np.savez(tmp_path / "partial.npz", format_version=np.array(1), map_id=np.array(1), camera_size=np.array([640, 360]))
     with pytest.raises(DroneholdError, match="lacks"):
-        load_map(tmp_path / "partial.npz", CAM)
+        load_map(tmp_path / "partial.npz", CAM, *LEVELS)
     np.savez(tmp_path / "size.npz", format_version=np.array(1), map_id=np.array(1), camera_size=np.array([320, 240]))
     with pytest.raises(DroneholdError, match="320x240"):
-        load_map(tmp_path / "size.npz", CAM)
+        load_map(tmp_path / "size.npz", CAM, *LEVELS)

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from dronehold.camera import Camera
+from dronehold.config import TrackerSettings
 from dronehold.errors import MessageError
 from dronehold.frames import WorldFromMap
 from dronehold.geometry import rot_y
@@ -11,6 +12,7 @@ from dronehold.messages import MapUpdate
 from dronehold.tracker.replica import MapReplica
 
 CAM = Camera(640, 360, 500.0, 500.0, 320.0, 180.0)
+TRACKER = TrackerSettings()
 
 
 def kf_record(kid, T, seed=0):
@@ -45,7 +47,7 @@ def base_map(rng):
 
 def test_reset_deltas_and_visible_sets():
     rng = np.random.default_rng(0)
-    rep = MapReplica(CAM)
+    rep = MapReplica(CAM, TRACKER.levels, TRACKER.fast_thresholds)
     upd, T0, T1 = base_map(rng)
     rep.apply(upd)
     assert rep.map_id == 3 and len(rep.keyframes) == 2 and rep.n_points == 80
@@ -78,7 +80,7 @@ def test_reset_deltas_and_visible_sets():
 
 def test_patch_plane_steps_are_precomputed_per_point():
     rng = np.random.default_rng(1)
-    rep = MapReplica(CAM)
+    rep = MapReplica(CAM, TRACKER.levels, TRACKER.fast_thresholds)
     upd, T0, _ = base_map(rng)
     rep.apply(upd)
     s = rep.slot_of[4]
@@ -99,7 +101,7 @@ def test_patch_plane_steps_are_precomputed_per_point():
 ])
 def test_malformed_updates_raise_and_change_nothing(bad):
     rng = np.random.default_rng(2)
-    rep = MapReplica(CAM)
+    rep = MapReplica(CAM, TRACKER.levels, TRACKER.fast_thresholds)
     upd, _, _ = base_map(rng)
     rep.apply(upd)
     before = (rep.n_points, sorted(rep.keyframes), rep.version)

@@ -46,7 +46,7 @@ def errors(T_est_map_from_cam, T_true):
 
 def test_tracks_a_rendered_flight_with_small_pose_error(room):
     settings, cam, scene, renderer, update = room
-    replica = MapReplica(cam)
+    replica = MapReplica(cam, settings.tracker.levels, settings.tracker.fast_thresholds)
     replica.apply(update)
     tracker = Tracker(cam, replica, settings.tracker)
     pos_err, rot_err = [], []
@@ -105,7 +105,7 @@ def test_occlusion_is_lost_then_relocalised_within_a_second(room, cover):
 
 def test_relocaliser_turns_a_thumbnail_shift_into_the_right_rotation(room):
     settings, cam, scene, renderer, update = room
-    replica = MapReplica(cam)
+    replica = MapReplica(cam, settings.tracker.levels, settings.tracker.fast_thresholds)
     reloc = Relocaliser(cam)
     replica.thumbnail_fn = reloc.thumbnail
     replica.apply(update)
@@ -175,7 +175,7 @@ def test_adaptive_fine_radius_shrinks_in_a_hover_and_widens_again_on_a_jump(room
     settings, cam, scene, renderer, update = room
     runs = {}
     for adaptive in (True, False):
-        replica = MapReplica(cam)
+        replica = MapReplica(cam, settings.tracker.levels, settings.tracker.fast_thresholds)
         replica.apply(update)
         tracker = Tracker(cam, replica, settings.replace(tracker={"adaptive_fine_radius": adaptive}).tracker)
         pos_err, radii = [], []

@@ -43,7 +43,7 @@ def test_shi_tomasi_filter_keeps_strong_corners():
 
 def test_bad_images_raise_clear_errors():
     with pytest.raises(DroneholdError):
-        pyramid.build_pyramid(np.zeros((360, 640, 3), np.uint8))
+        pyramid.build_pyramid(np.zeros((360, 640, 3), np.uint8), 4, (10, 15, 15, 10))
     with pytest.raises(DroneholdError):
         pyramid.as_gray_image(b"\0" * 10, 640, 360)
     with pytest.raises(DroneholdError):

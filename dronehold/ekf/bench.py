@@ -106,7 +106,8 @@ def _timing() -> dict:
             fn(i)
         return (time.perf_counter() - t0) / n * 1e6
 
-    ekf = Ekf(FlightModel())
+    e = Settings().ekf
+    ekf = Ekf(FlightModel.from_settings(e))
     u = (0.1, -0.1, 0.05, 0.2)
     predict = per_call(lambda i: ekf.predict(0.005, u, True), 2000)
     nav = sensors.navdata_measurement(ekf.x, 0.1, 0.1, 1.0, 1.0, 0.0, 1.0, 0.4, 1.0, 2.0, 0.03)
@@ -114,7 +115,7 @@ def _timing() -> dict:
     vis = sensors.visual_measurement(ekf.x, np.zeros(3), 0.0, np.eye(3) * 0.03 ** 2, 3.0)
     update_vis = per_call(lambda i: ekf.update(vis), 2000)
 
-    fusion = DelayedFusion(FlightModel(), NoiseModel())
+    fusion = DelayedFusion(FlightModel.from_settings(e), NoiseModel.from_settings(e), e.predict_dt_s, e.history_s)
     t = 0.0
     for k in range(400):
         t = k * 0.005

@@ -11,7 +11,7 @@ the filter (x, P and the increment context) after every navdata packet.
   is inserted into the timeline; the filter is restored from the newest
   snapshot before it and every measurement from there on is applied again in
   time order (re-propagation), so the filter ends at "now" again.
-- `predict_ahead(horizon_s)` predicts a copy of the filter to now + horizon
+- `predict_ahead(horizon_s, max_dt)` predicts a copy of the filter to now + horizon
   with the queued commands (the controller's PredictedState).
 
 Visual poses are gated (Mahalanobis distance of the innovation) when first
@@ -39,6 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dronehold.config import EkfSettings
 from dronehold.ekf import sensors
 from dronehold.ekf.filter import Ekf
 from dronehold.ekf.model import DX, DY, N_STATE, PITCH, ROLL, X, Y, YAW, Z, FlightModel
@@ -55,22 +56,33 @@ COAST_GRACE_S = 0.25         # no fused pose for longer than this is a coast (po
 
 @dataclass
 class NoiseModel:
-    """Measurement noise and gates (the [ekf] settings)."""
-    nav_velocity_good_m_s: float = 0.1
-    nav_velocity_lost_m_s: float = 0.05
-    nav_velocity_gate_m_s: float = 1.0
-    nav_attitude_deg: float = 1.0
-    nav_yaw_deg: float = 2.0
-    nav_altitude_m: float = 0.03
-    floor_step_m: float = 0.12
-    ultrasonic_min_m: float = 0.22
-    vision_yaw_deg: float = 3.0
-    vision_gate_sigma: float = 6.0
-    reanchor_after: int = 15
-    reanchor_spread_m: float = 0.3
-    command_timeout_s: float = 0.2
-    nav_velocity_unlocked_m_s: float = 3.0   # velocity noise while the optical flow has no lock
-    flow_unverified_drift_m_s: float = 0.4   # coasting on an unverified flow: drift it may hide
+    """Measurement noise and gates: the [ekf] settings (`from_settings`), the one place they default."""
+    nav_velocity_good_m_s: float
+    nav_velocity_lost_m_s: float
+    nav_velocity_gate_m_s: float
+    nav_attitude_deg: float
+    nav_yaw_deg: float
+    nav_altitude_m: float
+    floor_step_m: float
+    ultrasonic_min_m: float
+    vision_yaw_deg: float
+    vision_gate_sigma: float
+    reanchor_after: int
+    reanchor_spread_m: float
+    command_timeout_s: float
+    nav_velocity_unlocked_m_s: float         # velocity noise while the optical flow has no lock
+    flow_unverified_drift_m_s: float         # coasting on an unverified flow: drift it may hide
+
+    @classmethod
+    def from_settings(cls, e: EkfSettings) -> "NoiseModel":
+        return cls(nav_velocity_good_m_s=e.nav_velocity_sigma_m_s, nav_velocity_lost_m_s=e.nav_velocity_lost_sigma_m_s,
+                   nav_velocity_gate_m_s=e.nav_velocity_gate_m_s, nav_attitude_deg=e.nav_attitude_sigma_deg,
+                   nav_yaw_deg=e.nav_yaw_sigma_deg, nav_altitude_m=e.nav_altitude_sigma_m, floor_step_m=e.floor_step_m,
+                   ultrasonic_min_m=e.ultrasonic_min_m, vision_yaw_deg=e.vision_yaw_sigma_deg,
+                   vision_gate_sigma=e.vision_gate_sigma, reanchor_after=e.vision_reanchor_after,
+                   reanchor_spread_m=e.vision_reanchor_spread_m, command_timeout_s=e.command_timeout_s,
+                   nav_velocity_unlocked_m_s=e.nav_velocity_unlocked_sigma_m_s,
+                   flow_unverified_drift_m_s=e.flow_unverified_drift_m_s)
 
 
 @dataclass
@@ -129,8 +141,8 @@ class FusionCounters:
 
 
 class DelayedFusion:
-    def __init__(self, model: FlightModel, noise: NoiseModel, predict_dt_s: float = 0.01,
-                 history_s: float = 1.0, initial_sigma_m: float = 0.1) -> None:
+    def __init__(self, model: FlightModel, noise: NoiseModel, predict_dt_s: float, history_s: float,
+                 initial_sigma_m: float = 0.1) -> None:
         self.ekf = Ekf(model)
         self.noise = noise
         self.predict_dt_s = predict_dt_s
@@ -202,7 +214,7 @@ class DelayedFusion:
                 return self._snaps[i][0].ravel().copy(), self._snaps[i][1].copy()
         return self.ekf.x.copy(), self.ekf.P.copy()
 
-    def predict_ahead(self, horizon_s: float, max_dt: float = 0.025) -> tuple[np.ndarray, np.ndarray]:
+    def predict_ahead(self, horizon_s: float, max_dt: float) -> tuple[np.ndarray, np.ndarray]:
         """(x, P) predicted from the filter to now + horizon_s with the queued
         commands; the filter itself is left unchanged."""
         snap, t_keep = self.ekf.snapshot(), self.t_filter

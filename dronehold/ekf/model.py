@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dronehold.config import EkfSettings
 from dronehold.geometry import wrap_deg
 
 DEG = math.pi / 180.0
@@ -51,11 +52,16 @@ _EYE3 = np.eye(3)
 
 @dataclass(frozen=True)
 class FlightModel:
-    c: tuple[float, ...] = (0.58, 17.5, 7.0, 24.0, 25.0, 90.0, 0.8, 0.6)   # c1..c8
-    accel_sigma_xy: float = 8.0        # m/s^2, white acceleration noise
-    accel_sigma_z: float = 2.0         # m/s^2
-    attitude_sigma_deg_s: float = 60.0  # roll/pitch random-walk rate
-    yaw_rate_sigma_deg_s2: float = 200.0  # yaw acceleration noise
+    """Values from the [ekf] settings (`from_settings`), the one place they default."""
+    c: tuple[float, ...]               # c1..c8
+    accel_sigma_xy: float              # m/s^2, white acceleration noise
+    accel_sigma_z: float               # m/s^2
+    attitude_sigma_deg_s: float        # roll/pitch random-walk rate
+    yaw_rate_sigma_deg_s2: float       # yaw acceleration noise
+
+    @classmethod
+    def from_settings(cls, e: EkfSettings) -> "FlightModel":
+        return cls(tuple(e.model_c), e.accel_sigma_xy, e.accel_sigma_z, e.attitude_sigma_deg_s, e.yaw_rate_sigma_deg_s2)
 
     def step(self, x: np.ndarray, u: tuple[float, float, float, float] | None, dt: float,
              flying: bool) -> tuple[np.ndarray, np.ndarray]:

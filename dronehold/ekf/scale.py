@@ -32,6 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dronehold.config import EkfSettings
+
 
 def ml_scale(p: np.ndarray, m: np.ndarray, sigma_p: float, sigma_m: float) -> float | None:
     """The closed-form estimate over pairs p (n,3) map units and m (n,3) metres;
@@ -56,9 +58,8 @@ class ScaleEstimate:
 
 
 class ScaleEstimator:
-    def __init__(self, window_s: float = 2.0, sigma_p: float = 0.05, sigma_m: float = 0.1,
-                 z_weight: float = 3.0, min_motion_m: float = 0.1, max_pairs: int = 60,
-                 initial: float = 1.0, average: int = 6, prior_sigma: float = 0.3) -> None:
+    def __init__(self, window_s: float, sigma_p: float, sigma_m: float, z_weight: float, min_motion_m: float,
+                 prior_sigma: float, max_pairs: int = 60, initial: float = 1.0, average: int = 6) -> None:
         self.window_s = window_s
         self.sigma_p = sigma_p        # visual displacement noise per pair, map units
         self.sigma_m = sigma_m        # metric displacement noise per pair, metres
@@ -121,6 +122,12 @@ class ScaleEstimator:
         weight = math.sqrt(self.window_s / (node[0] - self._start[0]))
         self._start = node
         return self.add_pair(dp, dm, weight)
+
+    @classmethod
+    def from_settings(cls, e: EkfSettings) -> "ScaleEstimator":
+        """The estimator the [ekf] settings describe (the one place its noise and window default)."""
+        return cls(e.scale_window_s, e.scale_sigma_visual, e.scale_sigma_metric_m, e.scale_z_weight,
+                   e.scale_min_motion_m, e.scale_prior_sigma)
 
     def add_pair(self, dp: np.ndarray, dm: np.ndarray, weight: float = 1.0) -> bool:
         """One pair (map units, metres). `weight` scales both (its noise stays in the

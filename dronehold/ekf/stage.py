@@ -64,22 +64,12 @@ class EkfStage(Stage):
         super().__init__(settings)
         e = settings.ekf
         self.cfg = e
-        model = FlightModel(tuple(e.model_c), e.accel_sigma_xy, e.accel_sigma_z, e.attitude_sigma_deg_s,
-                            e.yaw_rate_sigma_deg_s2)
-        noise = NoiseModel(e.nav_velocity_sigma_m_s, e.nav_velocity_lost_sigma_m_s, e.nav_velocity_gate_m_s,
-                           e.nav_attitude_sigma_deg, e.nav_yaw_sigma_deg, e.nav_altitude_sigma_m, e.floor_step_m,
-                           e.ultrasonic_min_m,
-                           e.vision_yaw_sigma_deg, e.vision_gate_sigma, e.vision_reanchor_after,
-                           e.vision_reanchor_spread_m, e.command_timeout_s, e.nav_velocity_unlocked_sigma_m_s,
-                           e.flow_unverified_drift_m_s)
-        self.fusion = DelayedFusion(model, noise, e.predict_dt_s, e.history_s)
+        self.fusion = DelayedFusion(FlightModel.from_settings(e), NoiseModel.from_settings(e), e.predict_dt_s, e.history_s)
         self.sonar = SonarCheck(e.sonar_gate_m, e.sonar_follow_m_s, e.sonar_reinit_after, e.ultrasonic_min_m,
                                 e.ultrasonic_max_m)
         # (t, map_id, T_map_from_cam, R_zz) of the newest fused pose: a new anchor is checked on it
         self._last_fused_pose: tuple[float, int, np.ndarray, float] | None = None
-        self.scale_estimator = ScaleEstimator(e.scale_window_s, e.scale_sigma_visual, e.scale_sigma_metric_m,
-                                              e.scale_z_weight, e.scale_min_motion_m,
-                                              prior_sigma=e.scale_prior_sigma)
+        self.scale_estimator = ScaleEstimator.from_settings(e)
         self.scale = 1.0                     # metres per map unit, in use
         self.scale_confidence = 0.0
         self._scale_target = 1.0             # the estimator's value; `scale` follows it rate-limited

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dronehold.camera import Camera
+from dronehold.config import TrackerSettings
 from dronehold.mapper.map import Map, MapKeyframe
 from dronehold.vision.patch import PATCH_SIZE, affine_warps, patch_plane_steps, refine_subpixel, warp_patches
 from dronehold.vision.pyramid import from_level, to_level
@@ -27,7 +28,7 @@ from dronehold.vision.pyramid import from_level, to_level
 @dataclass
 class AssociationParams:
     radius_px: float = 4.0              # search radius around the prediction, level pixels (the tracker pose is close)
-    max_ssd_per_pixel: float = 500.0
+    max_ssd_per_pixel: float = TrackerSettings.max_ssd_per_pixel   # the setting's default (the mapper passes the setting)
     border_px: float = 6.0              # predictions closer than this to the border are skipped (level pixels)
 
 

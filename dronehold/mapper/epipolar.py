@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dronehold.camera import Camera
+from dronehold.config import TrackerSettings
 from dronehold.mapper.map import MapKeyframe
 from dronehold.mapper.twoview import parallax_deg, triangulate
 from dronehold.vision.patch import PATCH_SIZE, extract_patches, refine_subpixel, warp_patches, zmssd
@@ -32,7 +33,7 @@ from dronehold.vision.pyramid import from_level, to_level
 class EpipolarParams:
     max_candidates_per_level: int = 300     # corners of the new keyframe tried per level
     line_tolerance_px: float = 1.5          # distance from the epipolar segment, level pixels
-    max_ssd_per_pixel: float = 500.0        # zero-mean SSD acceptance (PTAM's tracker figure)
+    max_ssd_per_pixel: float = TrackerSettings.max_ssd_per_pixel   # zero-mean SSD acceptance (the tracker's setting)
     ambiguity_ratio: float = 0.85           # best must beat the best distinct rival by this factor
     exclusion_radius_px: float = 4.0        # level pixels around points already in the keyframe
     min_parallax_deg: float = 1.0

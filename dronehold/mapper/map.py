@@ -63,8 +63,8 @@ class MapPoint:
 class Map:
     """Keyframes and points of one map (map_id); all positions in map units."""
 
-    def __init__(self, camera: Camera, map_id: int = 1, levels: int = 4,
-                 fast_thresholds: tuple[int, ...] = (10, 15, 15, 10), min_shi_tomasi: float = 0.0) -> None:
+    def __init__(self, camera: Camera, map_id: int, levels: int, fast_thresholds: tuple[int, ...],
+                 min_shi_tomasi: float = 0.0) -> None:
         self.camera = camera
         self.map_id = map_id
         self.levels = levels

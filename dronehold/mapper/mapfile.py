@@ -57,8 +57,7 @@ def save_map(path: str | Path, m: Map, world_from_map: WorldFromMap) -> None:
         raise DroneholdError(f"{p}: cannot save the map: {exc}") from None
 
 
-def load_map(path: str | Path, camera: Camera, levels: int = 4,
-             fast_thresholds: tuple[int, ...] = (10, 15, 15, 10)) -> tuple[Map, WorldFromMap]:
+def load_map(path: str | Path, camera: Camera, levels: int, fast_thresholds: tuple[int, ...]) -> tuple[Map, WorldFromMap]:
     """Read a map written by `save_map`; errors name the file and what is wrong."""
     p = Path(path)
     try:

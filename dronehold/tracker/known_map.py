@@ -15,6 +15,7 @@ from typing import Callable
 
 import numpy as np
 
+from dronehold.config import TrackerSettings
 from dronehold.messages import MapUpdate
 from dronehold.vision.pyramid import build_pyramid, from_level
 
@@ -59,9 +60,11 @@ def plane_depth_fn(camera, depth: float) -> DepthFn:
 
 
 def map_update_from_views(images: list[np.ndarray], poses_map_from_cam: list[np.ndarray], depth_fn: DepthFn, *,
-                          levels: int = 4, fast_thresholds=(10, 15, 15, 10), points_per_level=(400, 200, 100, 50),
+                          levels: int = TrackerSettings.levels, fast_thresholds=TrackerSettings.fast_thresholds,
+                          points_per_level=(400, 200, 100, 50),
                           map_id: int = 1, first_point_id: int = 0, world_from_map: list[float] | None = None) -> MapUpdate:
-    """A full map (reset=True) with one keyframe per image and its strongest corners as points."""
+    """A full map (reset=True) with one keyframe per image and its strongest corners as points
+    (pyramid levels and FAST thresholds by default the [tracker] settings' defaults)."""
     if len(images) != len(poses_map_from_cam) or not images:
         raise ValueError("need one pose per image and at least one image")
     kfs, ids, xyz, kf_of, lv_of, uv_of = [], [], [], [], [], []

@@ -53,7 +53,7 @@ class KeyframeRecord:
 class MapReplica:
     """Keyframes and points of one map (map_id), as the tracker sees them."""
 
-    def __init__(self, camera, levels: int = 4, fast_thresholds=(10, 15, 15, 10), thumbnail_fn=None,
+    def __init__(self, camera, levels: int, fast_thresholds: tuple[int, ...], thumbnail_fn=None,
                  near_keyframes: int = 4) -> None:
         self.camera = camera
         self.levels = levels

@@ -156,7 +156,7 @@ def shi_tomasi_scores(image: np.ndarray, corners: np.ndarray, block_size: int = 
     return (tr / 2.0 - np.sqrt(np.maximum(tr * tr / 4.0 - det, 0.0))).astype(np.float32)
 
 
-def build_pyramid(image: np.ndarray, levels: int = 4, fast_thresholds: tuple[int, ...] | list[int] = (10, 15, 15, 10),
+def build_pyramid(image: np.ndarray, levels: int, fast_thresholds: tuple[int, ...] | list[int],
                   min_shi_tomasi: float = 0.0, max_corners_per_level: int | None = None) -> Pyramid:
     """The pyramid of `image` (2-D uint8) with FAST corners on each level.
 
