@@ -27,7 +27,6 @@ import argparse
 import json
 import random
 import signal
-import struct
 import sys
 import time
 import traceback
