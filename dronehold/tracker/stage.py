@@ -32,7 +32,6 @@ The stage never waits for the mapper.
 
 from __future__ import annotations
 
-import bisect
 import math
 from collections import deque
 
@@ -43,10 +42,11 @@ from dronehold.camera import Camera, camera_from_settings_or_file
 from dronehold.config import Settings
 from dronehold.errors import DroneholdError, MessageError
 from dronehold.frames import camera_pose_of
-from dronehold.geometry import T_world_from_cam, invert, wrap_deg
+from dronehold.geometry import T_world_from_cam, invert, pose16, wrap_deg
 from dronehold.vision.twoview import TwoViewParams, views_parallax_deg
-from dronehold.messages import Event, Frame, Keyframe, MapUpdate, Message, OperatorRequest, State, VisualPose
+from dronehold.messages import Event, Frame, Keyframe, MapUpdate, Message, OperatorRequest, State, VisualPose, event
 from dronehold.stage import Stage
+from dronehold.state_history import StateHistory
 from dronehold.tracker.replica import MapReplica
 from dronehold.tracker.tracker import TrackResult, Tracker
 from dronehold.vision.pyramid import as_gray_image, build_pyramid
@@ -64,10 +64,6 @@ PENDING_KEYFRAME_S = 3.0        # a sent keyframe counts as "in the map" for the
 MAX_POINTS_2D = 400             # matched points sent per VisualPose (for the operator's overlay)
 
 
-def _pose16(T: np.ndarray) -> list[float]:
-    return [float(v) for v in np.asarray(T, float).reshape(16)]
-
-
 class TrackerStage(Stage):
     name = "tracker"
     inputs = (Frame, MapUpdate, State, OperatorRequest, Event)
@@ -80,8 +76,7 @@ class TrackerStage(Stage):
         ts = settings.tracker
         self.replica = MapReplica(self.camera, ts.levels, ts.fast_thresholds)
         self.tracker = Tracker(self.camera, self.replica, ts)
-        self.states: deque[State] = deque()
-        self.seq = 0
+        self.states = StateHistory(STATE_HISTORY_S)
         # initialisation: "idle" (no init running), "following" (first init keyframe sent,
         # KLT running), "waiting" (second sent, waiting for the map)
         self.init_phase = "idle"
@@ -106,19 +101,12 @@ class TrackerStage(Stage):
         self._ms: deque[float] = deque(maxlen=100)
 
     # ------------------------------------------------------------------ helpers
-    def _next_seq(self) -> int:
-        self.seq += 1
-        return self.seq
-
-    def _event(self, t: float, name: str, text: str, kind: str = "info", severity: str = "info") -> Event:
-        return Event(t=t, seq=self._next_seq(), source=self.name, kind=kind, name=name, text=text, severity=severity)
-
     def _keyframe(self, frame: Frame, reason: str, res: TrackResult | None) -> Keyframe:
         T = res.T_map_from_cam if res is not None else None
         self.counts["keyframes_sent" if reason != "init" else "init_keyframes"] += 1
-        return Keyframe(t=frame.t, seq=self._next_seq(), frame_number=frame.frame_number, reason=reason,
+        return Keyframe(t=frame.t, frame_number=frame.frame_number, reason=reason,
                         width=frame.width, height=frame.height, image=frame.image,
-                        T_map_from_cam=_pose16(T) if T is not None else [],
+                        T_map_from_cam=pose16(T) if T is not None else [],
                         quality=res.quality if res is not None else "lost")
 
     # ------------------------------------------------------------------ handle
@@ -126,11 +114,7 @@ class TrackerStage(Stage):
         if isinstance(msg, Frame):
             return self._frame(msg)
         if isinstance(msg, State):
-            if self.states and msg.t < self.states[-1].t:
-                self.states.clear()            # time went back (EKF or replay restarted): keep the history ordered
-            self.states.append(msg)
-            while self.states and self.states[0].t < msg.t - STATE_HISTORY_S:
-                self.states.popleft()
+            self.states.add(msg)
             return []
         if isinstance(msg, MapUpdate):
             self.replica.apply(msg)       # MessageError on a malformed update (nothing changed)
@@ -146,7 +130,7 @@ class TrackerStage(Stage):
             if msg.source == "mapper" and msg.kind == "error" and msg.name == "init_failed" and self.init_phase != "idle":
                 self.init_phase = "idle"
                 self.counts["init_failures"] += 1
-                return [self._event(msg.t, "init_restart", "map initialisation failed; waiting for init_map again")]
+                return [event(self.name, msg.t, "init_restart", "map initialisation failed; waiting for init_map again")]
             return []
         raise MessageError(f"tracker: unexpected message {type(msg).__name__}")
 
@@ -187,8 +171,8 @@ class TrackerStage(Stage):
             out += self._follow_init(frame, image)
         elif self.init_phase == "waiting" and frame.t - self.init_t > INIT_TIMEOUT_S:
             self.init_phase = "idle"
-            out.append(self._event(frame.t, "init_timeout", "no map from the mapper; waiting for init_map again",
-                                   severity="warning"))
+            out.append(event(self.name, frame.t, "init_timeout", "no map from the mapper; waiting for init_map again",
+                             severity="warning"))
 
         if self.replica.n_points == 0:
             pyr = build_pyramid(image, self.settings.tracker.levels, self.settings.tracker.fast_thresholds)
@@ -205,8 +189,8 @@ class TrackerStage(Stage):
             self.counts["relocalised"] += 1
         out.append(self._visual_pose(frame, res, res.corners_per_level))
         if res.quality != self.last_quality and (res.quality == "lost" or self.last_quality == "lost"):
-            out.append(self._event(frame.t, "tracking_lost" if res.quality == "lost" else "tracking_recovered",
-                                   f"visual tracking {res.quality} ({res.n_found}/{res.n_searched} points)"))
+            out.append(event(self.name, frame.t, "tracking_lost" if res.quality == "lost" else "tracking_recovered",
+                             f"visual tracking {res.quality} ({res.n_found}/{res.n_searched} points)"))
         self.last_quality = res.quality
         out += self._keyframe_rules(frame, res)
         return out
@@ -215,9 +199,9 @@ class TrackerStage(Stage):
         ok = res is not None and res.quality != "lost" and res.T_map_from_cam is not None
         pts = res.points_2d[:MAX_POINTS_2D] if res is not None else np.zeros((0, 2))
         return VisualPose(
-            t=frame.t, seq=self._next_seq(), frame_number=frame.frame_number, t_arrival=frame.t_arrival,
+            t=frame.t, frame_number=frame.frame_number, t_arrival=frame.t_arrival,
             quality=res.quality if res is not None else "lost",
-            T_map_from_cam=_pose16(res.T_map_from_cam) if ok else [],
+            T_map_from_cam=pose16(res.T_map_from_cam) if ok else [],
             covariance=[float(v) for v in res.covariance.reshape(36)] if ok else [],
             n_found=res.n_found if res is not None else 0, n_searched=res.n_searched if res is not None else 0,
             map_id=self.replica.map_id, map_points=self.replica.n_points, keyframes=len(self.replica.keyframes),
@@ -228,16 +212,10 @@ class TrackerStage(Stage):
     def _ekf_prior(self, t: float) -> np.ndarray | None:
         """The EKF's camera pose at time t in the map frame (T_cam_from_map), or None."""
         anchor = self.replica.world_from_map
-        if anchor is None or not self.states:
+        pair = self.states.around(t) if anchor is not None else None
+        if pair is None:
             return None
-        states = self.states               # time-ordered (appended as they come, old ones dropped)
-        after = bisect.bisect_left(states, t, key=lambda s: s.t)     # first state at or after t
-        if after == len(states):
-            a = b = states[-1]
-        elif after == 0:
-            a = b = states[0]
-        else:
-            a, b = states[after - 1], states[after]
+        a, b = pair
         if min(abs(a.t - t), abs(b.t - t)) > STATE_MATCH_S:
             return None
         if a is b:
@@ -262,11 +240,8 @@ class TrackerStage(Stage):
     def _ekf_camera_rotation(self, t: float) -> np.ndarray | None:
         """R_world_from_cam by the EKF's attitude nearest t (no map needed: attitude comes from
         the IMU), or None. The init gate's two-view prior, like the mapper's."""
-        if not self.states:
-            return None
-        i = bisect.bisect_left(self.states, t, key=lambda s: s.t)
-        near = min((self.states[j] for j in (i - 1, i) if 0 <= j < len(self.states)), key=lambda s: abs(s.t - t))
-        if abs(near.t - t) > STATE_MATCH_S:
+        near = self.states.nearest(t, STATE_MATCH_S)
+        if near is None:
             return None
         return camera_pose_of(near, self.settings.camera.offset_m)[:3, :3]
 
@@ -319,8 +294,8 @@ class TrackerStage(Stage):
         elif n_tracks < INIT_MIN_TRACKS and not self.init_second_requested:
             # the first view is gone (covered, turned away): the operator has to press init again
             self.init_phase = "idle"
-            out.append(self._event(frame.t, "init_lost", f"lost the first init keyframe's corners ({n_tracks} left); "
-                                   "press init again", severity="warning"))
+            out.append(event(self.name, frame.t, "init_lost", f"lost the first init keyframe's corners ({n_tracks} left); "
+                             "press init again", severity="warning"))
         return out
 
     # ------------------------------------------------------------------ keyframes
@@ -331,7 +306,7 @@ class TrackerStage(Stage):
         if self.user_keyframe_requested:
             self.user_keyframe_requested = False
             if res.quality == "lost" or res.T_map_from_cam is None:
-                return [self._event(frame.t, "keyframe_refused", "keyframe refused: tracking is lost", severity="warning")]
+                return [event(self.name, frame.t, "keyframe_refused", "keyframe refused: tracking is lost", severity="warning")]
             return [self._send_keyframe(frame, "user", res)]
         if not ms.auto_keyframes or res.quality != "good" or res.T_map_from_cam is None:
             return []
