@@ -196,9 +196,9 @@ class MapperSettings:
 
 @dataclass(frozen=True)
 class ControlSettings:
-    """PID position hold. `pid` is the seed's `[control] pid = [P I D]`; the
+    """PID position hold. `pid` is the `[control] pid = [P I D]` of the reference thesis (Škoda 2014); the
     per-axis keys override it for one axis each when non-empty."""
-    pid: tuple[float, ...] = setting((1.5, 0.3, 0.8), length=3, doc="P, I, D for x and y (the seed's key; the seed used [0.5 0 0.5] on the latest state, these suit the predicted state: README, Holding position)")
+    pid: tuple[float, ...] = setting((1.5, 0.3, 0.8), length=3, doc="P, I, D for x and y (the thesis's key; the thesis used [0.5 0 0.5] on the latest state, these suit the predicted state: docs/controller.md)")
     pid_z: tuple[float, ...] = setting((0.6, 0.001, 0.1), length=3)
     pid_yaw: tuple[float, ...] = setting((0.05, 0.0, 0.0), length=3, doc="per degree")
     print_control: bool = setting(False, doc="print the controller's terms every step")
@@ -211,7 +211,7 @@ class ControlSettings:
     goto_tolerance_deg: float = setting(5.0, min=0.1)
     teleop_expiry_s: float = setting(0.3, min=0.05, max=2.0, doc="teleop input stops this long after its last repeat")
     teleop_tilt: float = setting(0.3, min=0.0, max=1.0)
-    steer_on: str = setting("predicted", choices=("predicted", "state"), doc="predicted: steer on the delay-compensated PredictedState; state: on the latest State (the seed's way)")
+    steer_on: str = setting("predicted", choices=("predicted", "state"), doc="predicted: steer on the delay-compensated PredictedState; state: on the latest State (the thesis's way)")
     command_period_s: float = setting(0.02, min=0.005, max=0.1, doc="shortest interval between two scheduled commands")
     command_on_vision: bool = setting(True, doc="also command at once on the first state after a new visual pose (false: only every command_period_s)")
 
@@ -232,7 +232,7 @@ class FailsafeSettings:
 
 @dataclass(frozen=True)
 class ApplicationSettings:
-    """The seed's [application] keys."""
+    """The thesis's [application] keys."""
     replay_file: str = setting("replay123", doc="default recording name")
     print_navdata: bool = setting(False, doc="print every navdata packet received")
     slowdown_times: float = setting(2.0, min=0.01, max=100.0, doc="replay this many times slower than real time")

@@ -12,7 +12,7 @@ malformed raises `MessageError` — never another exception — so a stage can
 count and drop bad input. Numbers: a float field accepts an int; sequences are
 lists of numbers (no numpy arrays on the wire — convert with `.tolist()`).
 
-Flow (see README, ARCHITECTURE):
+Flow (see docs/architecture.md):
   link      -> Navdata, Frame, LinkBytes (recorder), Event
   tracker   -> VisualPose, Keyframe (to the mapper)
   mapper    -> MapUpdate (to the tracker's replica), Event

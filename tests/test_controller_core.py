@@ -267,7 +267,7 @@ def test_vision_lost_in_hold_coasts_then_hovers_then_resumes():
 
 
 def test_longer_dead_reckoning_before_vision_was_ever_good():
-    # before the first map the filter runs on navdata only; the seed's init move is flown that way
+    # before the first map the filter runs on navdata only; the init move of the reference thesis (Škoda 2014) is flown that way
     f = Flight()
     f.run(0.1, state={"vision": "lost"})
     f.feed(req(f.t, "goto", x=0.1, y=0.0))

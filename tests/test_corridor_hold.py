@@ -9,7 +9,7 @@ random walk near 0 m/s, and the EKF fuses it at nav_velocity_sigma_m_s = 0.4
 moves at up to 0.7 m/s, the position lags truth by 0.1-0.3 m, the PID's D term
 has no damping and the hold oscillates with growing amplitude into the side wall,
 where tracking is lost. These tests fly the corridor with the navdata velocity
-de-weighted in the EKF (a settings change only): the hold then meets the seed's
+de-weighted in the EKF (a settings change only): the hold then meets the reference thesis's (Škoda 2014)
 bound, which places the fix in the EKF's navdata-velocity weighting, not in
 vision. The occlusion profile also checks the safety side: once vision is gone
 for longer than failsafe.vision_coast_s, the controller only sends hover.

@@ -97,7 +97,7 @@ def test_sigma_small_but_vision_lost_does_not_resume():
 
 
 def test_before_vision_was_ever_good_the_sigma_does_not_stop_dead_reckoning():
-    # take-off and the seed's init move fly on navdata by design (dead_reckoning_s)
+    # take-off and the init move of the reference thesis (Škoda 2014) fly on navdata by design (dead_reckoning_s)
     f = Flight()
     f.run(0.2, sigma=0.5, vision="lost")
     f.hold()

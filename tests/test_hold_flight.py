@@ -1,7 +1,7 @@
-"""The seed's experiment in lockstep, in every shipped scene: take off, initialise
+"""The experiment of the reference thesis (Škoda 2014) in lockstep, in every shipped scene: take off, initialise
 the map, HOLD, push 20 cm, and the drone must be back near the hold point 20 s
-later (measured on the simulator's ground truth). The bound is the seed's
-result (8 cm); the real figures are in the README and `dronehold bench hold`.
+later (measured on the simulator's ground truth). The bound is the thesis's
+result (8 cm); the real figures are in docs/results.md and `dronehold bench hold`.
 
 The same flight scores the visual SLAM (issue 5): the tracker's camera path of the
 last map, from its initialisation to the end, Sim(3)-aligned to the true camera

@@ -42,7 +42,7 @@ def test_room_flight_ate_below_one_percent():
             if isinstance(m, MapUpdate):
                 replica.apply(m)
 
-    # the seed's init: keyframe 1, slide ~10 cm right (done at 0.5 s), keyframe 2
+    # the init of the reference thesis (Škoda 2014): keyframe 1, slide ~10 cm right (done at 0.5 s), keyframe 2
     i2 = 15
     apply(mapper.handle(keyframe(0, "init")))
     apply(mapper.handle(keyframe(i2, "init")))

@@ -1,4 +1,4 @@
-"""Map initialisation at the seed's small baselines: the triangulation angle of two
+"""Map initialisation at the small baselines of the reference thesis (Škoda 2014): the triangulation angle of two
 views (`twoview.views_parallax_deg`), the initialisation's pose at 10 cm over a deep
 scene, and the tracker's second init keyframe by angle in the far facade."""
 
@@ -103,7 +103,7 @@ def test_a_requested_second_init_keyframe_waits_for_parallax_in_the_far_facade(c
 
 
 def test_a_requested_second_init_keyframe_goes_at_once_with_parallax_enough(cam):
-    """The room at ~3 m: the seed's 10 cm gives well over the angle, the request is not delayed."""
+    """The room at ~3 m: the thesis's 10 cm gives well over the angle, the request is not delayed."""
     from dronehold.sim.render import Renderer
     from dronehold.sim.scene import Scene
 

@@ -52,7 +52,7 @@ def test_recovers_known_relative_pose_synthetic():
 
 
 def test_rendered_room_two_views():
-    """Two simulator renders 10 cm apart (the seed's init move): KLT + 5-point."""
+    """Two simulator renders 10 cm apart (the init move of the reference thesis, Škoda 2014): KLT + 5-point."""
     from dronehold.sim.render import Renderer
     from dronehold.sim.scene import Scene
 

@@ -75,7 +75,7 @@ import pytest  # noqa: E402
 
 @pytest.fixture(scope="module")
 def recorded_flight(tmp_path_factory):
-    """A simulated flight (take off, the seed's map initialisation, 3 s HOLD) recorded in lockstep."""
+    """A simulated flight (take off, the map initialisation of the reference thesis (Škoda 2014), 3 s HOLD) recorded in lockstep."""
     from dronehold.bench.recorder import record_flight
     path = tmp_path_factory.mktemp("flight") / "flight.mcap"
     rec = record_flight(config.Settings(), path, hold_s=3.0)

@@ -3,7 +3,7 @@ holding the GIL like the real one mostly does), every AT datagram a client sends
 is read promptly, navdata keeps its 200 Hz, truth keeps publishing, late video frames are skipped
 and counted; SIGTERM/SIGINT stop `dronehold sim` within 2 s even while rendering is slow.
 
-`run_starved` is also the measurement used for the figures in the README (run this file as a
+`run_starved` is also the measurement used for the figures in docs/results.md (run this file as a
 script: `python3 tests/test_sim_server_starved.py`)."""
 
 import json

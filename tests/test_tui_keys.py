@@ -1,4 +1,4 @@
-"""The shared key map: every seed key sends the right API request with the
+"""The shared key map: every key of the reference thesis (Škoda 2014) sends the right API request with the
 Command sign conventions, and textual / raw-terminal key input maps to it."""
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The panes' pure renderers and the operator view: glyph positions, orientation
-(+y up, as the seed draws it), HOLD marks, auto-scaling, blanking when stale,
+(+y up, as the reference thesis (Škoda 2014) draws it), HOLD marks, auto-scaling, blanking when stale,
 the half-block camera with points, and event de-duplication."""
 
 from __future__ import annotations
@@ -104,7 +104,7 @@ def test_tilt_bars_follow_the_seed():
     centre = lambda t: (len(t) - 2) // 2 + 1      # noqa: E731  (label char + centre cell)
     right = bar(15, 0.5, 0.0, "L", "R").plain
     assert right.index("█") > centre(right)
-    # forward tilt (pitch < 0) is drawn to the left, as in the seed
+    # forward tilt (pitch < 0) is drawn to the left, as in the thesis
     fwd = bar(15, -0.5, 0.0, "F", "B").plain
     assert fwd.index("█") < centre(fwd)
     # velocity fill in red from the centre

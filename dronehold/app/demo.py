@@ -125,7 +125,7 @@ class Truth:
 
 def truth_hold_figures(samples: list[messages.Truth]) -> dict:
     """True hold figures from the Truth samples of a hold, relative to the true position
-    when it began (the seed's plumb bob; frame-free: no EKF-to-simulator alignment):
+    when it began (the plumb bob of the reference thesis, Škoda 2014; frame-free: no EKF-to-simulator alignment):
     horizontal RMS and largest distance, and the 3D drift from start to end."""
     if len(samples) < 2:
         return {}
@@ -294,7 +294,7 @@ def status_line(tel: Telemetry, truth: dict | None = None) -> str:
 
 
 INIT_ATTEMPTS = 3        # map initialisations tried before holding on navdata alone
-INIT_STEP_M = 0.15       # sideways move between the two init keyframes (the seed: ~10 cm)
+INIT_STEP_M = 0.15       # sideways move between the two init keyframes (the thesis: ~10 cm)
 INIT_MOVE_S = 6.0        # longest wait for that move
 INIT_WAIT_S = 5.0        # wait this long for the map to track after the second keyframe
 
@@ -317,7 +317,7 @@ def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] 
     if wait_for(client, lambda t: t.flight_state in FLYING, 20.0, event) is None:
         raise DroneholdError("the drone did not take off within 20 s")
     time.sleep(2.0)                           # let the climb settle
-    # the seed's initialisation: first keyframe, fly ~15 cm sideways, second keyframe;
+    # the thesis's initialisation: first keyframe, fly ~15 cm sideways, second keyframe;
     # retried from where the drone is (alternating right and left) if the mapper refuses.
     # HOLD only once the map tracks: a hold point set on navdata dead reckoning drifts,
     # and the drone would fly to that drifted point when vision arrives.
@@ -336,7 +336,7 @@ def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] 
         wait_for(client, lambda t: bool(t.state) and math.dist((t.state["x"], t.state["y"]), (target_x, target_y)) < 0.03,
                  INIT_MOVE_S, event)
         if wait_for(client, lambda t: t.map_points > 0, 0.5, event) is None:
-            client.call("keyframe", timeout_s=2.0)       # the second init keyframe (the seed's key K)
+            client.call("keyframe", timeout_s=2.0)       # the second init keyframe (the thesis's key K)
         tel = wait_for(client, lambda t: t.map_points > 0 and t.quality == "good", INIT_WAIT_S, event)
         if tel is not None:
             break

@@ -13,7 +13,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "ekf": ("dronehold.bench.ekf", "EKF accuracy vs ground truth, delay compensation, scale, timing"),
     "tracker": ("dronehold.bench.tracker", "tracker ms/frame by step at 1k/5k/20k map points; local BA time"),
     "mapper": ("dronehold.bench.mapper", "keyframe insertion CPU ms by step at 5/10/20 keyframes; longest global-BA tick"),
-    "hold": ("dronehold.bench.hold", "the seed's experiment: hold, push, deviation after 20 s, vs baselines"),
+    "hold": ("dronehold.bench.hold", "the reference thesis's experiment (Škoda 2014): hold, push, deviation after 20 s, vs baselines"),
     "sim": ("dronehold.bench.sim", "simulator render/encode ms per frame and CPU at 30 fps"),
     "recorder": ("dronehold.bench.recorder", "recording overhead and lockstep replay speed"),
     "tui": ("dronehold.bench.tui", "TUI frames drawn per second under a 10 Hz telemetry feed"),

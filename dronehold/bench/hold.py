@@ -1,15 +1,15 @@
-"""`dronehold bench hold`: the seed's experiment (chapter 7) in lockstep, against
+"""`dronehold bench hold`: the experiment of the reference thesis (Škoda 2014, chapter 7) in lockstep, against
 the simulator's ground truth, with two baselines flown from the same start.
 
-One flight: take off, initialise the map the seed's way (first keyframe, fly
+One flight: take off, initialise the map the thesis's way (first keyframe, fly
 ~10 cm to the right with GOTO, second keyframe; the tracker's auto-init may take
 it first; up to 3 such steps while there is no map), fly back to add keyframes,
 hover, press HOLD (X), hold, push the
 drone (`SimDrone.push`, 0.2 m to the right by default), keep holding. Measured
 on the simulator's truth, relative to where the drone was when HOLD was pressed
-(the seed's plumb bob):
+(the thesis's plumb bob):
 
-  dev_20s_m          horizontal deviation 20 s after the push (the seed's figure)
+  dev_20s_m          horizontal deviation 20 s after the push (the thesis's figure)
   rms_hold_m/max_hold_m   while holding before the push (wind/occlusion included)
   peak_push_m        largest excursion after the push
   return_s           push -> back within 5 cm
@@ -31,7 +31,7 @@ on the simulator's truth, relative to where the drone was when HOLD was pressed
 
 Variants (same scene, seed, start and disturbances):
   dronehold  the configuration given (PID on the delay-compensated PredictedState)
-  seed       the seed's configuration: pid = [0.5 0 0.5] on x/y, acting on the
+  seed       the thesis's configuration: pid = [0.5 0 0.5] on x/y, acting on the
              latest State (no delay compensation)
   firmware   no HOLD at all: hover commands (PCMD flag 0), the drone's own
              optical-flow hover, which drifts (flown without the camera
@@ -64,7 +64,7 @@ PRE_PUSH_HOLD_S = 10.0          # hold this long before the push
 OCCLUSION_AT_S = 4.0            # occlusion profile: covered from hold + 4 s ...
 OCCLUSION_S = 2.0               # ... for 2 s
 TAKEOFF_TIMEOUT_S = 10.0
-INIT_STEP_M = 0.10              # the seed's initial translation, to the right
+INIT_STEP_M = 0.10              # the thesis's initial translation, to the right
 INIT_STEPS = 3                  # ... repeated while there is no map (a far scene needs more than 10 cm)
 INIT_ATTEMPTS = 3
 NAVDATA_STAGES = ("dronehold.ekf.stage:EkfStage", "dronehold.controller.stage:ControllerStage",
@@ -167,7 +167,7 @@ def _run_until(rt, t: float, cond=None, step_s: float = 0.1) -> bool:
 def _goto(rt, watch: _Watch, x: float, y: float, z: float, yaw_deg: float, tolerance_m: float = 0.02,
           timeout_s: float = 5.0) -> bool:
     """GOTO and wait until the estimate is within tolerance_m (tighter than the
-    controller's goto_tolerance_m: the seed's 10 cm step needs to be a real 10 cm)."""
+    controller's goto_tolerance_m: the thesis's 10 cm step needs to be a real 10 cm)."""
     rt.request("goto", x=x, y=y, z=z, yaw_deg=yaw_deg)
 
     def there() -> bool:
@@ -210,7 +210,7 @@ def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: 
     if not _run_until(rt, rt.now + TAKEOFF_TIMEOUT_S, lambda: ctl.flying):
         raise DroneholdError(f"bench hold ({variant}): the drone did not take off within {TAKEOFF_TIMEOUT_S} s")
     _run_until(rt, rt.now + 2.0)
-    # the seed's map initialisation: keyframe, ~10 cm sideways, keyframe. The tracker
+    # the thesis's map initialisation: keyframe, ~10 cm sideways, keyframe. The tracker
     # holds a requested second keyframe until the view has parallax enough for the
     # mapper; while there is no map, another 10 cm step (a far scene needs more, and
     # before the map the estimate drifts with the wind). Retried from where the drone

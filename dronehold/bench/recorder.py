@@ -1,7 +1,7 @@
 """`dronehold bench recorder [--seconds S] [--json]`: what recording costs and how
 fast a recording replays.
 
-Flies the simulated drone in lockstep (take off, the seed's map initialisation,
+Flies the simulated drone in lockstep (take off, the map initialisation of the reference thesis (Škoda 2014),
 HOLD) with the recorder stage in the pipeline, then replays the file in lockstep
 as fast as possible. Prints: the recorder's CPU per simulated second and per
 message, MB per minute of flight, and the replay speed as a multiple of real time.

@@ -3,7 +3,7 @@
 `dronehold.controller.stage.ControllerStage` feeds it messages and asks it for a
 command every `[control] command_period_s`. It keeps the newest steering state
 (PredictedState by default — the pose when the next command takes effect; the
-latest State with `steer_on = "state"`, the seed's way), the flight status from
+latest State with `steer_on = "state"`, the way of the reference thesis, Škoda 2014), the flight status from
 navdata, the teleop input, and the current `modes.Mode`. Each step: the mode says
 what it wants, the failsafes may override it (hover / land), and one `Command`
 comes out with the mode, the failsafe names as `cause` and the target.

@@ -7,7 +7,7 @@ per command period. Each failsafe is a named condition with an action:
   stale_state     no fresh state for failsafe.stale_state_s (steering modes) -> hover
   vision_coast    vision lost in HOLD/GOTO: keep steering on the filter's dead
                   reckoning for failsafe.vision_coast_s (failsafe.dead_reckoning_s
-                  before vision was ever good: the seed's init move flies that way) ...
+                  before vision was ever good: the init move of the reference thesis (Škoda 2014) flies that way) ...
   vision_lost     ... then hover until vision returns; HOLD then resumes
   position_uncertain  HOLD/GOTO once vision has been good: the steering state's
                   horizontal 1-sigma (largest eigenvalue of the EKF's x/y
@@ -127,7 +127,7 @@ class Failsafes:
         if mode in STEERING_MODES and not self.vision_ok and self.last_state_t is not None:
             # coast from the later of: vision last usable, the steering mode entered.
             # Before vision was ever usable (no map yet) the filter is navdata-only by
-            # design — the seed's ~10 cm init move is flown that way — so the allowance
+            # design — the thesis's ~10 cm init move is flown that way — so the allowance
             # is the longer dead_reckoning_s; past it, a HOLD on navdata alone would
             # fly off on the optical flow's bias (metres in the corridor scene).
             if self.vision_good_t is None:

@@ -120,7 +120,7 @@ class Hold(_SteerTo):
 
     Vertical and yaw teleop (no tilt) override those two axes and carry the hold
     point's height / heading along, so the operator can adjust height in HOLD;
-    tilt input leaves HOLD (the controller switches to MANUAL, seed §6.2)."""
+    tilt input leaves HOLD (the controller switches to MANUAL, the reference thesis (Škoda 2014) §6.2)."""
     name = "HOLD"
 
     def step(self, ctx: ModeContext, now: float) -> Output:

@@ -6,7 +6,7 @@ frame with `geometry.R_world_from_body` at the drone's yaw, because roll and
 pitch act along the body's axes: roll + = right, pitch - = forward. The
 derivative input is the measured body velocity (error rate = -velocity for a
 fixed target). Output: PCMD fractions (roll, pitch, gaz, yaw) clipped to the
-`[control]` limits. Gains come from `[control] pid` (x and y, the seed's key),
+`[control]` limits. Gains come from `[control] pid` (x and y, the key of the reference thesis, Škoda 2014),
 `pid_z` and `pid_yaw` (per degree) and may be changed live with `set_gains`.
 `limit_error` caps the horizontal error the PIDs see (after a failsafe hover,
 dronehold.controller.failsafe) until the drone is back within the cap.

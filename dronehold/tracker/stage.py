@@ -11,7 +11,7 @@ Outputs: one `VisualPose` per frame, `Keyframe`s for the mapper, and info
 Initialisation (no map yet): "init_map" sends the current frame as
 `Keyframe(reason="init")` and starts following corners with KLT optical flow.
 The second init keyframe goes out on the next "init_map"/"keyframe" request
-(the seed's flow: move ~10 cm right, press again) or, with [mapper] auto_init,
+(the flow of the reference thesis, Škoda 2014: move ~10 cm right, press again) or, with [mapper] auto_init,
 when the tracked corners moved AUTO_INIT_PARALLAX_PX on median. Either way the second
 keyframe waits (a request up to INIT_ARMED_S, the pixel rule without limit) until the corners' triangulation angle
 (`twoview.views_parallax_deg`, every INIT_ANGLE_PERIOD_S) reaches INIT_REQUEST_MIN_DEG,

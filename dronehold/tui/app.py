@@ -361,11 +361,11 @@ def screen_text(app: App) -> str:
 
 def build_parser(prog: str = "dronehold tui") -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=prog, description="The operator's terminal UI: a client of the daemon "
-                                 "(keys as the seed: X hold, WASD tilt, Shift-Q take off, SPACE/Shift-E emergency).")
+                                 "(keys as in the reference thesis, Škoda 2014: X hold, WASD tilt, Shift-Q take off, SPACE/Shift-E emergency).")
     ap.add_argument("--connect", metavar="ENDPOINT", help="the daemon's operator API (default from the config)")
     ap.add_argument("--telemetry", metavar="ENDPOINT", help="the daemon's telemetry PUB (default from the config)")
     ap.add_argument("--config", metavar="FILE", help="configuration file (default: the shipped configuration)")
-    ap.add_argument("--replay", metavar="FILE", help="start choice: replay this recording (seed's start dialog)")
+    ap.add_argument("--replay", metavar="FILE", help="start choice: replay this recording (the thesis's start dialog)")
     ap.add_argument("--record", metavar="NAME", help="start choice: fly and record under NAME")
     ap.add_argument("--no-interactive", action="store_true", help="skip the start screen")
     ap.add_argument("--fake", action="store_true", help="no daemon: show a built-in simulated telemetry feed")

@@ -1,10 +1,10 @@
-"""The status indicators (the seed's window 2, lower part), drawn by
+"""The status indicators (window 2 of the reference thesis, Škoda 2014, lower part), drawn by
 `render_indicators` and shown by `Indicators`.
 
 Roll and pitch are bars with the tilt as a marker and, in red, the body-frame
-velocity along the same axis (the seed's red velocity bars). As in the seed,
+velocity along the same axis (the thesis's red velocity bars). As in the thesis,
 tilting forward moves the pitch indicator to the left (F on the left, B on the
-right). Between them in the seed, here below them, a compass tape centred on the
+right). Between them in the thesis, here below them, a compass tape centred on the
 yaw (N = yaw 0, clockwise). Then altitude, battery, flight state and mode,
 tracking quality, map size, scale estimate, link health (drone link, the
 telemetry rate here, the API round trip) and latency, the active failsafes
@@ -133,7 +133,7 @@ def render_indicators(width: int, tel: Telemetry | None, rate_hz: float = 0.0,
 
         t = Text()
         _field(t, "pitch ", f"{pitch:+5.1f}° ")
-        # seed: forward tilt (pitch < 0) and forward speed point the indicator left
+        # the thesis: forward tilt (pitch < 0) and forward speed point the indicator left
         t.append_text(bar(bar_w, pitch / MAX_TILT_DEG, -v_forward / MAX_SPEED_M_S, "F", "B"))
         _field(t, " v ", f"{v_forward:+.2f}")
         lines.append(t)

@@ -1,9 +1,9 @@
 """The operator's key map, shared by the textual TUI (`dronehold.tui.app`) and the
 raw-terminal teleop (`dronehold.tui.teleop`), so both fly the drone the same way.
 
-Keys follow the seed (§6.2): X HOLD; W/S/A/D tilt forward/back/left/right (the
+Keys follow the reference thesis (Škoda 2014, §6.2): X HOLD; W/S/A/D tilt forward/back/left/right (the
 controller leaves HOLD on any teleop); Q/Y up/down (Z is an alias of Y for
-QWERTZ/QWERTY confusion, as the seed itself uses both); Shift-Q take off;
+QWERTZ/QWERTY confusion, as the thesis itself uses both); Shift-Q take off;
 Shift-Y (Shift-Z) land; E/R yaw left/right; Shift-E emergency, with SPACE as a
 second, big emergency key; T flat trim; K keyframe; I initialise the map; Esc
 quit; ? or F1 help. P toggles the tracked points on the camera view.

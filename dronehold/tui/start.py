@@ -1,4 +1,4 @@
-"""The seed's start dialog (§6.1): fly (and record under a name) or replay a
+"""The start dialog of the reference thesis (Škoda 2014, §6.1): fly (and record under a name) or replay a
 recording. On the command line it is `--record NAME` / `--replay FILE`; without
 `--no-interactive` (or `[application] no_interactive = true`) the TUI first
 shows this screen, pre-filled from those options and from
@@ -99,7 +99,7 @@ class StartScreen(ModalScreen[StartChoice]):
 
 class _StartApp(App[StartChoice]):
     """Only the start screen, for a launcher that must know the choice before it
-    starts anything (the seed asks first, then connects or replays)."""
+    starts anything (the thesis asks first, then connects or replays)."""
 
     def __init__(self, initial: StartChoice) -> None:
         super().__init__()

@@ -1,7 +1,7 @@
-"""The top-down ASCII trajectory (the seed's window 2, §6.1.1), drawn into a
+"""The top-down ASCII trajectory (window 2 of the reference thesis, Škoda 2014, §6.1.1), drawn into a
 character grid by `render_trajectory` and shown by `TrajectoryView`.
 
-Orientation follows the seed: the picture is world-fixed, not heading-up — the
+Orientation follows the thesis: the picture is world-fixed, not heading-up — the
 world frame's +y (forward at yaw 0, compass "N" in the indicators) points up the
 screen and +x right, so flying forward with the compass pointing up draws the
 trail upwards from the centre. The start square is the world origin at the

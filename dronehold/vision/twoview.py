@@ -1,7 +1,7 @@
 """Map initialisation from two keyframes: relative pose by the 5-point algorithm, then triangulation.
 
 The mapper (`MapMaker.initialise`) calls `initialise_two_view` with the two
-"init" keyframe images (the seed's flow: keyframe 1, move the drone ~10 cm to
+"init" keyframe images (the flow of the reference thesis, Škoda 2014: keyframe 1, move the drone ~10 cm to
 the right, keyframe 2). Correspondences come from KLT optical flow between the
 two images (forward-backward checked), or from matches the tracker passed.
 The pixels are undistorted to normalised coordinates with `dronehold.camera`,
@@ -191,7 +191,7 @@ def _translation_for(R: np.ndarray, xy1: np.ndarray, xy2: np.ndarray) -> np.ndar
 
 def _best_pose(xy1: np.ndarray, xy2: np.ndarray, focal: float, p: TwoViewParams,
                R21_prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The refined relative pose (unit translation) and the RANSAC inliers. At the seed's
+    """The refined relative pose (unit translation) and the RANSAC inliers. At the thesis's
     small baselines the 5-point solution confuses a rotation with a sideways translation
     (same image motion to first order) and the two-view BA stays in that valley, which
     under-estimates the parallax (a 10 cm move at 9 m read as 0.2 deg instead of 0.6).
