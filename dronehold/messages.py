@@ -4,14 +4,15 @@ A message is a frozen dataclass. On the wire it is one msgpack map (one ZeroMQ
 frame, images included as bytes — CONFLATE subscribers would lose the header of
 a multipart message) holding `v` (schema version), `type` (the class's TYPE),
 `t` (capture time on the host monotonic clock, seconds; in lockstep the
-simulator's clock), `seq` (per-publisher counter) and the payload fields.
+simulator's clock), `seq` (per-publisher counter, stamped by the process
+runtime per message type; stages leave it 0) and the payload fields.
 
 `decode(data)` validates the version, the type and every field's type; anything
 malformed raises `MessageError` — never another exception — so a stage can
 count and drop bad input. Numbers: a float field accepts an int; sequences are
 lists of numbers (no numpy arrays on the wire — convert with `.tolist()`).
 
-Flow (see README, ARCHITECTURE):
+Flow (see docs/architecture.md):
   link      -> Navdata, Frame, LinkBytes (recorder), Event
   tracker   -> VisualPose, Keyframe (to the mapper)
   mapper    -> MapUpdate (to the tracker's replica), Event
@@ -41,7 +42,7 @@ _REGISTRY: dict[str, type["Message"]] = {}
 class Message:
     TYPE: ClassVar[str] = ""
     t: float = 0.0          # capture time, host monotonic seconds (simulated time in lockstep)
-    seq: int = 0            # per-publisher sequence number
+    seq: int = 0            # per-publisher sequence number (the runtime's to stamp)
 
     def __init_subclass__(cls, **kw: Any) -> None:
         super().__init_subclass__(**kw)
@@ -315,6 +316,14 @@ class Event(Message):
     active: bool = True         # a failsafe turning on (true) or off (false)
     text: str = ""
     severity: str = "info"      # info | warning | error | critical
+
+
+def event(source: str, t: float, name: str, text: str, *, kind: str = "info", severity: str = "info",
+          active: bool = True) -> Event:
+    """The one way to build an Event: who, when, which, what; the rest by keyword
+    (positional kind/severity came in a different order in every stage). `seq` is
+    the runtime's to stamp."""
+    return Event(t=t, source=source, kind=kind, name=name, active=active, text=text, severity=severity)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -37,7 +37,6 @@ as a reset on the first tick) and the map is saved on `close()`.
 from __future__ import annotations
 
 import math
-from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -46,11 +45,13 @@ from dronehold.camera import Camera, camera_from_settings_or_file
 from dronehold.config import Settings, resolve_path
 from dronehold.errors import DroneholdError
 from dronehold.frames import WorldFromMap, camera_pose_of
+from dronehold.geometry import pose16, pose_from16
 from dronehold.mapper.mapfile import load_map, save_map
 from dronehold.mapper.mapper import Delta, MapMaker
 from dronehold.vision.twoview import InitError
-from dronehold.messages import Event, Keyframe, MapUpdate, Message, OperatorRequest, State
+from dronehold.messages import Event, Keyframe, MapUpdate, Message, OperatorRequest, State, event
 from dronehold.stage import Stage
+from dronehold.state_history import StateHistory
 from dronehold.vision.pyramid import as_gray_image
 
 STATE_HISTORY_S = 5.0           # how much EKF history to keep for anchoring
@@ -59,19 +60,6 @@ INIT_REQUEST_GRACE_S = 1.0
 EKF_BASELINE_RANGE = (0.5, 4.0)  # the EKF's init baseline is used within this x the assumed one
 # tracker events after which a held first init keyframe is stale
 TRACKER_INIT_ABANDONED = ("init_lost", "init_timeout")
-
-
-def pose16(T: np.ndarray) -> list[float]:
-    return [float(v) for v in np.asarray(T, float).reshape(16)]
-
-
-def pose_from16(v: list[float]) -> np.ndarray:
-    if len(v) != 16:
-        raise DroneholdError(f"a pose needs 16 numbers, got {len(v)}")
-    T = np.asarray(v, float).reshape(4, 4)
-    if not np.all(np.isfinite(T)):
-        raise DroneholdError("pose contains non-finite numbers")
-    return T
 
 
 class MapperStage(Stage):
@@ -83,13 +71,12 @@ class MapperStage(Stage):
         super().__init__(settings)
         self.camera = camera or camera_from_settings_or_file(settings)
         self.maker = MapMaker(self.camera, settings)
-        self.states: deque[State] = deque()
+        self.states = StateHistory(STATE_HISTORY_S)
         self.pending_init: Keyframe | None = None
-        self.init_states: list[State] = []   # States within STATE_MATCH_S of the held init keyframe
+        self.init_states = StateHistory(math.inf)   # States within STATE_MATCH_S of the held init keyframe
         self.world_from_map: WorldFromMap | None = WorldFromMap()
         self.map_created_t = -math.inf
         self.version = 0
-        self.seq = 0
         self.counts = {"keyframes_in": 0, "init_failures": 0, "keyframes_rejected": 0, "global_ba_runs": 0,
                        "refined_observations": 0, "unanchored_maps": 0}
         self.last_ba_rms_px = 0.0
@@ -105,13 +92,6 @@ class MapperStage(Stage):
                 self._send_reset = True
 
     # ------------------------------------------------------------------ messages
-    def _next_seq(self) -> int:
-        self.seq += 1
-        return self.seq
-
-    def _event(self, t: float, kind: str, name: str, text: str, severity: str = "info") -> Event:
-        return Event(t=t, seq=self._next_seq(), source=self.name, kind=kind, name=name, text=text, severity=severity)
-
     def _update(self, t: float, d: Delta) -> MapUpdate:
         m = self.maker.map
         assert m is not None
@@ -133,7 +113,7 @@ class MapperStage(Stage):
             records.append({"id": k, "T_map_from_cam": pose16(kf.T_map_from_cam), "width": int(kf.image.shape[1]),
                             "height": int(kf.image.shape[0]), "image": kf.image.tobytes()})
         ids, xyz, src, lv, uv = m.point_arrays(point_ids)
-        return MapUpdate(t=t, seq=self._next_seq(), map_id=m.map_id, version=self.version, reset=d.reset,
+        return MapUpdate(t=t, map_id=m.map_id, version=self.version, reset=d.reset,
                          keyframes=records, keyframe_poses=poses, point_ids=ids.tolist(), point_xyz=xyz.reshape(-1).tolist(),
                          point_keyframe=src.tolist(), point_level=lv.tolist(), point_uv=uv.reshape(-1).tolist(),
                          removed_point_ids=removed,
@@ -142,17 +122,15 @@ class MapperStage(Stage):
     # ------------------------------------------------------------------ handle
     def handle(self, msg: Message) -> list[Message]:
         if isinstance(msg, State):
-            self.states.append(msg)
-            while self.states and self.states[0].t < msg.t - STATE_HISTORY_S:
-                self.states.popleft()
+            self.states.add(msg)
             if self.pending_init is not None and abs(msg.t - self.pending_init.t) <= STATE_MATCH_S:
-                self.init_states.append(msg)     # late or out-of-order States around keyframe 1
+                self.init_states.add(msg)        # States around keyframe 1 that came after it
             return []
         if isinstance(msg, OperatorRequest):
             if msg.action == "init_map" and self.maker.initialised and msg.t - self.map_created_t > INIT_REQUEST_GRACE_S:
                 self.maker.reset()
                 self.pending_init = None
-                return [self._event(msg.t, "info", "map_reset", "map dropped for re-initialisation")]
+                return [event(self.name, msg.t, "map_reset", "map dropped for re-initialisation")]
             return []
         if isinstance(msg, Keyframe):
             return self._keyframe(msg)
@@ -160,7 +138,7 @@ class MapperStage(Stage):
             # the tracker abandoned an initialisation: its next init keyframe is a first one
             if msg.source == "tracker" and msg.name in TRACKER_INIT_ABANDONED and self.pending_init is not None:
                 self.pending_init = None
-                self.init_states = []
+                self.init_states.clear()
             return []
         return []
 
@@ -180,11 +158,11 @@ class MapperStage(Stage):
                 if self.maker.initialised:
                     # the tracker started a new initialisation: the old map goes
                     self.maker.reset()
-                    out.append(self._event(kf.t, "info", "map_reset", "map dropped for re-initialisation"))
+                    out.append(event(self.name, kf.t, "map_reset", "map dropped for re-initialisation"))
                 self.pending_init = kf
-                self.init_states = [s for s in self.states if abs(s.t - kf.t) <= STATE_MATCH_S]
-                out.append(self._event(kf.t, "info", "init_keyframe", "first init keyframe taken: move the camera "
-                                       f"~{self.settings.mapper.init_baseline_m * 100:.0f} cm sideways and take the second"))
+                self.init_states = StateHistory(math.inf, self.states.between(kf.t - STATE_MATCH_S, kf.t + STATE_MATCH_S))
+                out.append(event(self.name, kf.t, "init_keyframe", "first init keyframe taken: move the camera "
+                                 f"~{self.settings.mapper.init_baseline_m * 100:.0f} cm sideways and take the second"))
                 return out
             first, self.pending_init = self.pending_init, None
             try:
@@ -194,31 +172,31 @@ class MapperStage(Stage):
                                             R21_prior=None if poses is None else poses[1][:3, :3].T @ poses[0][:3, :3])
             except InitError as exc:
                 self.counts["init_failures"] += 1
-                return [self._event(kf.t, "error", "init_failed", f"map initialisation failed: {exc}", "warning")]
+                return [event(self.name, kf.t, "init_failed", f"map initialisation failed: {exc}", kind="error", severity="warning")]
             self.world_from_map = self._anchor(first.t)
-            self.init_states = []
+            self.init_states.clear()
             self.map_created_t = kf.t
             self.last_ba_rms_px = rep.ba.final_rms_px
             out = [self._update(kf.t, self.maker.take_delta())]
             if self.world_from_map is None:
                 self.counts["unanchored_maps"] += 1
-                out.append(self._event(kf.t, "info", "map_unanchored",
-                                       f"no EKF state within {STATE_MATCH_S} s of the first init keyframe: "
-                                       "the map goes out without a world anchor (the EKF anchors it)", "warning"))
-            out.append(self._event(kf.t, "info", "map_initialised",
-                                   f"map initialised with {rep.n_points} points (median parallax {rep.median_parallax_deg:.1f} deg, "
-                                   f"{rep.n_inliers}/{rep.n_matches} matches fit)"))
+                out.append(event(self.name, kf.t, "map_unanchored",
+                                 f"no EKF state within {STATE_MATCH_S} s of the first init keyframe: "
+                                 "the map goes out without a world anchor (the EKF anchors it)", severity="warning"))
+            out.append(event(self.name, kf.t, "map_initialised",
+                             f"map initialised with {rep.n_points} points (median parallax {rep.median_parallax_deg:.1f} deg, "
+                             f"{rep.n_inliers}/{rep.n_matches} matches fit)"))
             return out
         if not self.maker.initialised:
             self.counts["keyframes_rejected"] += 1
-            return [self._event(kf.t, "info", "keyframe_ignored", "keyframe ignored: no map yet (initialise first)", "warning")]
-        T = pose_from16(kf.T_map_from_cam)
+            return [event(self.name, kf.t, "keyframe_ignored", "keyframe ignored: no map yet (initialise first)", severity="warning")]
+        T = pose_from16(kf.T_map_from_cam, "keyframe.T_map_from_cam")
         wanted, why = self.maker.keyframe_wanted(T, kf.t, kf.reason)
         if not wanted:
             self.counts["keyframes_rejected"] += 1
             if kf.reason == "auto":
                 return []
-            return [self._event(kf.t, "info", "keyframe_rejected", f"keyframe not added: {why}", "warning")]
+            return [event(self.name, kf.t, "keyframe_rejected", f"keyframe not added: {why}", severity="warning")]
         rep = self.maker.add_keyframe(img, T, kf.t, kf.frame_number)
         self.last_keyframe_ms = rep.timings_ms
         if rep.ba is not None:
@@ -226,18 +204,15 @@ class MapperStage(Stage):
         m = self.maker.map
         assert m is not None
         return [self._update(kf.t, self.maker.take_delta()),
-                self._event(kf.t, "keyframe", "keyframe_added",
-                            f"keyframe {rep.kf_id} added ({kf.reason}): {rep.n_found} points re-found, {rep.n_new} new; "
-                            f"map {len(m.keyframes)} keyframes, {len(m.points)} points")]
-
-    def _nearest_state(self, t: float, states) -> State | None:
-        best = min(states, key=lambda s: abs(s.t - t), default=None)
-        return best if best is not None and abs(best.t - t) <= STATE_MATCH_S else None
+                event(self.name, kf.t, "keyframe_added",
+                      f"keyframe {rep.kf_id} added ({kf.reason}): {rep.n_found} points re-found, {rep.n_new} new; "
+                      f"map {len(m.keyframes)} keyframes, {len(m.points)} points", kind="keyframe")]
 
     def _ekf_camera_poses(self, t1: float, t2: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The EKF's camera poses (T_world_from_cam) at the two init keyframes, or None."""
-        a = self._nearest_state(t1, [*self.init_states, *self.states])
-        b = self._nearest_state(t2, self.states)
+        # every State near keyframe 1 is in init_states (kept from the history when it came, added after)
+        a = self.init_states.nearest(t1, STATE_MATCH_S)
+        b = self.states.nearest(t2, STATE_MATCH_S)
         if a is None or b is None or a is b:
             return None
         offset = self.settings.camera.offset_m
@@ -259,10 +234,9 @@ class MapperStage(Stage):
     def _anchor(self, t: float) -> WorldFromMap | None:
         """The EKF's camera pose at time t as the map's world anchor: identity when no
         State was ever seen (offline), None when none is within STATE_MATCH_S of t."""
-        candidates = [*self.init_states, *self.states]
-        if not candidates:
+        if not self.init_states and not self.states:
             return WorldFromMap()
-        best = self._nearest_state(t, candidates)
+        best = self.init_states.nearest(t, STATE_MATCH_S)
         if best is None:
             return None
         T = camera_pose_of(best, self.settings.camera.offset_m)
