@@ -31,7 +31,7 @@ def ardrone_data() -> Path:
 
 @pytest.fixture(scope="session")
 def recorded_flight(tmp_path_factory):
-    """A simulated flight (take off, the seed's map initialisation, 3 s HOLD) recorded
+    """A simulated flight (take off, the map initialisation of the reference thesis, 3 s HOLD) recorded
     in lockstep, once per session: the replay and the views tests share it (read only)."""
     from dronehold.bench.recorder import record_flight
     path = tmp_path_factory.mktemp("flight") / "flight.mcap"

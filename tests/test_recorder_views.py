@@ -1,5 +1,5 @@
 """Flights looked at afterwards (recorder/flight.py, foxglove.py, plot.py): a
-lockstep flight recorded with the recorder stage (take off, the seed's map
+lockstep flight recorded with the recorder stage (take off, the reference thesis's map
 initialisation, 3 s HOLD) is exported for Foxglove — every channel has its
 well-known schema, JSON that validates against it, and sample messages that
 say what the recording said — and drawn as the four-panel report.

@@ -1,5 +1,6 @@
-"""The map in 3D (the seed's third window, §6.1): the map's points, the
-keyframes as small camera frusta, the drone with its heading and its 3D trail,
+"""The map in 3D (the third window of the operator UI in the reference thesis,
+Škoda 2014, §6.1): the map's points, the keyframes as small camera frusta, the
+drone with its heading and its 3D trail,
 and the world axes at the origin (x red, y green, z blue), drawn with braille
 cells — each cell holds 2 x 4 dots, so a W x H pane has 2W x 4H nearly square
 dots — by `render_map`, shown by `MapPane`.
