@@ -4,20 +4,21 @@ A message is a frozen dataclass. On the wire it is one msgpack map (one ZeroMQ
 frame, images included as bytes — CONFLATE subscribers would lose the header of
 a multipart message) holding `v` (schema version), `type` (the class's TYPE),
 `t` (capture time on the host monotonic clock, seconds; in lockstep the
-simulator's clock), `seq` (per-publisher counter) and the payload fields.
+simulator's clock), `seq` (per-publisher counter, stamped by the process
+runtime per message type; stages leave it 0) and the payload fields.
 
 `decode(data)` validates the version, the type and every field's type; anything
 malformed raises `MessageError` — never another exception — so a stage can
 count and drop bad input. Numbers: a float field accepts an int; sequences are
 lists of numbers (no numpy arrays on the wire — convert with `.tolist()`).
 
-Flow (see README, ARCHITECTURE):
+Flow (see docs/architecture.md):
   link      -> Navdata, Frame, LinkBytes (recorder), Event
   tracker   -> VisualPose, Keyframe (to the mapper)
   mapper    -> MapUpdate (to the tracker's replica), Event
   ekf       -> State (now), PredictedState (now + control delay)
   controller-> Command (to the link), Event
-  api       -> OperatorRequest (to stages), Telemetry (to operators); OperatorReply back
+  api       -> OperatorRequest (to stages), Telemetry and MapView (to operators); OperatorReply back
   every stage -> Heartbeat
 """
 
@@ -41,7 +42,7 @@ _REGISTRY: dict[str, type["Message"]] = {}
 class Message:
     TYPE: ClassVar[str] = ""
     t: float = 0.0          # capture time, host monotonic seconds (simulated time in lockstep)
-    seq: int = 0            # per-publisher sequence number
+    seq: int = 0            # per-publisher sequence number (the runtime's to stamp)
 
     def __init_subclass__(cls, **kw: Any) -> None:
         super().__init_subclass__(**kw)
@@ -280,6 +281,30 @@ class Telemetry(Message):
     stages: dict = field(default_factory=dict)                 # name -> {"alive", "cpu", "rate_hz", ...}
 
 
+@dataclass(frozen=True, kw_only=True)
+class MapView(Message):
+    """The operator's picture of the map (api -> operators and the recorder),
+    made by `dronehold.mapview.MapSummarizer`: at most `[runtime] map_view_points`
+    points, sent at most `map_view_hz` and only when the map changed, as deltas on
+    the previous summary (`number` - 1) with a full one every few seconds for
+    clients that join late. Points are in the map frame, float32 little-endian
+    x y z per id; keyframe poses are float32 3x4 rows of T_map_from_cam;
+    `world_from_map` (8 numbers, see dronehold.frames) and the EKF's `scale` put
+    both into the world frame."""
+    TYPE: ClassVar[str] = "map_view"
+    map_id: int = 0
+    number: int = 0                     # summaries of this map so far; a delta applies to number - 1
+    full: bool = False                  # True: replaces what the client holds
+    point_ids: list[int] = field(default_factory=list)      # added or moved points
+    point_xyz: bytes = b""
+    removed_point_ids: list[int] = field(default_factory=list)
+    keyframe_ids: list[int] = field(default_factory=list)   # every keyframe shown (always complete)
+    keyframe_poses: bytes = b""
+    world_from_map: list[float] = field(default_factory=list)
+    scale: float = 1.0
+    points_total: int = 0               # points in the map (more than shown when over the bound)
+
+
 # ------------------------------------------------------------------------------ health
 
 @dataclass(frozen=True, kw_only=True)
@@ -292,6 +317,14 @@ class Event(Message):
     active: bool = True         # a failsafe turning on (true) or off (false)
     text: str = ""
     severity: str = "info"      # info | warning | error | critical
+
+
+def event(source: str, t: float, name: str, text: str, *, kind: str = "info", severity: str = "info",
+          active: bool = True) -> Event:
+    """The one way to build an Event: who, when, which, what; the rest by keyword
+    (positional kind/severity came in a different order in every stage). `seq` is
+    the runtime's to stamp."""
+    return Event(t=t, source=source, kind=kind, name=name, active=active, text=text, severity=severity)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -328,11 +361,20 @@ class Truth(Message):
 
 # ----------------------------------------------------------------------------- codec
 
+_WIRE_NUMBERS = {float: (int, float), int: (int,)}   # what msgpack gives for a float / int field
+
+
 def _valid(tp: Any, value: Any) -> bool:
     origin = typing.get_origin(tp)
     if origin is list:
         (item,) = typing.get_args(tp) or (Any,)
-        return isinstance(value, list) and all(_valid(item, v) for v in value)
+        if not isinstance(value, list):
+            return False
+        # fast path for number lists (covariances, point arrays): exact wire types, no per-item recursion
+        exact = _WIRE_NUMBERS.get(item)
+        if exact is not None and all(type(v) in exact for v in value):
+            return True
+        return all(_valid(item, v) for v in value)
     if origin is dict or tp is dict:
         return isinstance(value, dict) and all(isinstance(k, str) for k in value)
     if tp is Any:

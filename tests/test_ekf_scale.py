@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from dronehold.bench import ekf_scenario as sc
+from dronehold.config import EkfSettings
 from dronehold.ekf.scale import ScaleEstimator, ml_scale
+
+
+def estimator(**overrides) -> ScaleEstimator:
+    """The shipped [ekf] estimator with some arguments replaced."""
+    return ScaleEstimator.from_settings(EkfSettings(), **overrides)
 
 
 def test_ml_scale_recovers_the_true_factor_from_exact_pairs():
@@ -28,7 +34,7 @@ def test_ml_scale_under_noise_is_close():
 
 def test_outlier_pairs_are_rejected():
     rng = np.random.default_rng(2)
-    est = ScaleEstimator(prior_sigma=10.0)
+    est = estimator(sigma_m=0.1, prior_sigma=10.0)
     for i in range(30):
         d = rng.normal(size=3) * 0.5
         if i % 6 == 5:
@@ -40,7 +46,7 @@ def test_outlier_pairs_are_rejected():
 
 
 def test_window_pairs_and_reset():
-    est = ScaleEstimator(window_s=1.0, average=1, prior_sigma=10.0)
+    est = estimator(window_s=1.0, sigma_m=0.1, prior_sigma=10.0, average=1)
     changed = [est.add(t, np.array([0, 0, t]), np.array([0, 0, 1.5 * t])) for t in np.arange(0.0, 5.01, 0.1)]
     assert sum(changed) >= 4
     assert est.estimate.scale == pytest.approx(1.5, rel=1e-4)   # (the weak prior pulls a hair)
@@ -133,7 +139,7 @@ def test_small_vertical_bobbing_alone_fixes_the_scale():
     """A hover: the height hold bobs 1.5 cm, no horizontal motion; the sonar heights
     still pull a 40 % wrong prior to the truth, with a confidence that says so."""
     rng = np.random.default_rng(9)
-    est = ScaleEstimator(average=1, correlation_s=0.05)    # this noise is white: every node counts
+    est = estimator(average=1, correlation_s=0.05)    # this noise is white: every node counts
     true = 0.6
     for i in range(400):                                   # 20 s of nodes at 20 Hz
         t = 0.05 * i
@@ -148,7 +154,7 @@ def test_small_vertical_bobbing_alone_fixes_the_scale():
 
 
 def test_horizontal_pairs_never_claim_better_than_the_flow_scale_error():
-    est = ScaleEstimator(flow_scale_sigma=0.05, prior_sigma=10.0)
+    est = estimator(flow_scale_sigma=0.05, prior_sigma=10.0)
     rng = np.random.default_rng(10)
     for _ in range(60):
         d = np.append(rng.normal(size=2) * 0.5, 0.0)

@@ -20,7 +20,7 @@ from dronehold.config import ControlSettings
 from dronehold.controller.manoeuvre import ScaleManoeuvre
 from dronehold.controller.position import PositionController, Target
 from dronehold.geometry import wrap_deg
-from dronehold.messages import Event, State
+from dronehold.messages import Event, State, event
 
 
 @dataclass(frozen=True)
@@ -121,7 +121,7 @@ class Hold(_SteerTo):
 
     Vertical and yaw teleop (no tilt) override those two axes and carry the hold
     point's height / heading along, so the operator can adjust height in HOLD;
-    tilt input leaves HOLD (the controller switches to MANUAL, seed §6.2)."""
+    tilt input leaves HOLD (the controller switches to MANUAL, the reference thesis (Škoda 2014) §6.2)."""
     name = "HOLD"
 
     def __init__(self, target: Target, manoeuvre: ScaleManoeuvre | None = None) -> None:
@@ -143,8 +143,8 @@ class Hold(_SteerTo):
             finally:
                 self.goal = h
             if m.done:
-                out.events.append(Event(t=now, source="controller", kind="info", name="scale_manoeuvre",
-                                        text=f"scale manoeuvre done: climbed {m.height_m:.2f} m and back"))
+                out.events.append(event("controller", now, "scale_manoeuvre",
+                                        f"scale manoeuvre done: climbed {m.height_m:.2f} m and back"))
             return out
         out = self._steer(ctx)
         s, tele = ctx.steer, ctx.teleop
@@ -179,8 +179,8 @@ class Goto(_SteerTo):
         dist_m = math.sqrt((w.x - s.x) ** 2 + (w.y - s.y) ** 2 + (w.z - s.z) ** 2)
         dyaw_deg = abs(wrap_deg(w.yaw_deg - s.yaw_deg))
         if dist_m <= ctx.control.goto_tolerance_m and dyaw_deg <= ctx.control.goto_tolerance_deg:
-            out.events.append(Event(t=now, source="controller", kind="goto", name="reached",
-                                    text=f"waypoint {w.as_list()} reached: {dist_m:.3f} m, {dyaw_deg:.1f} deg off"))
+            out.events.append(event("controller", now, "reached",
+                                    f"waypoint {w.as_list()} reached: {dist_m:.3f} m, {dyaw_deg:.1f} deg off", kind="goto"))
             out.next = Hold(w)
         return out
 

@@ -52,6 +52,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dronehold.config import EkfSettings
+
 CONFIDENCE_BAND = 0.03          # confidence = P(|scale error| <= 3 %)
 MIN_VERTICAL_NODES = 20          # 4 s of nodes: fewer give a residual noise no one should trust
 MIN_CORRELATION = 0.5            # visual and sonar heights must correlate this well to say anything
@@ -125,10 +127,9 @@ def vertical_fit(v: np.ndarray, m: np.ndarray, sigma_v: float, sigma_m: float,
 
 
 class ScaleEstimator:
-    def __init__(self, window_s: float = 2.0, sigma_p: float = 0.05, sigma_m: float = 0.15,
-                 min_motion_m: float = 0.1, max_pairs: int = 60, initial: float = 1.0, average: int = 6,
-                 prior_sigma: float = 0.3, flow_scale_sigma: float = 0.05, sigma_visual_z: float = 0.005,
-                 sigma_sonar_m: float = 0.005, vertical_window_s: float = 60.0, correlation_s: float = 1.0) -> None:
+    def __init__(self, *, window_s: float, sigma_p: float, sigma_m: float, min_motion_m: float, prior_sigma: float,
+                 flow_scale_sigma: float, sigma_visual_z: float, sigma_sonar_m: float, vertical_window_s: float,
+                 correlation_s: float, max_pairs: int = 60, initial: float = 1.0, average: int = 6) -> None:
         self.window_s = window_s
         self.sigma_p = sigma_p        # horizontal pair: visual displacement noise, map units
         self.sigma_m = sigma_m        # horizontal pair: flow-odometry displacement noise, metres
@@ -150,6 +151,18 @@ class ScaleEstimator:
         self._horizontal: tuple[float, float, int, int] | None = None      # lambda, sigma, used, rejected
         self._vertical: tuple[float, float, int] | None = None             # lambda, sigma, outliers
         self.estimate = self._prior_estimate()
+
+    @classmethod
+    def from_settings(cls, e: EkfSettings, **overrides) -> "ScaleEstimator":
+        """The estimator the [ekf] settings describe (the one place its noise and windows
+        default); `overrides` replace single arguments (tests)."""
+        kw = dict(window_s=e.scale_window_s, sigma_p=e.scale_sigma_visual, sigma_m=e.scale_sigma_metric_m,
+                  min_motion_m=e.scale_min_motion_m, prior_sigma=e.scale_prior_sigma,
+                  flow_scale_sigma=e.scale_flow_scale_sigma, sigma_visual_z=e.scale_sigma_visual_z,
+                  sigma_sonar_m=e.scale_sigma_sonar_m, vertical_window_s=e.scale_vertical_window_s,
+                  correlation_s=e.scale_correlation_s)
+        kw.update(overrides)
+        return cls(**kw)
 
     def _prior_estimate(self) -> ScaleEstimate:
         sigma = self.prior_sigma * self.initial
@@ -227,6 +240,12 @@ class ScaleEstimator:
         weight = math.sqrt(self.window_s / (t - self._start[0]))
         self._start = node
         self.add_pair(dp, dm, weight)
+
+    @classmethod
+    def from_settings(cls, e: EkfSettings) -> "ScaleEstimator":
+        """The estimator the [ekf] settings describe (the one place its noise and window default)."""
+        return cls(e.scale_window_s, e.scale_sigma_visual, e.scale_sigma_metric_m, e.scale_z_weight,
+                   e.scale_min_motion_m, e.scale_prior_sigma)
 
     def add_pair(self, dp: np.ndarray, dm: np.ndarray, weight: float = 1.0) -> bool:
         """One horizontal displacement pair (map units, metres). `weight` scales both
