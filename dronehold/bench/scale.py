@@ -117,7 +117,6 @@ def _goto_legs(f: hold.HeldFlight) -> list[float]:
 def true_scale(trace: hold.Trace, t_from: float, t_to: float) -> float | None:
     """Metres per map unit of the flight's last map between t_from and t_to: the
     Sim(3) fit of its camera centres to the true ones (None: too little motion)."""
-    import numpy as np
     from dronehold.mapper.align import path_length, umeyama_sim3
 
     t, est, true = hold.vision_pairs(trace)

@@ -241,12 +241,6 @@ class ScaleEstimator:
         self._start = node
         self.add_pair(dp, dm, weight)
 
-    @classmethod
-    def from_settings(cls, e: EkfSettings) -> "ScaleEstimator":
-        """The estimator the [ekf] settings describe (the one place its noise and window default)."""
-        return cls(e.scale_window_s, e.scale_sigma_visual, e.scale_sigma_metric_m, e.scale_z_weight,
-                   e.scale_min_motion_m, e.scale_prior_sigma)
-
     def add_pair(self, dp: np.ndarray, dm: np.ndarray, weight: float = 1.0) -> bool:
         """One horizontal displacement pair (map units, metres). `weight` scales both
         (its noise stays in the sigma_p : sigma_m ratio the estimator assumes, so it is
