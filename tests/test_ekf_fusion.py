@@ -72,9 +72,7 @@ def test_vision_blackout_coasts_and_recovers():
     assert drift > 1.0
     assert {x.vision for x in run.states if 8.7 < x.t < 10.0} == {"lost"}
     assert at_end < 0.25
-    # 1.5 s: the blackout run's scale estimate lacks the twin's 2 s of height nodes; 0.5 % apart
-    # at ~3 m from the anchor is 1.5 cm of the 2 cm band (the vertical scale channel, issue 14)
-    assert back is not None and back < 1.5
+    assert back is not None and back < 1.0
     assert excess[t >= 11.0].max() < 0.03
     jumps = np.abs(np.diff(np.array([[x.x, x.y, x.z] for x in run.states]), axis=0)).max()
     assert jumps < 0.05
