@@ -238,6 +238,7 @@ class RuntimeSettings:
     remote_stages: tuple[str, ...] = setting((), doc="stages the daemon does not start because they run on another host")
     stage_hung_s: float = setting(5.0, min=0.1, max=600.0, doc="a running stage silent this long is killed and restarted")
     land_timeout_s: float = setting(8.0, min=0.0, max=120.0, doc="on SIGTERM/SIGINT while flying: wait this long for the landing before stopping")
+    checkpoint_dir: str = setting("", doc="restarted stages resume from checkpoints here (the mapper's map); the daemon sets it to runtime_dir/checkpoint; empty = none")
 
 
 @dataclass(frozen=True)

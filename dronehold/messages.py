@@ -19,6 +19,7 @@ Flow (see README, ARCHITECTURE):
   controller-> Command (to the link), Event
   api       -> OperatorRequest (to stages), Telemetry (to operators); OperatorReply back
   every stage -> Heartbeat
+  a restarted stage -> StageJoined; the owners of what it needs -> Snapshot (docs/restart.md)
 """
 
 from __future__ import annotations
@@ -303,6 +304,29 @@ class Heartbeat(Message):
     msgs_out: int = 0
     dropped: int = 0            # malformed or overflowed input
     info: dict = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------ resume
+
+@dataclass(frozen=True, kw_only=True)
+class StageJoined(Message):
+    """A restarted stage announces itself (repeated until its snapshots came, see
+    dronehold.stage): the stages named in `sources` answer with a Snapshot."""
+    TYPE: ClassVar[str] = "stage_joined"
+    stage: str = ""
+    pid: int = 0
+    sources: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Snapshot(Message):
+    """What `source` holds of the state the restarted `stage` (process `pid`) lost:
+    a stage-specific map (`Stage.snapshot`), empty when the source has nothing."""
+    TYPE: ClassVar[str] = "snapshot"
+    stage: str = ""
+    pid: int = 0
+    source: str = ""
+    state: dict = field(default_factory=dict)
 
 
 # ------------------------------------------------------------------------- ground truth

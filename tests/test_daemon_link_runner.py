@@ -15,6 +15,7 @@ from dronehold.messages import Command, Navdata, OperatorRequest
 from dronehold.runtime import bus, paths
 from dronehold.runtime.process import LatencyMeter, LinkRunner, StageSpec
 from dronehold.runtime.supervisor import Supervisor
+from dronehold.stage import LinkStage
 
 
 class FakeIO:
@@ -38,8 +39,12 @@ class FakeIO:
         pass
 
 
-class FakeCore:
+class FakeCore(LinkStage):
+    """A link core without a latency meter of its own (the runner meters at hand-off)."""
     inputs = (Command, OperatorRequest)
+
+    def __init__(self) -> None:
+        super().__init__(config.Settings())
 
 
 def test_emergency_reaches_the_link_socket_directly(tmp_path):

@@ -14,7 +14,7 @@ from dronehold.config import Settings
 from dronehold.controller.stage import ControllerStage
 from dronehold.errors import DroneholdError
 from dronehold.runtime.lockstep import Lockstep
-from dronehold.stage import Stage
+from dronehold.stage import LinkStage, Stage
 
 
 @dataclass(frozen=True)
@@ -79,11 +79,12 @@ class PointDrone:
         return m.Truth(t=self.t, position_m=list(self.p), velocity_m_s=list(self.v))
 
 
-class EchoLink:
+class EchoLink(LinkStage):
     """LinkCore's interface: decodes the stand-in navdata, sends the newest command."""
     inputs = (m.Command, m.OperatorRequest)
 
     def __init__(self, settings: Settings) -> None:
+        super().__init__(settings)
         self.last = m.Command(kind="hover")
         self.outputs: list[m.Message] = []
         self.requests: list[str] = []
@@ -95,11 +96,12 @@ class EchoLink:
     def on_video(self, data: bytes, t_arrival: float) -> list[m.Message]:
         return []
 
-    def on_message(self, msg: m.Message) -> None:
+    def on_message(self, msg: m.Message, now: float | None = None) -> list[m.Message]:
         if isinstance(msg, m.Command):
             self.last = msg
         else:
             self.requests.append(msg.action)
+        return []
 
     def datagrams_due(self, now: float) -> list[bytes]:
         return [m.encode(self.last)]

@@ -78,8 +78,8 @@ def bind(sock: zmq.Socket, endpoint: str, key: str) -> None:
 
 class ApiRunner(StageRunner):
     def __init__(self, name: str, stage, settings: Settings, endpoints: dict[str, str],
-                 ctx: zmq.Context | None = None) -> None:
-        super().__init__(name, stage, settings, endpoints, ctx)
+                 ctx: zmq.Context | None = None, resuming: bool = False) -> None:
+        super().__init__(name, stage, settings, endpoints, ctx, resuming=resuming)
         keys_dir = settings.runtime.curve_keys_dir
         self.router = self.ctx.socket(zmq.ROUTER)
         self.router.setsockopt(zmq.LINGER, 0)

@@ -65,6 +65,15 @@ the IO sends at once but not sooner than that after its previous send (an
 emergency has no gap). Between early sends the 30 ms cadence still runs, so the
 drone's watchdog is fed as before.
 
+Resume (a restarted link process, `resume`): the drone is the owner of the
+session, so the core takes it over from the first navdata instead of starting
+it again: no REF is sent before that packet (a REF with the take-off bit low
+would land a flying drone); the flying level follows the packet's FLYING bit;
+a drone past bootstrap keeps its configuration (no AT*CONFIG handshake, which
+would reset the video encoder), and the read-back (CTRL 4) checks it: only
+keys the dump contradicts are sent again. The AT sequence restarts at 1, which
+the firmware takes as a reset of its counter.
+
 Latency: `latency` (`dronehold.link.latency.LatencyMeter`) gets every navdata
 message, every command at hand-off (`on_message` with `now`) and every command
 when the first AT datagram carrying its PCMD goes out (`datagrams_due`).
@@ -83,6 +92,7 @@ from dronehold.link.readback import ConfigDump, compare
 from dronehold.link.video import H264Decoder
 from dronehold.messages import COMMAND_KINDS, Command, Event, Frame, LinkBytes, Message, Navdata, OperatorRequest
 from dronehold.protocol import at, navdata as nd, pave
+from dronehold.stage import LinkStage, Resumed
 
 log = logging.getLogger(__name__)
 
@@ -107,11 +117,13 @@ def _fmt(value: object) -> str:
     return str(value)
 
 
-class LinkCore:
+class LinkCore(LinkStage):
     inputs = (Command, OperatorRequest)     # what the runtimes route to on_message
 
     def __init__(self, settings: Settings) -> None:
-        self.settings = settings
+        super().__init__(settings)
+        self._taking_over = False              # resumed: take the session over at the first navdata
+        self._config_resumed = False           # the configuration was kept at a take-over (read-back pending)
         self.encoder = at.AtEncoder()
         self.framer = pave.PaveFramer()
         self.decoder = H264Decoder(settings.link.video_threads)
@@ -220,6 +232,8 @@ class LinkCore:
             self._seen_navdata = True
             out += self._event(t_arrival, "navdata_started", f"navdata arriving (state 0x{pkt.state:08x})",
                                "info", kind="info", rate_limited=False)
+        if self._taking_over:
+            out += self._take_over(pkt, t_arrival)
         if pkt.state & nd.StateBits.EMERGENCY and self._emergency_sends_left:
             self._emergency_sends_left = 0       # the drone took it: stop toggling
         if not pkt.state & nd.StateBits.EMERGENCY and self._reset_sends_left:
@@ -391,6 +405,28 @@ class LinkCore:
         self._outputs += self._event(t, "emergency", f"EMERGENCY: motors cut ({why})", "critical",
                                      kind="failsafe", rate_limited=False)
 
+    # --------------------------------------------------------------- resume
+
+    def resume(self, snapshots: dict, now: float) -> Resumed:
+        self._taking_over = True
+        return Resumed("taking the drone session over at its first navdata (no take-off, no reconfiguration)")
+
+    def _take_over(self, pkt: nd.NavdataPacket, t_arrival: float) -> list[Message]:
+        """The first packet after a restart: keep what the drone is doing (see the module docstring)."""
+        self._taking_over = False
+        self._flying = bool(pkt.state & nd.StateBits.FLYING)
+        kept = not pkt.bootstrap
+        if kept:
+            self._config_queue = []
+            self._config_done = [k for k, _ in self._config_items()]
+            self._config_phase = "done"
+            self._readback, self._readback_tries = "request", 0
+            self._config_resumed = True
+        return self._event(t_arrival, "session_taken_over",
+                           f"drone session taken over: {'flying' if self._flying else 'on the ground'}, "
+                           + ("configuration kept (checked by its dump)" if kept else "bootstrap: configuring it"),
+                           "info", kind="info", rate_limited=False)
+
     # --------------------------------------------------------------- config
 
     def _config_items(self) -> list[tuple[str, str]]:
@@ -525,6 +561,12 @@ class LinkCore:
             self._readback = "mismatch"
             out += self._event(t_arrival, "config_mismatch", "the drone does not hold the configured values: "
                                + "; ".join(self._readback_mismatches), "error", rate_limited=False)
+            if self._config_resumed:
+                # a taken-over session: configure only what the drone does not hold
+                wrong = {m.split(" ", 1)[0] for m in self._readback_mismatches}
+                self._config_queue = [(k, v) for k, v in self._config_items() if k in wrong]
+                self._config_done = [k for k in self._config_done if k not in wrong]
+                self._config_phase, self._config_resumed = "clear", False
         else:
             self._readback = "verified"
             absent = f" ({len(self._readback_missing)} not in its dump: {', '.join(self._readback_missing)})" \
@@ -560,7 +602,8 @@ class LinkCore:
             # bit 8 with the take-off bit low, so the take-off after it is a rising edge
             self._reset_sends_left -= 1
             commands.append(self.encoder.ref(takeoff=False, emergency=True))
-        elif not emergency:
+        elif not emergency and not self._taking_over:
+            # (taking over: no REF before the drone said whether it flies)
             commands.append(self.encoder.ref(takeoff=self._flying))
         if self._have_command and self._command_t is None:
             self._command_t = now

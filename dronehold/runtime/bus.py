@@ -59,6 +59,7 @@ class BusSockets:
                  inputs: tuple[type[Message], ...], latest_only: tuple[type[Message], ...] = (),
                  curve_dir: str = "") -> None:
         self._curve_dir = curve_dir if bus_pub.startswith("tcp://") else ""
+        self._bus_pub = bus_pub
         self.pub = self._socket(ctx, zmq.PUB)
         self.pub.setsockopt(zmq.SNDHWM, BUS_HWM)
         self.pub.connect(bus_sub)
@@ -78,6 +79,15 @@ class BusSockets:
                 sub.setsockopt(zmq.SUBSCRIBE, topic(c))
                 sub.connect(bus_pub)
                 self.subs.append(sub)
+
+    def open_sub(self, ctx: zmq.Context, classes: tuple[type[Message], ...]) -> zmq.Socket:
+        """One more SUB for a while (a restarted stage's snapshots); the caller closes it."""
+        sub = self._socket(ctx, zmq.SUB)
+        sub.setsockopt(zmq.RCVHWM, BUS_HWM)
+        for c in classes:
+            sub.setsockopt(zmq.SUBSCRIBE, topic(c))
+        sub.connect(self._bus_pub)
+        return sub
 
     def _socket(self, ctx: zmq.Context, kind: int) -> zmq.Socket:
         sock = ctx.socket(kind)

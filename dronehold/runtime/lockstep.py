@@ -20,6 +20,11 @@ stage's `tick_hz`; the runtime emits a `Heartbeat` per stage (and "link") every
 `[runtime] heartbeat_s`, as the process runtime does. Operator requests enter
 through the ApiStage exactly as from the API socket (`request`).
 
+Restarts: `restart(name)` replaces a stage (or the link) by a new instance as
+the supervisor does after a crash, and runs the resume handshake at once: the
+stages in its `resume_from` give `snapshot(name)`, the new instance gets
+`resume(...)`, its Event and outputs are routed (docs/restart.md).
+
 Compute time: `time.perf_counter()` around each handle/tick, per stage
 (`compute_stats()`); in lockstep every latency is zero by construction, so that
 is the figure worth reporting.
@@ -28,7 +33,6 @@ is the figure worth reporting.
 from __future__ import annotations
 
 import heapq
-import inspect
 import logging
 import time
 from collections import deque
@@ -37,7 +41,7 @@ from typing import Any, Callable, Iterable
 from dronehold.config import Settings
 from dronehold.errors import DroneholdError
 from dronehold.messages import Frame, Heartbeat, Message, OperatorReply, OperatorRequest, Truth
-from dronehold.stage import load_class
+from dronehold.stage import LinkStage, Stage, load_class, resume_event
 
 log = logging.getLogger(__name__)
 
@@ -55,10 +59,10 @@ LINK_CORE = "dronehold.link.core:LinkCore"
 class _StageSlot:
     """A stage with its counters and the time of its next tick."""
 
-    def __init__(self, stage: Any, name: str) -> None:
+    def __init__(self, stage: Stage, name: str) -> None:
         self.stage = stage
         self.name = name
-        self.inputs = tuple(getattr(stage, "inputs", ()))
+        self.inputs = tuple(stage.inputs)
         self.msgs_in = 0
         self.msgs_out = 0
         self.dropped = 0
@@ -99,7 +103,7 @@ class Lockstep:
     """
 
     def __init__(self, settings: Settings, source: Any, stages: Iterable[Any] | None = None, *,
-                 link: Any = None, max_step_s: float = 0.005, truth_hz: float = 0.0, t0: float = 0.0) -> None:
+                 link: LinkStage | None = None, max_step_s: float = 0.005, truth_hz: float = 0.0, t0: float = 0.0) -> None:
         if max_step_s <= 0:
             raise DroneholdError(f"lockstep: max_step_s must be positive, got {max_step_s}")
         self.settings = settings
@@ -112,9 +116,8 @@ class Lockstep:
             if isinstance(spec, str):
                 spec = load_class(spec)
             stage = spec(settings) if isinstance(spec, type) else spec
-            self.slots.append(_StageSlot(stage, getattr(stage, "name", "") or type(stage).__name__))
+            self.slots.append(_StageSlot(stage, stage.name or type(stage).__name__))
         self.link_slot = _StageSlot(self.link, "link")
-        self._link_takes_now = "now" in inspect.signature(self.link.on_message).parameters
         self._routes: dict[type, list[_StageSlot]] = {}
         self._subscribers: list[Callable[[Message], None]] = []
         self._queue: deque[Message] = deque()
@@ -194,6 +197,30 @@ class Lockstep:
                 self._schedule(k + 1, kind, slot)
             self._drain()
 
+    def restart(self, name: str, stage: Stage | None = None) -> Stage:
+        """Replace stage `name` ("link" = the LinkCore) by `stage` (default: a new
+        instance of its class) as after a crash: nothing of the old one survives
+        but what its sources' snapshots and its own checkpoints give back."""
+        slot = self.link_slot if name == "link" else next((s for s in self.slots if s.name == name), None)
+        if slot is None:
+            raise DroneholdError(f"lockstep: no stage named {name!r} to restart")
+        new = stage if stage is not None else type(slot.stage)(self.settings)
+        sources = {s.name: s for s in self.slots}
+        snapshots = {}
+        for src in new.resume_from:
+            state = sources[src].stage.snapshot(name) if src in sources else None
+            if state is not None:
+                snapshots[src] = state
+        slot.stage = new
+        if slot is self.link_slot:
+            self.link = new
+        resumed = new.resume(snapshots, self.now)
+        missing = tuple(s for s in new.resume_from if s not in snapshots)
+        for msg in [*resumed.out, resume_event(name, resumed, self.now, missing)]:
+            self._emit(msg)
+        self._drain()
+        return new
+
     def compute_stats(self) -> dict[str, dict[str, float]]:
         """Per stage: calls, total compute ms (perf_counter), ms per video frame, its
         CPU-time counterpart (thread_time: the same figure without the time the
@@ -216,7 +243,7 @@ class Lockstep:
 
     # -------------------------------------------------------------- internals
     def _period(self, slot: Any) -> float:
-        hz = float(getattr(slot.stage, "tick_hz", 0.0) or 0.0)
+        hz = float(slot.stage.tick_hz or 0.0)
         return 1.0 / hz if hz > 0 else 0.0
 
     def _schedule(self, k: int, kind: str, slot: Any) -> None:
@@ -277,17 +304,14 @@ class Lockstep:
     def _route(self, tp: type) -> list[_StageSlot]:
         if tp not in self._routes:
             targets = [s for s in self.slots if tp in s.inputs]
-            if tp in getattr(self.link, "inputs", ()) or (not hasattr(self.link, "inputs") and tp.TYPE in ("command", "operator_request")):
+            if tp in self.link.inputs:
                 targets.insert(0, self.link_slot)   # emergency reaches the link before anything else
             self._routes[tp] = targets
         return self._routes[tp]
 
     def _link_message(self, msg: Message) -> list[Message]:
-        if self._link_takes_now:
-            out = list(self.link.on_message(msg, now=self.now) or [])
-        else:
-            out = list(self.link.on_message(msg) or [])
-        if getattr(self.link, "urgent", False):
+        out = list(self.link.on_message(msg, now=self.now) or [])
+        if self.link.urgent:
             # an emergency goes out now, not at the next send period
             self._send(self.now)
         return out + list(self.link.drain_outputs() or [])

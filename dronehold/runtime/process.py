@@ -33,6 +33,17 @@ and on the wire, is measured by the link core's own meter
 the heartbeat as `info["latency_ms"]`; a core without one (a test's fake) is
 metered here at hand-off.
 
+Restart as resume (docs/restart.md): the supervisor starts a restarted stage
+with `StageSpec.restart` > 0. Its runner then publishes `StageJoined` (every
+JOIN_REPEAT_S) and waits, reading nothing else, for a `Snapshot` from each
+stage in the stage's `resume_from`, at most RESUME_WAIT_S; then it calls
+`stage.resume` with what came and publishes the one Event that says what the
+stage resumed from (`stage.resume_event`). Its inputs queue meanwhile (the
+CONFLATE ones keep their newest). Every runner answers a StageJoined that
+names its stage with `stage.snapshot(joiner)`; the snapshot SUB exists only
+while joining, so a snapshot (the whole map for the tracker) costs nothing to
+the stages that do not wait for it.
+
 Children ignore SIGINT (Ctrl-C reaches the whole process group, and the
 supervisor must be able to land the drone first), stop on SIGTERM and exit
 when their parent is gone.
@@ -56,9 +67,9 @@ from dronehold.errors import DroneholdError, MessageError
 from dronehold.link.latency import LatencyMeter
 from dronehold.messages import decode as decode_message
 from dronehold.messages import (Command, Event, Heartbeat, Keyframe, LinkBytes, MapUpdate, Message, Navdata,
-                                OperatorRequest, PredictedState, State, VisualPose)
+                                OperatorRequest, PredictedState, Snapshot, StageJoined, State, VisualPose)
 from dronehold.runtime import bus as busmod
-from dronehold.stage import load_class
+from dronehold.stage import JOIN_REPEAT_S, RESUME_WAIT_S, LinkStage, Resumed, Stage, load_class, resume_event
 
 log = logging.getLogger(__name__)
 
@@ -85,6 +96,7 @@ class StageSpec:
     runner: str = "stage"        # "stage" | "link" | "api"
     replay_file: str = ""        # link only: feed this recording instead of talking to a drone
     replay_slowdown: float = 0.0  # with replay_file: real time x this (0 = [application] slowdown_times)
+    restart: int = 0             # how many times the supervisor restarted this stage (> 0: resume)
 
     @classmethod
     def for_name(cls, name: str, target: str | None = None) -> "StageSpec":
@@ -104,8 +116,9 @@ class _Stop:
 
 
 class StageRunner:
-    def __init__(self, name: str, stage: Any, settings: Settings, endpoints: dict[str, str],
-                 ctx: zmq.Context | None = None, inputs: tuple | None = None, latest_only: tuple | None = None) -> None:
+    def __init__(self, name: str, stage: Stage, settings: Settings, endpoints: dict[str, str],
+                 ctx: zmq.Context | None = None, inputs: tuple | None = None, latest_only: tuple | None = None,
+                 resuming: bool = False) -> None:
         self.name = name
         self.stage = stage
         self.settings = settings
@@ -113,15 +126,16 @@ class StageRunner:
         self.ctx = ctx or zmq.Context()
         self.stop = _Stop()
         self.parent_pid = os.getppid()
-        self.inputs = tuple(inputs if inputs is not None else getattr(stage, "inputs", ()))
-        latest = tuple(latest_only if latest_only is not None else getattr(stage, "latest_only", ()))
-        self.bus = busmod.BusSockets(self.ctx, endpoints["bus_sub"], endpoints["bus_pub"], self.inputs, latest,
-                                     curve_dir=settings.runtime.curve_keys_dir)
+        self.inputs = tuple(inputs if inputs is not None else stage.inputs)
+        latest = tuple(latest_only if latest_only is not None else stage.latest_only)
+        # every runner hears StageJoined: it may own what a restarted stage needs
+        self.bus = busmod.BusSockets(self.ctx, endpoints["bus_sub"], endpoints["bus_pub"], (*self.inputs, StageJoined),
+                                     latest, curve_dir=settings.runtime.curve_keys_dir)
         self.poller = zmq.Poller()
         for s in self.bus.subs:
             self.poller.register(s, zmq.POLLIN)
         self._side: dict[zmq.Socket, tuple] = {}      # side-input SUB -> the message classes it may carry
-        for endpoint, types in dict(getattr(stage, "side_inputs", None) or {}).items():
+        for endpoint, types in dict(stage.side_inputs).items():
             self._add_side_input(endpoint, tuple(types))
         self._gap_types = {c.TYPE for c in self.inputs if c in SINGLE_PUBLISHER and c not in latest}
         self._last_seq: dict[str, int] = {}
@@ -130,11 +144,73 @@ class StageRunner:
         self.malformed = self.handle_errors = self.gaps = self.send_drops = 0
         self._last_error_log = -1e9
         self._hb_seq = 0
-        tick_hz = float(getattr(stage, "tick_hz", 0.0) or 0.0)
+        tick_hz = float(stage.tick_hz or 0.0)
         self.tick_period_s = 1.0 / tick_hz if tick_hz > 0 else 0.0
         now = time.monotonic()
         self.next_tick = now + self.tick_period_s if self.tick_period_s else float("inf")
         self.next_heartbeat = now      # first heartbeat at once: the supervisor waits for it
+        # joining (a restart): the snapshot SUB, what came, until when, next StageJoined
+        self._join_sub: zmq.Socket | None = None
+        self._snapshots: dict[str, dict] = {}
+        self._join_deadline = self._next_join = 0.0
+        self._resume_pending = resuming      # started in the first periodic(), once subclasses are set up
+
+    # ---------------------------------------------------------------- resume
+    @property
+    def joining(self) -> bool:
+        return self._join_sub is not None
+
+    def _start_join(self, now: float) -> None:
+        if not self.stage.resume_from:
+            self._resume(now)
+            return
+        self._join_sub = self.bus.open_sub(self.ctx, (Snapshot,))
+        self._join_deadline = now + RESUME_WAIT_S
+        self._next_join = now
+
+    def _join_step(self, now: float) -> None:
+        """Repeat StageJoined until every source answered or the wait is over."""
+        missing = [s for s in self.stage.resume_from if s not in self._snapshots]
+        if not missing or now >= self._join_deadline:
+            self._resume(now)
+        elif now >= self._next_join:
+            self._next_join = now + JOIN_REPEAT_S
+            self.send_bus(StageJoined(t=now, stage=self.name, pid=os.getpid(), sources=missing))
+
+    def _take_snapshots(self) -> None:
+        for _ in range(MAX_BATCH):
+            try:
+                frame = self._join_sub.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            msg = self.receive(frame)
+            if isinstance(msg, Snapshot) and msg.stage == self.name and msg.pid == os.getpid():
+                self._snapshots.setdefault(msg.source, msg.state)
+
+    def _resume(self, now: float) -> None:
+        if self._join_sub is not None:
+            self._join_sub.close(0)
+            self._join_sub = None
+        missing = tuple(s for s in self.stage.resume_from if s not in self._snapshots)
+        try:
+            resumed = self.stage.resume(self._snapshots, now)
+        except DroneholdError as exc:      # an unusable snapshot: today's fresh start
+            resumed = Resumed(f"snapshot unusable ({exc}): started fresh", fresh=True)
+        self._snapshots = {}
+        self.publish([*resumed.out, resume_event(self.name, resumed, now, missing)])
+        log.info("%s: %s", self.name, resumed.text)
+
+    def answer_join(self, joined: StageJoined) -> None:
+        if self.name not in joined.sources:
+            return
+        try:
+            state = self.stage.snapshot(joined.stage)
+        except DroneholdError as exc:
+            self._error(f"no snapshot for {joined.stage}: {exc}")
+            return
+        if state is not None:
+            self.send_bus(Snapshot(t=time.monotonic(), stage=joined.stage, pid=joined.pid, source=self.name,
+                                   state=state))
 
     # ---------------------------------------------------------------- output
     def publish(self, msgs: list[Message]) -> None:
@@ -226,7 +302,9 @@ class StageRunner:
             except zmq.Again:
                 return
             msg = self.receive(frame) if side is None else self.receive_side(frame, side)
-            if msg is not None:
+            if isinstance(msg, StageJoined):
+                self.answer_join(msg)
+            elif msg is not None:
                 self.deliver(msg)
 
     # --------------------------------------------------------------- periodic
@@ -235,10 +313,8 @@ class StageRunner:
         return self.malformed + self.handle_errors + self.gaps + self.send_drops
 
     def heartbeat_info(self) -> dict:
-        info = {}
-        stage_info = getattr(self.stage, "info", None)     # LinkCore is not a Stage: no info()
         try:
-            info = dict(stage_info() or {}) if stage_info else {}
+            info = dict(self.stage.info() or {})
         except DroneholdError as exc:
             info = {"info_error": str(exc)}
         info.update({"malformed": self.malformed, "handle_errors": self.handle_errors, "bus_gaps": self.gaps,
@@ -256,7 +332,12 @@ class StageRunner:
     def periodic(self) -> float:
         """Run due ticks and heartbeats; return seconds until the next one."""
         now = time.monotonic()
-        if now >= self.next_tick:
+        if self._resume_pending:
+            self._resume_pending = False
+            self._start_join(now)
+        if self.joining:
+            self._join_step(now)
+        if now >= self.next_tick and not self.joining:
             self.next_tick = max(self.next_tick + self.tick_period_s, now)   # no burst after a stall
             self.publish(self.stage.tick(now) or [])
         if now >= self.next_heartbeat:
@@ -265,9 +346,15 @@ class StageRunner:
             if os.getppid() != self.parent_pid:
                 log.warning("%s: parent process gone, stopping", self.name)
                 self.stop.requested = True
-        return max(0.0, min(self.next_tick, self.next_heartbeat) - time.monotonic())
+        due = min(self.next_tick, self.next_heartbeat, self._next_join if self.joining else float("inf"))
+        return max(0.0, due - time.monotonic())
 
     def step(self, timeout_s: float) -> None:
+        if self.joining:
+            # nothing but snapshots until the stage resumed: its inputs wait in their queues
+            if self._join_sub.poll(int(timeout_s * 1000) + 1 if timeout_s > 0 else 0):
+                self._take_snapshots()
+            return
         for sock, _ in self.poller.poll(int(timeout_s * 1000) + 1 if timeout_s > 0 else 0):
             self.drain(sock)
 
@@ -281,10 +368,10 @@ class StageRunner:
 
     def close(self) -> None:
         try:
-            close = getattr(self.stage, "close", None)
-            if close:
-                close()
+            self.stage.close()
         finally:
+            if self._join_sub is not None:
+                self._join_sub.close(0)
             self.bus.close()
             for sub in self._side:
                 sub.close(0)
@@ -294,22 +381,20 @@ class StageRunner:
 class LinkRunner(StageRunner):
     """The link process: LinkIO's sockets to the drone, the bus and the emergency PULL."""
 
-    LINK_INPUTS = (Command, OperatorRequest)
     POLL_S = 0.004     # LinkIO.poll slice: bounds how long a bus command waits
 
-    def __init__(self, name: str, io: Any, core: Any, settings: Settings, endpoints: dict[str, str],
-                 ctx: zmq.Context | None = None) -> None:
+    def __init__(self, name: str, io: Any, core: LinkStage, settings: Settings, endpoints: dict[str, str],
+                 ctx: zmq.Context | None = None, resuming: bool = False) -> None:
         self.io = io
         self.core = core
-        inputs = tuple(getattr(core, "inputs", ()) or self.LINK_INPUTS)
-        super().__init__(name, core, settings, endpoints, ctx, inputs=inputs, latest_only=())
+        super().__init__(name, core, settings, endpoints, ctx, inputs=tuple(core.inputs), latest_only=(),
+                         resuming=resuming)
         self.emergency = self.ctx.socket(zmq.PULL)
         self.emergency.setsockopt(zmq.LINGER, 0)
         self.emergency.bind(endpoints["emergency"])
         self.poller.register(self.emergency, zmq.POLLIN)
-        own = getattr(core, "latency", None)
-        self._meter_here = not isinstance(own, LatencyMeter)    # a core without its own meter: hand-off only
-        self.latency = LatencyMeter() if self._meter_here else own
+        self._meter_here = core.latency is None    # a core without its own meter: hand-off only
+        self.latency = LatencyMeter() if self._meter_here else core.latency
         self._emergency_ids: deque[str] = deque(maxlen=32)
         self.next_tick = float("inf")     # LinkIO keeps its own send cadence
         # LinkIO's wake pipe in the same poll as the bus: a bus command is submitted the
@@ -384,12 +469,12 @@ def build_runner(spec: StageSpec, settings: Settings, endpoints: dict[str, str])
             from dronehold.link.io import LinkIO
             io = LinkIO(settings, core)
         io.start()
-        return LinkRunner(spec.name, io, core, settings, endpoints)
+        return LinkRunner(spec.name, io, core, settings, endpoints, resuming=spec.restart > 0)
     stage = load_class(spec.target)(settings)
     if spec.runner == "api":
         from dronehold.api.server import ApiRunner
-        return ApiRunner(spec.name, stage, settings, endpoints)
-    return StageRunner(spec.name, stage, settings, endpoints)
+        return ApiRunner(spec.name, stage, settings, endpoints, resuming=spec.restart > 0)
+    return StageRunner(spec.name, stage, settings, endpoints, resuming=spec.restart > 0)
 
 
 def run_stage(spec: StageSpec, settings: Settings, endpoints: dict[str, str]) -> None:

@@ -18,17 +18,23 @@ Called by `dronehold daemon` (and `dronehold demo`, tests). It
 - on SIGTERM/SIGINT: if navdata says the drone is flying, publishes a land
   request (to the controller and the link) and waits up to `land_timeout_s`
   for ctrl_state "landed"; then stops every stage (SIGTERM, then SIGKILL);
+- starts a restarted stage with `StageSpec.restart` = its restart count, so it
+  resumes instead of starting empty (docs/restart.md), and gives the stages a
+  checkpoint folder (`[runtime] checkpoint_dir`, default runtime_dir/checkpoint)
+  that it empties at start: checkpoints serve restarts within one daemon run;
 - talks to systemd (READY=1 once every stage has sent a heartbeat,
   WATCHDOG=1 at half WatchdogSec, STATUS=one line).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import fcntl
 import logging
 import multiprocessing as mp
 import os
+import shutil
 import signal
 import socket
 import threading
@@ -143,6 +149,8 @@ def check_security(settings: Settings, eps: dict[str, str]) -> None:
 
 class Supervisor:
     def __init__(self, settings: Settings, specs: list[StageSpec], notifier: Notifier | None = None) -> None:
+        if not settings.runtime.checkpoint_dir:
+            settings = settings.replace(runtime={"checkpoint_dir": str(paths.runtime_dir(settings) / "checkpoint")})
         self.settings = settings
         self.endpoints = paths.endpoints(settings)
         check_security(settings, self.endpoints)
@@ -175,6 +183,8 @@ class Supervisor:
         os.ftruncate(fd, 0)
         os.write(fd, str(os.getpid()).encode())
         self._lock_fd = fd
+        # a previous run's checkpoints describe another flight: a first start is fresh
+        shutil.rmtree(self.settings.runtime.checkpoint_dir, ignore_errors=True)
 
     def start(self) -> None:
         self._lock()
@@ -204,8 +214,9 @@ class Supervisor:
         self.notifier.status(f"starting {len(self.children)} stages")
 
     def _spawn(self, child: Child) -> None:
+        spec = dataclasses.replace(child.spec, restart=child.restarts)
         child.process = self.mp.Process(target=run_stage, name=f"dronehold-{child.spec.name}",
-                                        args=(child.spec, self.settings, self.endpoints), daemon=False)
+                                        args=(spec, self.settings, self.endpoints), daemon=False)
         child.process.start()
         child.state = "starting"
         child.started_at = time.monotonic()
