@@ -15,6 +15,12 @@ sockets and no clock of its own.
   drops; the supervisor's heartbeat adds restarts; the link's adds latency),
   MapUpdate counts. `tick(now)` at telemetry_hz emits one `Telemetry`.
 - "status" answers from the same aggregate (`status(now)`).
+
+Restart as resume (docs/restart.md): the aggregate is the api's whole state and
+refills from the bus, so a restarted api only says so (operators' sockets
+reconnect by themselves). As a source it gives a restarted controller the mode
+and target of the newest Command and the gains of its last heartbeat, and a
+restarted recorder the file its predecessor wrote.
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ from dronehold.config import Settings
 from dronehold.messages import (REQUEST_ACTIONS, Command, Event, Frame, Heartbeat, MapUpdate, Message,
                                 Navdata, OperatorReply, OperatorRequest, PredictedState, State, Telemetry,
                                 VisualPose)
-from dronehold.stage import Stage
+from dronehold.stage import Resumed, Stage
 
 # ctrl_state major -> name (ardrone2-protocol.md)
 FLIGHT_STATES = {0: "default", 1: "init", 2: "landed", 3: "flying", 4: "hovering", 5: "test",
@@ -306,6 +312,24 @@ class ApiStage(Stage):
     def tick(self, now: float) -> list[Message]:
         self._last_now = now
         return [self.telemetry(now)]
+
+    def snapshot(self, joiner: str) -> dict | None:
+        if joiner == "controller":
+            out: dict = {}
+            if self.command is not None:
+                out.update(mode=self.command.mode, target=list(self.command.target), t=self.command.t)
+            gains = self._controller_info().get("gains")
+            if isinstance(gains, dict):
+                out["gains"] = gains
+            return out
+        if joiner == "recorder":
+            hb = self.heartbeats.get("recorder")
+            path = hb.info.get("path") if hb is not None else None
+            return {"path": path, "t": hb.t} if isinstance(path, str) and path else {}
+        return None
+
+    def resume(self, snapshots: dict, now: float) -> Resumed:
+        return Resumed("status and telemetry rebuilt from the bus; clients reconnect by themselves")
 
     def info(self) -> dict:
         return {"requests": self.requests, "rejected": self.rejected, "clients_events": len(self.events)}

@@ -227,6 +227,28 @@ class Controller:
             return [self._event("gains", str(args.get("axis")), f"gains now {self.position.gains()}")]
         return []           # keyframe, init_map, status, ping: other stages' business
 
+    # -------------------------------------------------------------------- resume
+    def resume(self, mode: str, target: list, gains: dict) -> str:
+        """Take up the mode (with its HOLD point / GOTO target) and the gains a killed
+        controller had; returns what was restored. DroneholdError on a bad record."""
+        if mode in ("HOLD", "GOTO"):
+            if not (isinstance(target, list) and len(target) == 4):
+                raise DroneholdError(f"{mode} without its target x, y, z, yaw_deg")
+            goal = Target(*(_number({"v": v}, "v") for v in target))
+            self.mode = modes.Hold(goal) if mode == "HOLD" else modes.Goto(goal)
+        else:
+            known = {"MANUAL": modes.Manual, "TAKEOFF": modes.Takeoff, "LAND": modes.Land, "EMERGENCY": modes.Emergency}
+            if mode not in known:
+                raise DroneholdError(f"unknown mode {mode!r}")
+            self.mode = known[mode]()
+        self.mode_entered_t = self.now
+        self.mode.enter(self)
+        for axis, pid in (gains or {}).items():
+            self.position.set_gains(axis, pid)
+        target_now = self.mode.target()
+        return (f"mode {self.mode.name}" + (f" target {[round(v, 3) for v in target_now.as_list()]}" if target_now else "")
+                + (f", gains {self.position.gains()}" if gains else ""))
+
     # --------------------------------------------------------------------- modes
     def _event(self, kind: str, name: str, text: str, severity: str = "info", active: bool = True) -> Event:
         return Event(t=self.now, source="controller", kind=kind, name=name, text=text, severity=severity, active=active)

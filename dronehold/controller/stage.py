@@ -21,6 +21,11 @@ socket each in the process runtime): the controller needs only the newest, and
 after a stall (a loaded machine) an ordinary queue made it steer its next
 command on the oldest queued state — up to a few hundred ms old — since a
 command is made on the first state that finds one due.
+
+Restart as resume (docs/restart.md): a restarted controller takes its mode,
+HOLD point or GOTO target from the newest Command the api saw, and its gains
+from the api's copy of its heartbeat (`resume_from`): HOLD stays HOLD on the
+same point. As a source it keeps the newest State for a restarted EKF.
 """
 
 from __future__ import annotations
@@ -29,8 +34,9 @@ from typing import ClassVar
 
 from dronehold.config import Settings
 from dronehold.controller.core import Controller
+from dronehold.errors import DroneholdError
 from dronehold.messages import Event, Heartbeat, Message, Navdata, OperatorRequest, PredictedState, State, VisualPose
-from dronehold.stage import Stage
+from dronehold.stage import Resumed, Stage
 
 
 class ControllerStage(Stage):
@@ -38,6 +44,7 @@ class ControllerStage(Stage):
     inputs = (PredictedState, State, Navdata, VisualPose, OperatorRequest, Event, Heartbeat)
     latest_only = (PredictedState, State, VisualPose)
     tick_hz: ClassVar[float] = 50.0
+    resume_from: ClassVar[tuple[str, ...]] = ("api",)
 
     def __init__(self, settings: Settings) -> None:
         super().__init__(settings)
@@ -57,6 +64,22 @@ class ControllerStage(Stage):
         if self.core.due(now):
             return self.core.step(now)
         return []
+
+    def snapshot(self, joiner: str) -> dict | None:
+        if joiner != "ekf":
+            return None
+        st = self.core.latest
+        return {"state": {k: v for k, v in st.to_dict().items() if k not in ("type", "v")}} if st is not None else {}
+
+    def resume(self, snapshots: dict, now: float) -> Resumed:
+        api = snapshots.get("api", {})
+        if not api.get("mode"):
+            return Resumed("the api knew no mode: MANUAL", fresh=True)
+        try:
+            text = self.core.resume(str(api["mode"]), api.get("target", []), api.get("gains", {}))
+        except DroneholdError as exc:
+            return Resumed(f"the api's record is unusable ({exc}): MANUAL", fresh=True)
+        return Resumed(text + " from the api")
 
     def info(self) -> dict:
         return self.core.info()

@@ -50,6 +50,7 @@ FLOW_CHECK_MIN_MOTION_M = 0.1   # windows in which vision saw less motion say no
 FLOW_CHECK_SAMPLES = 45      # median over this many moving windows
 FLOW_UNLOCKED_RATIO = 0.7    # the flow misses more than this share of the motion: no lock
 FLOW_LOCKED_RATIO = 0.4      # ... less than this: locked again
+RESUME_DRIFT_M_S = 0.2       # a seeded start: how fast the firmware's hover may have drifted while no filter ran
 COAST_GRACE_S = 0.25         # no fused pose for longer than this is a coast (poses come 100-150 ms late)
 
 
@@ -160,6 +161,14 @@ class DelayedFusion:
         self._flow_errors: deque[float] = deque(maxlen=FLOW_CHECK_SAMPLES)
         self.flow_miss_ratio = 0.0
         self._flow_unlocked = False
+        self._seed: tuple[float, np.ndarray, np.ndarray] | None = None
+
+    def seed(self, t: float, x: np.ndarray, P: np.ndarray) -> None:
+        """Start from (x, P), the estimate at t (a restarted EKF: the last published
+        State), instead of from the first navdata alone: that packet then gives only
+        what changed while nobody filtered (velocity, tilt); position and yaw come
+        from the seed, their variance grown by RESUME_DRIFT_M_S over the gap."""
+        self._seed = (float(t), np.asarray(x, float).copy(), np.asarray(P, float).copy())
 
     # ------------------------------------------------------------- commands
     def add_command(self, t_effect: float, u: tuple[float, float, float, float] | None) -> None:
@@ -328,16 +337,24 @@ class DelayedFusion:
 
     def _initialise(self, e: NavEntry) -> None:
         """The first navdata defines the world frame's height and heading until a map
-        anchors it: z = ultrasonic altitude, yaw = navdata yaw."""
-        psi = math.radians(e.yaw_deg)
+        anchors it: z = ultrasonic altitude, yaw = navdata yaw (or the seed's, see `seed`)."""
         x = np.zeros(N_STATE)
         x[Z] = e.altitude_m
-        x[DX] = e.vx_m_s * math.sin(psi) + e.vy_m_s * math.cos(psi)
-        x[DY] = e.vx_m_s * math.cos(psi) - e.vy_m_s * math.sin(psi)
-        x[ROLL], x[PITCH], x[YAW] = e.roll_deg, e.pitch_deg, wrap_deg(e.yaw_deg)
+        x[YAW] = wrap_deg(e.yaw_deg)
         sig = self.initial_sigma_m
         P = np.diag([sig ** 2] * 3 + [0.5 ** 2] * 3 + [self.noise.nav_attitude_deg ** 2] * 2
                     + [self.noise.nav_yaw_deg ** 2, 10.0 ** 2])
+        if self._seed is not None:
+            t_seed, xs, Ps = self._seed
+            self._seed = None
+            grow = (RESUME_DRIFT_M_S * max(0.0, e.t - t_seed)) ** 2
+            x[[X, Y, Z, YAW]] = xs[[X, Y, Z, YAW]]
+            P[:3, :3] = Ps[:3, :3] + grow * np.eye(3)
+            P[YAW, YAW] = Ps[YAW, YAW]
+        psi = math.radians(x[YAW])
+        x[DX] = e.vx_m_s * math.sin(psi) + e.vy_m_s * math.cos(psi)
+        x[DY] = e.vx_m_s * math.cos(psi) - e.vy_m_s * math.sin(psi)
+        x[ROLL], x[PITCH] = e.roll_deg, e.pitch_deg
         self.ekf.set(x, P)
 
     def _apply_navdata(self, e: NavEntry) -> None:

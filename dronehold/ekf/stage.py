@@ -20,6 +20,11 @@ Every visual pose is first checked against the ultrasonic altitude
 contradicts never reaches the filter (nor its re-anchoring), a new anchor for
 the map in use that would make the world frame jump in z is refused, and a run
 of such poses raises `map_inconsistent` (re-initialise the map).
+
+Restart as resume (docs/restart.md): a restarted EKF starts from the last State
+it published (the controller keeps it: position, yaw, covariance, scale) and
+the mapper's current map id and anchor (`resume_from`), so the estimate goes on
+where it was instead of at the origin, and the next visual pose is not a new map.
 """
 
 from __future__ import annotations
@@ -39,8 +44,9 @@ from dronehold.ekf.scale import ScaleEstimator
 from dronehold.errors import MessageError
 from dronehold.frames import WorldFromMap
 from dronehold.geometry import R_world_from_body, T_world_from_cam, body_from_camera_pose
-from dronehold.messages import Command, Event, MapUpdate, Message, Navdata, PredictedState, State, VisualPose
-from dronehold.stage import Stage
+from dronehold.messages import (SCHEMA_VERSION, Command, Event, MapUpdate, Message, Navdata, PredictedState, State,
+                                VisualPose, from_dict)
+from dronehold.stage import Resumed, Stage
 
 FLYING_CTRL_MAJOR = (3, 4, 6, 7, 8)   # flying, hovering, taking off, go-to-fix, landing
 _Z_ONLY = np.array([0.0, 0.0, 1.0])
@@ -59,6 +65,7 @@ class EkfStage(Stage):
     tick_hz: ClassVar[float] = 60.0
     BRIDGE_PERIOD_S: ClassVar[float] = 1.0 / 30.0   # publish from tick when navdata is older than this
     BRIDGE_MAX_S: ClassVar[float] = 0.1             # ... but never bridge more than this (link silence must show)
+    resume_from: ClassVar[tuple[str, ...]] = ("controller", "mapper")
 
     def __init__(self, settings: Settings) -> None:
         super().__init__(settings)
@@ -98,6 +105,38 @@ class EkfStage(Stage):
         self._seq = 0                        # our publisher sequence number
         self._navdata_us: list[float] = []
         self._vision_us: list[float] = []
+
+    # ------------------------------------------------------------------ resume
+    def resume(self, snapshots: dict, now: float) -> Resumed:
+        parts = []
+        mapper = snapshots.get("mapper", {})
+        if "map_id" in mapper:
+            map_id = int(mapper["map_id"])
+            self.map_id = map_id
+            if mapper.get("world_from_map"):
+                try:
+                    self._anchors[map_id] = WorldFromMap.from_list([float(v) for v in mapper["world_from_map"]])
+                except (TypeError, ValueError) as exc:
+                    raise MessageError(f"the mapper's anchor: {exc}") from None
+            parts.append(f"map {map_id} and its anchor from the mapper")
+        whole = snapshots.get("controller", {}).get("state")
+        if whole:
+            st = from_dict({**whole, "type": State.TYPE, "v": SCHEMA_VERSION})
+            if not isinstance(st, State) or len(st.covariance) != 100:
+                raise MessageError("the controller's snapshot is not a State with its covariance")
+            x = np.array([st.x, st.y, st.z, st.vx, st.vy, st.vz, st.roll_deg, st.pitch_deg, st.yaw_deg,
+                          st.yaw_rate_deg_s])
+            self.fusion.seed(st.t, x, np.array(st.covariance, float).reshape(10, 10))
+            self.sonar.start(st.z)          # the sonar reference goes on from the seeded height
+            self.scale = self._scale_target = self._scale_reported = st.scale
+            self.scale_confidence = st.scale_confidence
+            self.scale_estimator.initial = st.scale
+            self.scale_estimator.reset()
+            parts.append(f"the last State (x {st.x:+.2f} y {st.y:+.2f} z {st.z:.2f} m, yaw {st.yaw_deg:+.1f} deg, "
+                         f"scale {st.scale:.3f}) from the controller")
+        if not parts:
+            return Resumed("no State and no map to resume from: the filter starts at the first navdata", fresh=True)
+        return Resumed("resumed from " + " and ".join(parts))
 
     # ------------------------------------------------------------------ inputs
     def handle(self, msg: Message) -> list[Message]:

@@ -23,9 +23,9 @@ from dronehold.mapper.map import Map
 FORMAT_VERSION = 1
 
 
-def save_map(path: str | Path, m: Map, world_from_map: WorldFromMap) -> None:
-    """Write `m` to `path` atomically (a temporary file renamed over the old one)."""
-    p = Path(path)
+def map_arrays(m: Map, world_from_map: WorldFromMap, images: bool = True) -> dict[str, np.ndarray]:
+    """The map as the archive's plain arrays (`images` False: without the keyframe
+    images, which the mapper's checkpoint writes once per keyframe instead)."""
     kfs = [m.keyframes[k] for k in sorted(m.keyframes)]
     if not kfs:
         raise DroneholdError("cannot save an empty map")
@@ -48,26 +48,47 @@ def save_map(path: str | Path, m: Map, world_from_map: WorldFromMap) -> None:
         obs=np.array(obs, float).reshape(-1, 5),
         world_from_map=np.array(world_from_map.to_list()),
     )
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + ".tmp.npz")
+    if not images:
+        del arrays["kf_images"]
+    return arrays
+
+
+def write_arrays(path: Path, arrays: dict[str, np.ndarray], compressed: bool = True) -> None:
+    """One .npz written atomically (a temporary file renamed over the old one)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
     try:
-        np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, p)
+        (np.savez_compressed if compressed else np.savez)(tmp, **arrays)
+        os.replace(tmp, path)
     except OSError as exc:
-        raise DroneholdError(f"{p}: cannot save the map: {exc}") from None
+        raise DroneholdError(f"{path}: cannot save the map: {exc}") from None
+
+
+def save_map(path: str | Path, m: Map, world_from_map: WorldFromMap) -> None:
+    """Write `m` to `path` atomically."""
+    write_arrays(Path(path), map_arrays(m, world_from_map))
+
+
+def read_arrays(path: str | Path) -> dict[str, np.ndarray]:
+    p = Path(path)
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise DroneholdError(f"{p}: map file not found") from None
+    except (OSError, ValueError) as exc:
+        raise DroneholdError(f"{p}: not a dronehold map file: {exc}") from None
 
 
 def load_map(path: str | Path, camera: Camera, levels: int = 4,
              fast_thresholds: tuple[int, ...] = (10, 15, 15, 10)) -> tuple[Map, WorldFromMap]:
     """Read a map written by `save_map`; errors name the file and what is wrong."""
-    p = Path(path)
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise DroneholdError(f"{p}: map file not found") from None
-    except (OSError, ValueError) as exc:
-        raise DroneholdError(f"{p}: not a dronehold map file: {exc}") from None
+    return map_from_arrays(Path(path), read_arrays(path), camera, levels, fast_thresholds)
+
+
+def map_from_arrays(p: Path, d: dict[str, np.ndarray], camera: Camera, levels: int = 4,
+                    fast_thresholds: tuple[int, ...] = (10, 15, 15, 10)) -> tuple[Map, WorldFromMap]:
+    """The map of `map_arrays` (with "kf_images"); `p` names the source in errors."""
     try:
         if int(d["format_version"]) != FORMAT_VERSION:
             raise DroneholdError(f"{p}: map format {int(d['format_version'])} is not {FORMAT_VERSION}")

@@ -32,6 +32,13 @@ at the world origin, looking up, and the filter would jump there.
 
 Map file: with `[mapper] map_file` set, an existing file is loaded at start (sent
 as a reset on the first tick) and the map is saved on `close()`.
+
+Restart as resume (docs/restart.md): with `[runtime] checkpoint_dir` set (the
+daemon does) the map is checkpointed as it changes (`mapper.checkpoint`); a
+restarted mapper reloads it — same map id, anchor and delta version, so the EKF
+does not re-anchor — and sends it whole (a reset of the same map) so the
+tracker's replica equals it again. As a source it gives a restarted tracker the
+whole map and a restarted EKF the map id and anchor (`snapshot`).
 """
 
 from __future__ import annotations
@@ -46,11 +53,12 @@ from dronehold.camera import Camera, camera_from_settings_or_file
 from dronehold.config import Settings, resolve_path
 from dronehold.errors import DroneholdError
 from dronehold.frames import WorldFromMap, camera_pose_of
+from dronehold.mapper.checkpoint import MapCheckpoint
 from dronehold.mapper.mapfile import load_map, save_map
 from dronehold.mapper.mapper import Delta, MapMaker
 from dronehold.mapper.twoview import InitError
 from dronehold.messages import Event, Keyframe, MapUpdate, Message, OperatorRequest, State
-from dronehold.stage import Stage
+from dronehold.stage import Resumed, Stage
 from dronehold.vision.pyramid import as_gray_image
 
 STATE_HISTORY_S = 5.0           # how much EKF history to keep for anchoring
@@ -95,6 +103,9 @@ class MapperStage(Stage):
         self.last_ba_rms_px = 0.0
         self.last_keyframe_ms: dict = {}     # CPU ms by step of the last keyframe insertion
         self._send_reset = False
+        cp = settings.runtime.checkpoint_dir
+        self.checkpoint = MapCheckpoint(Path(cp) / "mapper") if cp else None
+        self._checkpoint_dirty = False
         self.map_path: Path | None = None
         if settings.mapper.map_file:
             self.map_path = resolve_path(settings, settings.mapper.map_file)
@@ -113,9 +124,14 @@ class MapperStage(Stage):
         return Event(t=t, seq=self._next_seq(), source=self.name, kind=kind, name=name, text=text, severity=severity)
 
     def _update(self, t: float, d: Delta) -> MapUpdate:
+        """The next version of the map as a MapUpdate (whole when d.reset)."""
+        self.version += 1
+        self._checkpoint_dirty = True
+        return self._map_message(t, d, self.version)
+
+    def _map_message(self, t: float, d: Delta, version: int) -> MapUpdate:
         m = self.maker.map
         assert m is not None
-        self.version += 1
         if d.reset:
             kf_ids = sorted(m.keyframes)
             point_ids = sorted(m.points)
@@ -133,7 +149,7 @@ class MapperStage(Stage):
             records.append({"id": k, "T_map_from_cam": pose16(kf.T_map_from_cam), "width": int(kf.image.shape[1]),
                             "height": int(kf.image.shape[0]), "image": kf.image.tobytes()})
         ids, xyz, src, lv, uv = m.point_arrays(point_ids)
-        return MapUpdate(t=t, seq=self._next_seq(), map_id=m.map_id, version=self.version, reset=d.reset,
+        return MapUpdate(t=t, seq=self._next_seq(), map_id=m.map_id, version=version, reset=d.reset,
                          keyframes=records, keyframe_poses=poses, point_ids=ids.tolist(), point_xyz=xyz.reshape(-1).tolist(),
                          point_keyframe=src.tolist(), point_level=lv.tolist(), point_uv=uv.reshape(-1).tolist(),
                          removed_point_ids=removed,
@@ -150,7 +166,7 @@ class MapperStage(Stage):
             return []
         if isinstance(msg, OperatorRequest):
             if msg.action == "init_map" and self.maker.initialised and msg.t - self.map_created_t > INIT_REQUEST_GRACE_S:
-                self.maker.reset()
+                self._drop_map()
                 self.pending_init = None
                 return [self._event(msg.t, "info", "map_reset", "map dropped for re-initialisation")]
             return []
@@ -179,7 +195,7 @@ class MapperStage(Stage):
                 out: list[Message] = []
                 if self.maker.initialised:
                     # the tracker started a new initialisation: the old map goes
-                    self.maker.reset()
+                    self._drop_map()
                     out.append(self._event(kf.t, "info", "map_reset", "map dropped for re-initialisation"))
                 self.pending_init = kf
                 self.init_states = [s for s in self.states if abs(s.t - kf.t) <= STATE_MATCH_S]
@@ -268,8 +284,55 @@ class MapperStage(Stage):
         T = camera_pose_of(best, self.settings.camera.offset_m)
         return WorldFromMap(1.0, T[:3, :3], T[:3, 3])
 
+    def _drop_map(self) -> None:
+        self.maker.reset()
+        if self.checkpoint is not None:
+            self.checkpoint.clear()         # a restart must not bring the dropped map back
+        self._checkpoint_dirty = False
+
+    # ------------------------------------------------------------------ resume
+    def snapshot(self, joiner: str) -> dict | None:
+        """The whole map for a restarted tracker, its id and anchor for a restarted EKF."""
+        m = self.maker.map
+        if joiner == "tracker":
+            if m is None:
+                return {}
+            update = self._map_message(0.0, Delta(reset=True), self.version)   # a copy, not a new version
+            return {"map": {k: v for k, v in update.to_dict().items() if k not in ("type", "v")}}
+        if joiner == "ekf":
+            if m is None:
+                return {}
+            return {"map_id": m.map_id,
+                    "world_from_map": self.world_from_map.to_list() if self.world_from_map is not None else []}
+        return None
+
+    def resume(self, snapshots: dict, now: float) -> Resumed:
+        if self.checkpoint is None:
+            return Resumed("no checkpoint folder ([runtime] checkpoint_dir): started without a map", fresh=True)
+        ts = self.settings.tracker
+        loaded = self.checkpoint.load(self.camera, ts.levels, tuple(ts.fast_thresholds))
+        if loaded is None:
+            return Resumed("no map checkpoint: started without a map", fresh=True)
+        m, self.world_from_map, self.version = loaded
+        self.maker.map, self.maker.map_id = m, m.map_id
+        self.maker.global_dirty = True
+        self._send_reset = False
+        self.maker.take_delta()
+        # the tracker's replica may hold more than the checkpoint (a keyframe after it): send it whole
+        update = self._update(now, Delta(reset=True))
+        return Resumed(f"map {m.map_id} from its checkpoint ({len(m.keyframes)} keyframes, {len(m.points)} points, "
+                       f"version {update.version}); sent whole to the tracker", out=[update])
+
     # ------------------------------------------------------------------ tick
     def tick(self, now: float) -> list[Message]:
+        if self._checkpoint_dirty and self.checkpoint is not None and self.maker.map is not None \
+                and self.checkpoint.due(now):
+            self._checkpoint_dirty = False
+            try:
+                self.checkpoint.write(self.maker.map, self.world_from_map or WorldFromMap(), self.version, now)
+            except DroneholdError as exc:
+                self.checkpoint = None      # the flight goes on without; a restart then starts empty
+                return [self._event(now, "error", "checkpoint_failed", f"{exc}: map checkpoints stopped", "warning")]
         if self._send_reset and self.maker.initialised:
             self._send_reset = False
             self.maker.take_delta()
@@ -294,7 +357,8 @@ class MapperStage(Stage):
         return {"map_id": self.maker.map_id, "keyframes": len(m.keyframes) if m else 0, "points": len(m.points) if m else 0,
                 "waiting_for_init": self.pending_init is not None, "global_ba": self.maker.global_ba_running,
                 "ba_rms_px": round(self.last_ba_rms_px, 3), "last_keyframe_ms": self.last_keyframe_ms,
-                "global_ba_slice_units": self.maker.last_global_slice_units, **self.counts}
+                "global_ba_slice_units": self.maker.last_global_slice_units,
+                "checkpoints": self.checkpoint.writes if self.checkpoint is not None else 0, **self.counts}
 
     def close(self) -> None:
         if self.map_path is not None and self.maker.map is not None:

@@ -15,11 +15,17 @@ A recording problem must never stop flight control: a write error (disk full,
 unplugged card) is reported once as an Event and the recorder stops writing;
 `handle` never raises. The file is flushed every `FLUSH_PERIOD_S`, so a killed
 daemon leaves a readable file up to the last flush.
+
+Restart as resume (docs/restart.md): a restarted recorder asks the api which
+file its predecessor wrote (`resume_from`) and goes on in the numbered next
+one (`flight-….mcap` -> `flight-….part2.mcap` -> `….part3.mcap`), whose first
+message is the Event "recording_gap" naming the previous part and the gap.
 """
 
 from __future__ import annotations
 
 import logging
+import re
 import time
 from pathlib import Path
 
@@ -28,11 +34,19 @@ from dronehold.config import Settings
 from dronehold.errors import ConfigError, DroneholdError
 from dronehold.recorder.mcapfile import RecordingWriter, recording_path, rotate
 from dronehold.runtime.paths import check_local_endpoint
-from dronehold.stage import Stage
+from dronehold.stage import Resumed, Stage
 
 log = logging.getLogger(__name__)
 
 FLUSH_PERIOD_S = 0.5
+_PART = re.compile(r"^(?P<stem>.*?)(?:\.part(?P<n>\d+))?\.mcap$")
+
+
+def next_part(path: Path) -> Path:
+    """The file a restarted recorder goes on in: X.mcap -> X.part2.mcap -> X.part3.mcap."""
+    m = _PART.match(path.name)
+    stem, n = (m.group("stem"), int(m.group("n") or 1)) if m else (path.stem, 1)
+    return path.with_name(f"{stem}.part{n + 1}.mcap")
 
 
 def truth_endpoint(settings: Settings) -> str:
@@ -49,6 +63,7 @@ class RecorderStage(Stage):
     inputs = (m.LinkBytes, m.OperatorRequest, m.Command, m.State, m.PredictedState, m.VisualPose,
               m.Event, m.Truth)
     tick_hz = 1.0 / FLUSH_PERIOD_S
+    resume_from = ("api",)
 
     def __init__(self, settings: Settings, path: str | Path | None = None) -> None:
         super().__init__(settings)
@@ -82,6 +97,26 @@ class RecorderStage(Stage):
             endpoint = ""
         if endpoint:
             self.side_inputs = {endpoint: (m.Truth,)}
+
+    def resume(self, snapshots: dict, now: float) -> Resumed:
+        prev = snapshots.get("api", {}).get("path")
+        if not prev or self.writer is None:
+            return Resumed(f"no previous recording known: writing {self.path or 'nothing'}", fresh=True)
+        fresh_file, target = self.writer.path, next_part(Path(prev))
+        try:
+            self.writer.close()
+            fresh_file.unlink(missing_ok=True)      # opened at start, before we knew it is a restart: empty
+            self.writer = RecordingWriter(target, self.settings)
+        except (OSError, DroneholdError) as exc:
+            self._fail(f"cannot go on in {target}: {exc}")
+            return Resumed("recording stopped", fresh=True)
+        gap_s = now - float(snapshots["api"].get("t", now))
+        gap = m.Event(t=now, source=self.name, kind="info", name="recording_gap",
+                      text=f"recording continues from {Path(prev).name} after a gap of about {gap_s:.1f} s")
+        # the part's first message (the bus hears the resume Event); handle hands back what was pending
+        self._pending = self.handle(gap)
+        return Resumed(f"recording goes on in {target.name} (the previous part is {Path(prev).name}, "
+                       f"gap about {gap_s:.1f} s)")
 
     @property
     def path(self) -> Path | None:

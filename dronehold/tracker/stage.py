@@ -28,6 +28,11 @@ with [mapper] auto_keyframes, a good-quality frame whose camera is farther than
 keyframe_distance_ratio x scene depth from every keyframe (sent ones included),
 at least keyframe_min_interval_s after the last, sends `Keyframe(reason="auto")`.
 The stage never waits for the mapper.
+
+Restart as resume (docs/restart.md): a restarted tracker gets the whole map
+from the mapper (`resume_from`; the map as one reset MapUpdate in the
+snapshot) and relocalises against it with the EKF's prior from the first frame;
+map updates are deltas, so without it the replica would stay empty.
 """
 
 from __future__ import annotations
@@ -45,8 +50,9 @@ from dronehold.errors import DroneholdError, MessageError
 from dronehold.frames import camera_pose_of
 from dronehold.geometry import T_world_from_cam, invert, wrap_deg
 from dronehold.mapper.twoview import TwoViewParams, views_parallax_deg
-from dronehold.messages import Event, Frame, Keyframe, MapUpdate, Message, OperatorRequest, State, VisualPose
-from dronehold.stage import Stage
+from dronehold.messages import (SCHEMA_VERSION, Event, Frame, Keyframe, MapUpdate, Message, OperatorRequest, State,
+                                VisualPose, from_dict)
+from dronehold.stage import Resumed, Stage
 from dronehold.tracker.replica import MapReplica
 from dronehold.tracker.tracker import TrackResult, Tracker
 from dronehold.vision.pyramid import as_gray_image, build_pyramid
@@ -73,6 +79,7 @@ class TrackerStage(Stage):
     inputs = (Frame, MapUpdate, State, OperatorRequest, Event)
     latest_only = (Frame,)
     tick_hz = 0.0
+    resume_from = ("mapper",)
 
     def __init__(self, settings: Settings, camera: Camera | None = None) -> None:
         super().__init__(settings)
@@ -350,6 +357,19 @@ class TrackerStage(Stage):
         self.last_keyframe_t = frame.t
         self.pending_keyframes.append((frame.t, res.T_map_from_cam[:3, 3].copy()))
         return self._keyframe(frame, reason, res)
+
+    # ------------------------------------------------------------------ resume
+    def resume(self, snapshots: dict, now: float) -> Resumed:
+        whole = snapshots.get("mapper", {}).get("map")
+        if not whole:
+            return Resumed("the mapper gave no map: the replica starts empty", fresh=True)
+        update = from_dict({**whole, "type": MapUpdate.TYPE, "v": SCHEMA_VERSION})     # MessageError: a bad snapshot
+        if not isinstance(update, MapUpdate) or not update.reset:
+            raise MessageError("the mapper's snapshot is not a whole map")
+        self.replica.apply(update)
+        r = self.replica
+        return Resumed(f"map {r.map_id} from the mapper ({len(r.keyframes)} keyframes, {r.n_points} points, "
+                       f"version {r.version}); relocalising against it")
 
     # ------------------------------------------------------------------ info
     def info(self) -> dict:
