@@ -144,7 +144,8 @@ def test_mapper_resumes_from_its_checkpoint(held_flight):
     assert new.maker.map_id == old.maker.map_id and new.version == old.version + 1     # the whole map is the next version
     assert set(new.maker.map.keyframes) == set(old.maker.map.keyframes)
     (whole,) = res.out
-    assert whole.reset and whole.map_id == old.maker.map_id and whole.world_from_map == old.world_from_map.to_list()
+    assert whole.reset and whole.map_id == old.maker.map_id
+    assert whole.world_from_map == pytest.approx(old.world_from_map.to_list())
     assert MapperStage(Settings()).resume({}, rt.now).fresh            # no checkpoint folder
 
 

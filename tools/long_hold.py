@@ -6,6 +6,7 @@ packet-arrival -> command latencies over the run.
 
     python3 tools/long_hold.py [--hold 300] [--seed 1] [--scene FILE] [--config FILE]
                                [--set section.key=value ...] [--fps 30]
+                               [--kill-every S [--kill STAGE,STAGE,...]]
 
 It starts `dronehold sim` + `dronehold daemon` as `dronehold demo` does
 (`dronehold.runtime.demo.DemoStack`, ephemeral ports and a private runtime
@@ -25,6 +26,13 @@ initialise the map, HOLD, land) and samples during the HOLD:
   navdata -> AT sent;
 - the video frame rate the link actually decoded, and the load average.
 
+`--kill-every S` sends SIGKILL to one stage process every S seconds of HOLD
+(the stages of `--kill` in turn, default the five pipeline stages), as a crash
+would: the supervisor restarts it and it resumes (docs/restart.md). For each
+kill it prints the true deviation from the HOLD start in the S seconds that
+follow, how long until telemetry showed HOLD with vision good again, whether
+the hold point stayed, and the stage's resume Event.
+
 `--set` passes settings to the daemon (e.g. `--set control.command_on_vision=false
 --set link.send_early=false` measures the scheduled-only command path). Exit
 code 0 when the flight completed (whatever the figures), 1 on an error.
@@ -37,6 +45,7 @@ import argparse
 import math
 import os
 import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -169,6 +178,74 @@ class HoldWatch:
             self._status(now)
 
 
+class Killer:
+    """SIGKILL one stage every `every_s` of HOLD (in turn), and what followed each kill:
+    `back_s` until telemetry shows the restarted process alive, HOLD, the filter's vision
+    good and no failsafe; whether the hold point stayed; `jump_m`, how much the estimate's
+    offset from the truth changed across the kill (a re-anchoring moves it)."""
+
+    def __init__(self, client: Client, truth: Truth, every_s: float, stages: list[str]) -> None:
+        self.client, self.truth, self.every_s, self.stages = client, truth, every_s, stages
+        self.t0: float | None = None
+        self.p0: tuple[float, float] | None = None
+        self.kills: list[dict] = []
+        self._tel: Telemetry | None = None
+
+    def _offset(self, tel: Telemetry) -> tuple[float, float] | None:
+        tr = self.truth.poll()
+        if tr is None or not tel.state:
+            return None
+        return (tel.state["x"] - tr["x"], tel.state["y"] - tr["y"])
+
+    def __call__(self, tel: Telemetry) -> None:
+        now = time.monotonic()
+        if self.t0 is None:
+            self.t0 = now
+            tr = self.truth.poll()
+            self.p0 = (tr["x"], tr["y"]) if tr else None
+        k = self.kills[-1] if self.kills else None
+        if k is not None:
+            k["mode"] = tel.mode
+            for ev in tel.events:
+                if ev.get("kind") == "resume" and ev.get("source") == k["stage"] and ev.get("t", 0.0) >= k["t"]:
+                    k["resumed"] = ev.get("text", "")
+            stage = tel.stages.get(k["stage"], {})
+            up = stage.get("alive") and stage.get("pid") not in (0, k["pid"])
+            if k["back_s"] is None and up and tel.mode == "HOLD" and tel.state.get("vision") == "good" \
+                    and not tel.failsafes:
+                k["back_s"] = now - k["t"]
+                k["hold_kept"] = same_point(k["hold"], tel.hold_point)
+                off = self._offset(tel)
+                if off is not None and k["offset"] is not None:
+                    k["jump_m"] = math.dist(off, k["offset"])
+        n = len(self.kills)
+        if now - self.t0 >= (n + 1) * self.every_s and (k is None or k["back_s"] is not None or now - k["t"] > 10.0):
+            self._kill(self.stages[n % len(self.stages)], tel, now)
+
+    def _kill(self, name: str, tel: Telemetry, now: float) -> None:
+        pid = int(tel.stages.get(name, {}).get("pid", 0))
+        if pid <= 0:
+            return
+        offset = self._offset(tel)
+        os.kill(pid, signal.SIGKILL)
+        self.kills.append({"stage": name, "pid": pid, "t": now, "back_s": None, "hold": list(tel.hold_point),
+                           "hold_kept": None, "offset": offset, "jump_m": None, "mode": "", "resumed": ""})
+
+    def figures(self) -> list[dict]:
+        """Per kill: the max true deviation from the HOLD start until the next kill."""
+        out = []
+        for i, k in enumerate(self.kills):
+            t1 = self.kills[i + 1]["t"] if i + 1 < len(self.kills) else k["t"] + self.every_s
+            dev = [math.dist(self.p0, tr.position_m[:2]) for tr in self.truth.since(k["t"], t1)] if self.p0 else []
+            out.append({**k, "dev_max_m": max(dev) if dev else float("nan")})
+        return out
+
+
+def same_point(a: list[float], b: list[float], tol_m: float = 1e-6) -> bool:
+    """Two hold points (x, y, z, yaw_deg) are the same one."""
+    return len(a) == len(b) > 0 and all(abs(x - y) <= tol_m for x, y in zip(a, b))
+
+
 def _pct(values: dict[str, int]) -> str:
     n = max(1, sum(values.values()))
     return ", ".join(f"{k} {100.0 * v / n:.0f}%" for k, v in sorted(values.items(), key=lambda kv: -kv[1]))
@@ -183,6 +260,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fps", type=int, default=0, help="simulator frame rate (default: the sim's own, 30)")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="a daemon setting (repeatable)")
+    ap.add_argument("--kill-every", type=float, default=0.0, metavar="S",
+                    help="SIGKILL a stage process every S seconds of HOLD (0 = never)")
+    ap.add_argument("--kill", default="tracker,mapper,ekf,controller,link",
+                    help="the stages --kill-every kills, in turn (default: the five pipeline stages)")
     args = ap.parse_args(argv)
     try:
         settings = config.load(args.config)
@@ -204,6 +285,7 @@ def main(argv: list[str] | None = None) -> int:
         stack.wait_ready(client, 90.0)
         cpu = CpuSampler(stack.daemon.pid, stack.sim.pid)
         watch = HoldWatch(client, truth)
+        killer = Killer(client, truth, args.kill_every, args.kill.split(",")) if args.kill_every > 0 else None
         pids: dict[int, str] = {}
 
         def during_hold(tel: Telemetry) -> None:
@@ -215,16 +297,19 @@ def main(argv: list[str] | None = None) -> int:
                 except DroneholdError:
                     pass
             watch(tel)
+            if killer is not None:
+                killer(tel)
             if watch.t0 is not None and time.monotonic() - watch.t0 >= args.hold - 1.0 and not cpu.t1:
                 cpu.stop()
                 watch._status(time.monotonic())
 
         res = fly_mission(client, args.hold, lambda s: print(s, flush=True), truth, during_hold=during_hold,
-                          status_every_s=30.0)
+                          status_every_s=30.0 if killer is None else 2.0)
         if not cpu.t1:
             cpu.stop()
         st = client.call("status", timeout_s=2.0)
         restarts = {n: v.get("restarts", 0) for n, v in st.get("stages", {}).items() if v.get("restarts")}
+        kills = killer.figures() if killer is not None else []
     except DroneholdError as exc:
         print(f"long_hold: {exc}", file=sys.stderr)
         return 1
@@ -248,6 +333,14 @@ def main(argv: list[str] | None = None) -> int:
     print("\n=== long hold figures ===")
     print(f"hold {wall:.0f} s wall; load average {load0[0]:.2f} at the start, {load1[0]:.2f} (1 min) / "
           f"{load1[1]:.2f} (5 min) at the end; {os.cpu_count()} cores")
+    if killer is not None:
+        for k in kills:
+            back = f"{k['back_s']:.1f} s" if k["back_s"] is not None else "never"
+            jump = f"{k['jump_m'] * 100:.1f} cm" if k["jump_m"] is not None else "?"
+            print(f"kill {k['stage']:<10} at {k['t'] - killer.t0:5.1f} s of HOLD: true deviation max "
+                  f"{k['dev_max_m'] * 100:5.1f} cm until the next kill; back in HOLD, vision good, no failsafe "
+                  f"after {back}; hold point kept {k['hold_kept']}; estimate-truth offset moved {jump}; "
+                  f"mode {k['mode']}\n    {k['resumed'] or 'no resume Event seen'}")
     print("mission: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in res.items()))
     print("true horizontal drift from the HOLD start, max per minute (m): "
           + " ".join(f"{m:.3f}" for m in watch.minute_max) + f"  ({watch.samples} truth samples)")
@@ -267,7 +360,10 @@ def main(argv: list[str] | None = None) -> int:
     for i, lat in enumerate(watch.latency_by_minute):
         parts = [f"{k} p50 {lat[k + '_p50']:.1f} p99 {lat[k + '_p99']:.1f}" for k in LATENCY_KEYS if k + "_p50" in lat]
         print(f"latency ms at sample {i} (newest 600 per figure): " + "; ".join(parts))
-    shutil.rmtree(rt, ignore_errors=True)
+    if killer is None:
+        shutil.rmtree(rt, ignore_errors=True)
+    else:
+        print(f"logs kept in {rt} (demo-daemon.log: the supervisor's restarts and the stages' resume lines)")
     return 0
 
 

@@ -304,7 +304,7 @@ def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] 
     called with every Telemetry of the hold (tools/long_hold.py samples truth,
     CPU and latency there); a status line is said every `status_every_s`."""
     def event(ev: Event) -> None:
-        if ev.kind in ("failsafe", "error") or ev.name in ("map_ready", "map_initialised", "request_refused"):
+        if ev.kind in ("failsafe", "error", "resume") or ev.name in ("map_ready", "map_initialised", "request_refused"):
             say(f"  event {ev.source}/{ev.name}: {ev.text}")
 
     out: dict = {}

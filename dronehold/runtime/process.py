@@ -1,8 +1,8 @@
 """The process runtime: runs one stage in its own OS process on the ZeroMQ bus.
 
 The supervisor (`dronehold.runtime.supervisor`) starts `run_stage(spec,
-settings, endpoints)` in a child made by multiprocessing's "spawn" context
-(a zmq context must never cross a fork). A remote host runs the same function
+settings, endpoints)` in a child made by multiprocessing's "forkserver" context
+(a zmq context must never cross a fork: the fork server never opens one). A remote host runs the same function
 in the foreground (`dronehold daemon --join mapper`).
 
 `StageRunner` is the loop around a `dronehold.stage.Stage`: it subscribes to

@@ -8,8 +8,12 @@ Called by `dronehold daemon` (and `dronehold demo`, tests). It
   remote, needs only the two bus addresses; a restarted stage reconnects to
   the same place with no rewiring; the daemon sees all traffic in one spot.
   The price is one extra hop (≈ 0.1 ms here);
-- starts one process per stage with multiprocessing's "spawn" context (no
-  zmq context crosses a fork), watches their Heartbeats on the bus and their
+- starts one process per stage with multiprocessing's "forkserver" context:
+  the fork server is a fresh interpreter that only imports the stage modules
+  (STAGE_MODULES: numpy, OpenCV, SciPy, PyAV) and then forks a child per start,
+  so no zmq context crosses a fork and a restart does not pay those imports
+  again (seconds on a loaded 2-core computer; the restarted stage's gap is the
+  flight's), watches their Heartbeats on the bus and their
   exit codes, and restarts a crashed stage — or kills and restarts one that
   went silent for `stage_hung_s` — after `restart_backoff_s`, doubling per
   restart up to `restart_backoff_max_s` (reset after a stable minute);
@@ -55,6 +59,10 @@ from dronehold.runtime.process import StageSpec, run_stage
 
 log = logging.getLogger(__name__)
 
+# imported once by the fork server (see the module docstring); a module missing here only costs time
+STAGE_MODULES = ("dronehold.runtime.process", "dronehold.api.server", "dronehold.link.io", "dronehold.tracker.stage",
+                 "dronehold.mapper.stage", "dronehold.ekf.stage", "dronehold.controller.stage", "dronehold.api.stage",
+                 "dronehold.recorder.stage")
 STARTUP_GRACE_S = 30.0      # first heartbeat may take this long (imports: opencv, scipy, PyAV on 2 cores)
 STABLE_S = 60.0             # a stage up this long gets its backoff reset
 FLYING_MAJORS = (3, 4, 6, 7, 9)   # flying, hovering, taking off, go-to-fix, looping
@@ -156,7 +164,8 @@ class Supervisor:
         check_security(settings, self.endpoints)
         self.children = {s.name: Child(s, settings.runtime.restart_backoff_s) for s in specs}
         self.notifier = notifier or Notifier()
-        self.mp = mp.get_context("spawn")
+        self.mp = mp.get_context("forkserver")
+        self.mp.set_forkserver_preload(list(STAGE_MODULES))
         self.ctx: zmq.Context | None = None
         self.proxy: _Proxy | None = None
         self.stop_requested = False
