@@ -61,6 +61,7 @@ from dronehold.runtime.demo import DemoStack, Truth, fly_mission  # noqa: E402
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 LATENCY_KEYS = ("frame_to_command", "frame_to_at", "navdata_to_at")
+REANCHORING = ("map_changed", "vision_reanchor", "self_anchor", "anchor_rejected")   # EKF events a resume must not cause
 BOUNDED_GROWTH_M = 0.5      # last minute's max drift above the first minute's by more: diverging
 
 
@@ -184,8 +185,11 @@ class Killer:
     good and no failsafe; whether the hold point stayed; `jump_m`, how much the estimate's
     offset from the truth changed across the kill (a re-anchoring moves it)."""
 
-    def __init__(self, client: Client, truth: Truth, every_s: float, stages: list[str]) -> None:
+    def __init__(self, client: Client, truth: Truth, every_s: float, stages: list[str],
+                 rounds: int = 1000, give_up_s: float = 10.0) -> None:
         self.client, self.truth, self.every_s, self.stages = client, truth, every_s, stages
+        self.max_kills = rounds * len(stages)
+        self.give_up_s = give_up_s          # the next kill waits this long at most for the last one's recovery
         self.t0: float | None = None
         self.p0: tuple[float, float] | None = None
         self.kills: list[dict] = []
@@ -208,7 +212,9 @@ class Killer:
             k["mode"] = tel.mode
             for ev in tel.events:
                 if ev.get("kind") == "resume" and ev.get("source") == k["stage"] and ev.get("t", 0.0) >= k["t"]:
-                    k["resumed"] = ev.get("text", "")
+                    k["resumed"], k["resume_name"] = ev.get("text", ""), ev.get("name", "")
+                if ev.get("name") in REANCHORING and ev.get("t", 0.0) >= k["t"]:
+                    k["reanchored"] = ev.get("text", "")
             stage = tel.stages.get(k["stage"], {})
             up = stage.get("alive") and stage.get("pid") not in (0, k["pid"])
             if k["back_s"] is None and up and tel.mode == "HOLD" and tel.state.get("vision") == "good" \
@@ -219,8 +225,14 @@ class Killer:
                 if off is not None and k["offset"] is not None:
                     k["jump_m"] = math.dist(off, k["offset"])
         n = len(self.kills)
-        if now - self.t0 >= (n + 1) * self.every_s and (k is None or k["back_s"] is not None or now - k["t"] > 10.0):
+        if n < self.max_kills and now - (k["t"] if k else self.t0) >= self.every_s \
+                and (k is None or k["back_s"] is not None or now - k["t"] > self.give_up_s):
             self._kill(self.stages[n % len(self.stages)], tel, now)
+
+    @property
+    def done(self) -> bool:
+        """Every kill made and the last one followed for every_s."""
+        return len(self.kills) >= self.max_kills and time.monotonic() - self.kills[-1]["t"] >= self.every_s
 
     def _kill(self, name: str, tel: Telemetry, now: float) -> None:
         pid = int(tel.stages.get(name, {}).get("pid", 0))
@@ -229,10 +241,11 @@ class Killer:
         offset = self._offset(tel)
         os.kill(pid, signal.SIGKILL)
         self.kills.append({"stage": name, "pid": pid, "t": now, "back_s": None, "hold": list(tel.hold_point),
-                           "hold_kept": None, "offset": offset, "jump_m": None, "mode": "", "resumed": ""})
+                           "hold_kept": None, "offset": offset, "jump_m": None, "mode": "", "resumed": "",
+                           "resume_name": "", "reanchored": ""})
 
     def figures(self) -> list[dict]:
-        """Per kill: the max true deviation from the HOLD start until the next kill."""
+        """Per kill: the max true deviation from the HOLD start until the next kill (or every_s)."""
         out = []
         for i, k in enumerate(self.kills):
             t1 = self.kills[i + 1]["t"] if i + 1 < len(self.kills) else k["t"] + self.every_s
@@ -340,7 +353,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"kill {k['stage']:<10} at {k['t'] - killer.t0:5.1f} s of HOLD: true deviation max "
                   f"{k['dev_max_m'] * 100:5.1f} cm until the next kill; back in HOLD, vision good, no failsafe "
                   f"after {back}; hold point kept {k['hold_kept']}; estimate-truth offset moved {jump}; "
-                  f"mode {k['mode']}\n    {k['resumed'] or 'no resume Event seen'}")
+                  f"mode {k['mode']}\n    {k['resumed'] or 'no resume Event seen'}"
+                  + (f"\n    RE-ANCHORED: {k['reanchored']}" if k["reanchored"] else ""))
     print("mission: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in res.items()))
     print("true horizontal drift from the HOLD start, max per minute (m): "
           + " ".join(f"{m:.3f}" for m in watch.minute_max) + f"  ({watch.samples} truth samples)")

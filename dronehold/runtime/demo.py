@@ -296,13 +296,14 @@ INIT_WAIT_S = 5.0        # wait this long for the map to track after the second 
 
 
 def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] = print,
-                truth: Truth | None = None, during_hold: Callable[[Telemetry], None] | None = None,
+                truth: Truth | None = None, during_hold: Callable[[Telemetry], bool | None] | None = None,
                 status_every_s: float = 1.0) -> dict:
     """Take off, initialise the map, HOLD for hold_s, land. Returns figures:
     the hold point, the largest and final distance from it (EKF), and the
     true ones over the hold when `truth` is given (`truth_hold_figures`). `during_hold` is
     called with every Telemetry of the hold (tools/long_hold.py samples truth,
-    CPU and latency there); a status line is said every `status_every_s`."""
+    CPU and latency there, and kills stages); when it returns True the hold ends
+    before hold_s. A status line is said every `status_every_s`."""
     def event(ev: Event) -> None:
         if ev.kind in ("failsafe", "error", "resume") or ev.name in ("map_ready", "map_initialised", "request_refused"):
             say(f"  event {ev.source}/{ev.name}: {ev.text}")
@@ -356,8 +357,8 @@ def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] 
         if tel is None:
             continue
         last = tel
-        if during_hold is not None:
-            during_hold(tel)
+        if during_hold is not None and during_hold(tel):
+            break
         if tel.state:
             worst = max(worst, math.dist(hold[:2], (tel.state["x"], tel.state["y"])))
         if time.monotonic() >= next_say:

@@ -92,7 +92,9 @@ class MapReplica:
         self.dX_dv = np.zeros((cap, 3))
         self.alive = np.zeros(cap, bool)
         self.slot_of: dict[int, int] = {}
-        self.generation = 0                 # bumps whenever point slots change meaning (tracker caches key on it)
+        # bumps whenever point slots change meaning (tracker caches key on it): a whole map
+        # sent again for the same map id is such a change too
+        self.generation = getattr(self, "generation", -1) + 1
         self._cand_key: tuple | None = None
         self._cand: np.ndarray = np.zeros(0, np.int64)
 

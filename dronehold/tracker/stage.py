@@ -140,10 +140,12 @@ class TrackerStage(Stage):
                 self.states.popleft()
             return []
         if isinstance(msg, MapUpdate):
+            same_map = msg.map_id == self.replica.map_id and bool(self.replica.keyframes)
             self.replica.apply(msg)       # MessageError on a malformed update (nothing changed)
             self.counts["map_updates"] += 1
             if msg.reset:
-                self.tracker.reset()
+                if not same_map:          # the same map sent whole (a restarted mapper): same frame, tracking goes on
+                    self.tracker.reset()
                 self.init_phase = "idle"
                 self.pending_keyframes.clear()
             return []
