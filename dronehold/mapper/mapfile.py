@@ -100,8 +100,10 @@ def map_from_arrays(p: Path, d: dict[str, np.ndarray], camera: Camera, levels: i
             m.add_keyframe(d["kf_images"][i], d["kf_T_map_from_cam"][i], float(d["kf_t"][i]), int(d["kf_frame"][i]), int(kid))
         for i, pid in enumerate(d["point_ids"]):
             m.add_point(d["point_xyz"][i], int(d["point_source"][i]), int(d["point_level"][i]), d["point_uv"][i], int(pid))
-        for pid, kid, u, v, lv in d["obs"]:
-            m.add_observation(int(pid), int(kid), np.array([u, v]), int(lv))
+        obs = np.asarray(d["obs"], float).reshape(-1, 5)
+        xy = camera.unproject(obs[:, 2:4])[:, :2] if len(obs) else np.zeros((0, 2))   # all at once: it iterates
+        for (pid, kid, u, v, lv), xy_k in zip(obs, xy):
+            m.add_observation(int(pid), int(kid), np.array([u, v]), int(lv), xy_k)
         anchor = WorldFromMap.from_list([float(v) for v in d["world_from_map"]])
     except KeyError as exc:
         raise DroneholdError(f"{p}: map file lacks {exc}") from None
