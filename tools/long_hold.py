@@ -231,8 +231,11 @@ class Killer:
 
     @property
     def done(self) -> bool:
-        """Every kill made and the last one followed for every_s."""
-        return len(self.kills) >= self.max_kills and time.monotonic() - self.kills[-1]["t"] >= self.every_s
+        """Every kill made, and the last one recovered (or given up on) and followed for every_s."""
+        if len(self.kills) < self.max_kills:
+            return False
+        last, since = self.kills[-1], time.monotonic() - self.kills[-1]["t"]
+        return since >= self.every_s and (last["back_s"] is not None or since > self.give_up_s)
 
     def _kill(self, name: str, tel: Telemetry, now: float) -> None:
         pid = int(tel.stages.get(name, {}).get("pid", 0))

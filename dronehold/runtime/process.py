@@ -397,12 +397,17 @@ class LinkRunner(StageRunner):
         self.latency = LatencyMeter() if self._meter_here else core.latency
         self._emergency_ids: deque[str] = deque(maxlen=32)
         self.next_tick = float("inf")     # LinkIO keeps its own send cadence
-        # LinkIO's wake pipe in the same poll as the bus: a bus command is submitted the
-        # moment it arrives (an IO without one is polled in POLL_S slices)
-        wake = getattr(io, "wake_fd", None)
-        self._io_fd = wake() if callable(wake) else -1
-        if self._io_fd >= 0:
-            self.poller.register(self._io_fd, zmq.POLLIN)
+        self._io_fd = -1
+        self._watch_io()
+
+    def _watch_io(self) -> None:
+        """LinkIO's wake pipe in the same poll as the bus: a bus command is submitted the
+        moment it arrives (an IO without one, or not started yet, is polled in POLL_S slices)."""
+        wake = getattr(self.io, "wake_fd", None)
+        fd = wake() if callable(wake) else -1
+        if fd >= 0 and self._io_fd < 0:
+            self._io_fd = fd
+            self.poller.register(fd, zmq.POLLIN)
 
     def deliver(self, msg: Message) -> None:
         if isinstance(msg, OperatorRequest) and msg.action == "emergency":
@@ -446,6 +451,14 @@ class LinkRunner(StageRunner):
                 self.drain(sock)
         self.publish(self.io.poll(0) or [])
 
+    def run(self) -> None:
+        # the IO's threads talk to the drone at once: a restarted core must have resumed
+        # before (a REF sent before the take-over could land a flying drone)
+        self.periodic()
+        self.io.start()
+        self._watch_io()
+        super().run()
+
     def close(self) -> None:
         try:
             self.io.stop()
@@ -468,7 +481,6 @@ def build_runner(spec: StageSpec, settings: Settings, endpoints: dict[str, str])
         else:
             from dronehold.link.io import LinkIO
             io = LinkIO(settings, core)
-        io.start()
         return LinkRunner(spec.name, io, core, settings, endpoints, resuming=spec.restart > 0)
     stage = load_class(spec.target)(settings)
     if spec.runner == "api":
