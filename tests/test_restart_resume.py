@@ -24,7 +24,7 @@ from mapper_helpers import keyframe_message
 
 REPO = Path(__file__).resolve().parent.parent
 RESTARTED = ("tracker", "mapper", "ekf", "controller", "link")
-BETWEEN_S = 3.0              # simulated seconds of HOLD between two restarts
+BETWEEN_S = 2.0              # simulated seconds of HOLD between two restarts
 TRUTH_BOUND_M = 0.10         # the issue's per-kill bound on the true deviation
 ANCHOR_JUMP_M = 0.02         # the estimate may not jump more than this at a resume
 
@@ -84,7 +84,8 @@ def held_flight(tmp_path_factory):
     assert tracking(), "the map never started tracking"
     _run_until(rt, rt.now + 2.0)
     assert rt.request("hold", on=True).ok
-    _run_until(rt, rt.now + 3.0)
+    _run_until(rt, rt.now + 3.0)             # settled on the hold point: the deviations below are the restarts'
+
     target = list(ctl.mode.target().as_list())
     yield rt, drone, tap, target, list(rt.truth().position_m)
     rt.close()
@@ -105,7 +106,8 @@ def test_every_pipeline_stage_resumes_mid_hold(held_flight):
         _run_until(rt, rt.now + 0.05)
         after = tap.predicted
         # the estimate goes on where it was: no jump, no new map, no re-anchoring
-        assert math.dist((before.x, before.y, before.z), (after.x, after.y, after.z)) <= ANCHOR_JUMP_M + 0.05 * 0.2
+        # (50 ms of flight at the hold's few cm/s is well inside the bound)
+        assert math.dist((before.x, before.y, before.z), (after.x, after.y, after.z)) <= ANCHOR_JUMP_M, name
         assert _run_until(rt, rt.now + 1.0, lambda: tap.predicted.vision == "good"), f"{name}: vision not back"
         t_end = rt.now + BETWEEN_S
         while rt.now < t_end:
