@@ -22,7 +22,7 @@ import pytest
 
 from dronehold import config
 from dronehold.client import Client
-from dronehold.runtime.demo import DemoStack, Truth, fly_mission
+from dronehold.app.demo import DemoStack, Truth, fly_mission
 
 pytestmark = pytest.mark.slow
 

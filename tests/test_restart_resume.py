@@ -16,7 +16,7 @@ from dronehold import messages
 from dronehold.camera import Camera
 from dronehold.config import Settings
 from dronehold.frames import WorldFromMap
-from dronehold.mapper.synthetic import hover_pose
+from dronehold.bench.synthetic_map import hover_pose
 from dronehold.messages import Command, Event, Heartbeat, Navdata, PredictedState, Snapshot, State
 from dronehold.protocol import navdata as nd
 

@@ -68,21 +68,11 @@ from dronehold.link.latency import LatencyMeter
 from dronehold.messages import decode as decode_message
 from dronehold.messages import (Command, Event, Heartbeat, Keyframe, LinkBytes, MapUpdate, Message, Navdata,
                                 OperatorRequest, PredictedState, Snapshot, StageJoined, State, VisualPose)
-from dronehold.runtime import bus as busmod
+from dronehold.runtime.lifeline import die_with_parent
+from dronehold.transport import bus as busmod
 from dronehold.stage import JOIN_REPEAT_S, RESUME_WAIT_S, LinkStage, Resumed, Stage, load_class, resume_event
 
 log = logging.getLogger(__name__)
-
-# stage name -> "module:Class". The link is LinkCore + LinkIO (LinkRunner).
-STAGE_CLASSES: dict[str, str] = {
-    "link": "dronehold.link.core:LinkCore",
-    "tracker": "dronehold.tracker.stage:TrackerStage",
-    "mapper": "dronehold.mapper.stage:MapperStage",
-    "ekf": "dronehold.ekf.stage:EkfStage",
-    "controller": "dronehold.controller.stage:ControllerStage",
-    "api": "dronehold.api.stage:ApiStage",
-    "recorder": "dronehold.recorder.stage:RecorderStage",
-}
 
 # types only one stage publishes: a seq gap on them is a loss on the bus
 SINGLE_PUBLISHER = (Navdata, Command, State, PredictedState, VisualPose, Keyframe, MapUpdate, LinkBytes)
@@ -91,17 +81,14 @@ MAX_BATCH = 500          # messages drained from one socket before ticks/heartbe
 
 @dataclass(frozen=True)
 class StageSpec:
+    """What one stage process runs. The composition (which stages form the daemon)
+    is the caller's (`dronehold.app.daemon`); the runtime only builds what it names."""
     name: str
-    target: str                  # "module:Class"
-    runner: str = "stage"        # "stage" | "link" | "api"
+    target: str                  # "module:Class" of the stage (the link: its core)
+    runner: str = "dronehold.runtime.process:StageRunner"   # "module:Class" whose build(spec, ...) makes the runner
     replay_file: str = ""        # link only: feed this recording instead of talking to a drone
     replay_slowdown: float = 0.0  # with replay_file: real time x this (0 = [application] slowdown_times)
     restart: int = 0             # how many times the supervisor restarted this stage (> 0: resume)
-
-    @classmethod
-    def for_name(cls, name: str, target: str | None = None) -> "StageSpec":
-        runner = "link" if name == "link" else "api" if name == "api" else "stage"
-        return cls(name, target or STAGE_CLASSES[name], runner)
 
 
 class _Stop:
@@ -116,6 +103,10 @@ class _Stop:
 
 
 class StageRunner:
+    @classmethod
+    def build(cls, spec: "StageSpec", settings: Settings, endpoints: dict[str, str]) -> "StageRunner":
+        return cls(spec.name, load_class(spec.target)(settings), settings, endpoints, resuming=spec.restart > 0)
+
     def __init__(self, name: str, stage: Stage, settings: Settings, endpoints: dict[str, str],
                  ctx: zmq.Context | None = None, inputs: tuple | None = None, latest_only: tuple | None = None,
                  resuming: bool = False) -> None:
@@ -383,6 +374,18 @@ class LinkRunner(StageRunner):
 
     POLL_S = 0.004     # LinkIO.poll slice: bounds how long a bus command waits
 
+    @classmethod
+    def build(cls, spec: "StageSpec", settings: Settings, endpoints: dict[str, str]) -> "LinkRunner":
+        core = load_class(spec.target)(settings)
+        io = cls.make_io(spec, settings, core)      # started by run(), after a restarted core resumed
+        return cls(spec.name, io, core, settings, endpoints, resuming=spec.restart > 0)
+
+    @staticmethod
+    def make_io(spec: "StageSpec", settings: Settings, core: Any) -> Any:
+        """The drone's sockets; a replay runner feeds a recording instead."""
+        from dronehold.link.io import LinkIO
+        return LinkIO(settings, core)
+
     def __init__(self, name: str, io: Any, core: LinkStage, settings: Settings, endpoints: dict[str, str],
                  ctx: zmq.Context | None = None, resuming: bool = False) -> None:
         self.io = io
@@ -473,24 +476,21 @@ def _setup_logging(name: str) -> None:
 
 
 def build_runner(spec: StageSpec, settings: Settings, endpoints: dict[str, str]) -> StageRunner:
-    if spec.runner == "link":
-        core = load_class(spec.target)(settings)
-        if spec.replay_file:
-            from dronehold.recorder.replay import ReplayLinkIO
-            io = ReplayLinkIO(settings, core, spec.replay_file, spec.replay_slowdown or None)
-        else:
-            from dronehold.link.io import LinkIO
-            io = LinkIO(settings, core)
-        return LinkRunner(spec.name, io, core, settings, endpoints, resuming=spec.restart > 0)
-    stage = load_class(spec.target)(settings)
-    if spec.runner == "api":
-        from dronehold.api.server import ApiRunner
-        return ApiRunner(spec.name, stage, settings, endpoints, resuming=spec.restart > 0)
-    return StageRunner(spec.name, stage, settings, endpoints, resuming=spec.restart > 0)
+    return load_class(spec.runner).build(spec, settings, endpoints)
 
 
-def run_stage(spec: StageSpec, settings: Settings, endpoints: dict[str, str]) -> None:
-    """Entry point of a stage process (multiprocessing target, or `--join`)."""
+def run_stage(spec: StageSpec, settings: Settings, endpoints: dict[str, str], parent_pid: int | None = None) -> None:
+    """Entry point of a stage process (multiprocessing target, or `--join`). With
+    `parent_pid` (the supervisor's) the stage stops when the supervisor dies."""
+    if parent_pid is not None:
+        # our parent is the supervisor's fork server, which exits when the supervisor does
+        die_with_parent(os.getppid())
+        try:
+            os.kill(parent_pid, 0)          # the supervisor died before we were armed: stop now
+        except ProcessLookupError:
+            raise SystemExit(0) from None
+        except PermissionError:
+            pass
     _setup_logging(spec.name)
     try:
         runner = build_runner(spec, settings, endpoints)

@@ -1,0 +1,36 @@
+"""`dronehold bench NAME`: benchmarks that print figures (never timed assertions).
+
+This package is the lab beside the product: every benchmark, the scenario generators
+and the synthetic fixtures that benchmarks and tests share. Nothing in the product's
+stages imports it; this table dispatches `dronehold bench NAME` to its module."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+BENCHMARKS: dict[str, tuple[str, str]] = {
+    "ekf": ("dronehold.bench.ekf", "EKF accuracy vs ground truth, delay compensation, scale, timing"),
+    "tracker": ("dronehold.bench.tracker", "tracker ms/frame by step at 1k/5k/20k map points; local BA time"),
+    "mapper": ("dronehold.bench.mapper", "keyframe insertion CPU ms by step at 5/10/20 keyframes; longest global-BA tick"),
+    "hold": ("dronehold.bench.hold", "the seed's experiment: hold, push, deviation after 20 s, vs baselines"),
+    "sim": ("dronehold.bench.sim", "simulator render/encode ms per frame and CPU at 30 fps"),
+    "recorder": ("dronehold.bench.recorder", "recording overhead and lockstep replay speed"),
+    "tui": ("dronehold.bench.tui", "TUI frames drawn per second under a 10 Hz telemetry feed"),
+    "link": ("dronehold.bench.link", "link cost per navdata packet and per video frame at real rates"),
+    "chaos": ("dronehold.bench.chaos", "faults at random during a process-runtime HOLD (kills, hangs, dropouts, garbage, floods); soak"),
+    "fuzz": ("dronehold.bench.fuzz", "mutated navdata, PaVE, AT, config dump, messages, API requests: crashes, hangs, rejections"),
+}
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] in ("-h", "--help"):
+        print("usage: dronehold bench NAME [options]\n\nbenchmarks:")
+        for name, (_, text) in BENCHMARKS.items():
+            print(f"  {name:<9} {text}")
+        return 0
+    name = argv[0]
+    if name not in BENCHMARKS:
+        print(f"dronehold bench: unknown benchmark {name!r} (one of {', '.join(BENCHMARKS)})", file=sys.stderr)
+        return 2
+    return int(importlib.import_module(BENCHMARKS[name][0]).main(argv[1:]) or 0)
