@@ -37,7 +37,7 @@ from typing import Any, ClassVar
 
 from dronehold.config import Settings
 from dronehold.errors import DroneholdError
-from dronehold.messages import Event, Message
+from dronehold.messages import Event, Message, event
 
 RESUME_WAIT_S = 1.0         # a restarted stage waits this long for its snapshots, then starts as it can
 JOIN_REPEAT_S = 0.2         # StageJoined is repeated this often meanwhile (a new SUB may miss the first)
@@ -135,8 +135,8 @@ def resume_event(stage: str, resumed: Resumed, t: float, missing: tuple[str, ...
     text = resumed.text
     if missing:
         text += f" (no snapshot from {', '.join(missing)} within {RESUME_WAIT_S:g} s)"
-    return Event(t=t, source=stage, kind="resume", name="fresh_start" if resumed.fresh else "resumed",
-                 text=f"{stage} restarted: {text}", severity="warning" if resumed.fresh else "info")
+    return event(stage, t, "fresh_start" if resumed.fresh else "resumed", f"{stage} restarted: {text}", kind="resume",
+                 severity="warning" if resumed.fresh else "info")
 
 
 def load_class(path: str) -> type:

@@ -172,9 +172,10 @@ def test_a_dropped_map_leaves_no_checkpoint(mapped, tmp_path):
     _, old = mapped
     cp = MapCheckpoint(tmp_path / "mapper")
     cp.write(old.maker.map, old.world_from_map, old.version, 0.0)
-    assert cp.load(old.camera, 4, (10, 15, 15, 10)) is not None
+    ts = Settings().tracker
+    assert cp.load(old.camera, ts.levels, ts.fast_thresholds) is not None
     cp.clear()
-    assert cp.load(old.camera, 4, (10, 15, 15, 10)) is None
+    assert cp.load(old.camera, ts.levels, ts.fast_thresholds) is None
 
 
 def test_tracker_resumes_the_mappers_whole_map(mapped):

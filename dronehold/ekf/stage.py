@@ -45,7 +45,7 @@ from dronehold.errors import MessageError
 from dronehold.frames import WorldFromMap
 from dronehold.geometry import R_world_from_body, T_world_from_cam, body_from_camera_pose
 from dronehold.messages import (SCHEMA_VERSION, Command, Event, MapUpdate, Message, Navdata, PredictedState, State,
-                                VisualPose, from_dict)
+                                VisualPose, event, from_dict)
 from dronehold.stage import Resumed, Stage
 
 FLYING_CTRL_MAJOR = (3, 4, 6, 7, 8)   # flying, hovering, taking off, go-to-fix, landing
@@ -71,22 +71,12 @@ class EkfStage(Stage):
         super().__init__(settings)
         e = settings.ekf
         self.cfg = e
-        model = FlightModel(tuple(e.model_c), e.accel_sigma_xy, e.accel_sigma_z, e.attitude_sigma_deg_s,
-                            e.yaw_rate_sigma_deg_s2)
-        noise = NoiseModel(e.nav_velocity_sigma_m_s, e.nav_velocity_lost_sigma_m_s, e.nav_velocity_gate_m_s,
-                           e.nav_attitude_sigma_deg, e.nav_yaw_sigma_deg, e.nav_altitude_sigma_m, e.floor_step_m,
-                           e.ultrasonic_min_m,
-                           e.vision_yaw_sigma_deg, e.vision_gate_sigma, e.vision_reanchor_after,
-                           e.vision_reanchor_spread_m, e.command_timeout_s, e.nav_velocity_unlocked_sigma_m_s,
-                           e.flow_unverified_drift_m_s)
-        self.fusion = DelayedFusion(model, noise, e.predict_dt_s, e.history_s)
+        self.fusion = DelayedFusion(FlightModel.from_settings(e), NoiseModel.from_settings(e), e.predict_dt_s, e.history_s)
         self.sonar = SonarCheck(e.sonar_gate_m, e.sonar_follow_m_s, e.sonar_reinit_after, e.ultrasonic_min_m,
                                 e.ultrasonic_max_m)
         # (t, map_id, T_map_from_cam, R_zz) of the newest fused pose: a new anchor is checked on it
         self._last_fused_pose: tuple[float, int, np.ndarray, float] | None = None
-        self.scale_estimator = ScaleEstimator(e.scale_window_s, e.scale_sigma_visual, e.scale_sigma_metric_m,
-                                              e.scale_z_weight, e.scale_min_motion_m,
-                                              prior_sigma=e.scale_prior_sigma)
+        self.scale_estimator = ScaleEstimator.from_settings(e)
         self.scale = 1.0                     # metres per map unit, in use
         self.scale_confidence = 0.0
         self._scale_target = 1.0             # the estimator's value; `scale` follows it rate-limited
@@ -102,7 +92,6 @@ class EkfStage(Stage):
         self._last_event_t: dict[str, float] = {}
         self._scale_reported = 1.0
         self.duplicates = 0
-        self._seq = 0                        # our publisher sequence number
         self._navdata_us: list[float] = []
         self._vision_us: list[float] = []
 
@@ -384,7 +373,7 @@ class EkfStage(Stage):
 
     # ------------------------------------------------------------- output
     def _state_fields(self, x: np.ndarray, P: np.ndarray, nav: Navdata, t: float) -> dict:
-        return dict(t=t, seq=self._next_seq(), x=float(x[X]), y=float(x[Y]), z=float(x[Z]), vx=float(x[DX]),
+        return dict(t=t, x=float(x[X]), y=float(x[Y]), z=float(x[Z]), vx=float(x[DX]),
                     vy=float(x[DY]), vz=float(x[DZ]), roll_deg=float(x[ROLL]), pitch_deg=float(x[PITCH]),
                     yaw_deg=float(x[YAW]), yaw_rate_deg_s=float(x[DYAW]), covariance=P.ravel().tolist(),
                     vision=self._vision_state(nav.t), scale=float(self.scale),
@@ -416,12 +405,7 @@ class EkfStage(Stage):
         self._last_event_t[name] = t
         severity = "warning" if name in ("vision_reanchor", "self_anchor", "anchor_rejected", "map_inconsistent",
                                          "vision_altitude_rejected") else "info"
-        self._events.append(Event(t=t, seq=self._next_seq(), source=self.name, kind="info", name=name, text=text,
-                                  severity=severity))
-
-    def _next_seq(self) -> int:
-        self._seq += 1
-        return self._seq
+        self._events.append(event(self.name, t, name, text, severity=severity))
 
     def _take_events(self) -> list[Message]:
         out, self._events = self._events, []

@@ -80,14 +80,13 @@ def read_arrays(path: str | Path) -> dict[str, np.ndarray]:
         raise DroneholdError(f"{p}: not a dronehold map file: {exc}") from None
 
 
-def load_map(path: str | Path, camera: Camera, levels: int = 4,
-             fast_thresholds: tuple[int, ...] = (10, 15, 15, 10)) -> tuple[Map, WorldFromMap]:
+def load_map(path: str | Path, camera: Camera, levels: int, fast_thresholds: tuple[int, ...]) -> tuple[Map, WorldFromMap]:
     """Read a map written by `save_map`; errors name the file and what is wrong."""
     return map_from_arrays(Path(path), read_arrays(path), camera, levels, fast_thresholds)
 
 
-def map_from_arrays(p: Path, d: dict[str, np.ndarray], camera: Camera, levels: int = 4,
-                    fast_thresholds: tuple[int, ...] = (10, 15, 15, 10)) -> tuple[Map, WorldFromMap]:
+def map_from_arrays(p: Path, d: dict[str, np.ndarray], camera: Camera, levels: int,
+                    fast_thresholds: tuple[int, ...]) -> tuple[Map, WorldFromMap]:
     """The map of `map_arrays` (with "kf_images"); `p` names the source in errors."""
     try:
         if int(d["format_version"]) != FORMAT_VERSION:

@@ -92,8 +92,8 @@ class RecorderStage(Stage):
             endpoint = truth_endpoint(settings)
         except ConfigError as exc:     # recording goes on without truth
             log.error("recorder: %s — recording without ground truth", exc)
-            self._pending.append(m.Event(source=self.name, kind="error", name="recorder_no_truth",
-                                         text=str(exc), severity="warning"))
+            self._pending.append(m.event(self.name, 0.0, "recorder_no_truth", str(exc), kind="error",
+                                         severity="warning"))
             endpoint = ""
         if endpoint:
             self.side_inputs = {endpoint: (m.Truth,)}
@@ -111,8 +111,8 @@ class RecorderStage(Stage):
             self._fail(f"cannot go on in {target}: {exc}")
             return Resumed("recording stopped", fresh=True)
         gap_s = now - float(snapshots["api"].get("t", now))
-        gap = m.Event(t=now, source=self.name, kind="info", name="recording_gap",
-                      text=f"recording continues from {Path(prev).name} after a gap of about {gap_s:.1f} s")
+        gap = m.event(self.name, now, "recording_gap",
+                      f"recording continues from {Path(prev).name} after a gap of about {gap_s:.1f} s")
         # the part's first message (the bus hears the resume Event); handle hands back what was pending
         self._pending = self.handle(gap)
         return Resumed(f"recording goes on in {target.name} (the previous part is {Path(prev).name}, "
@@ -125,8 +125,7 @@ class RecorderStage(Stage):
     def _fail(self, why: str) -> None:
         self.error = why
         log.error("recorder: %s — recording stopped, flight control unaffected", why)
-        self._pending.append(m.Event(source=self.name, kind="error", name="recorder_failed",
-                                     text=why, severity="warning"))
+        self._pending.append(m.event(self.name, 0.0, "recorder_failed", why, kind="error", severity="warning"))
         if self.writer is not None:
             try:
                 self.writer.close()
