@@ -248,12 +248,18 @@ class Killer:
                            "resume_name": "", "reanchored": ""})
 
     def figures(self) -> list[dict]:
-        """Per kill: the max true deviation from the HOLD start until the next kill (or every_s)."""
+        """Per kill, until the next kill (or every_s): the max true deviation from the HOLD
+        start (`dev_max_m`) and from where the drone was at the kill (`moved_max_m`: what
+        the kill cost, without the hold's own offset)."""
         out = []
         for i, k in enumerate(self.kills):
             t1 = self.kills[i + 1]["t"] if i + 1 < len(self.kills) else k["t"] + self.every_s
-            dev = [math.dist(self.p0, tr.position_m[:2]) for tr in self.truth.since(k["t"], t1)] if self.p0 else []
-            out.append({**k, "dev_max_m": max(dev) if dev else float("nan")})
+            window = self.truth.since(k["t"], t1)
+            dev = [math.dist(self.p0, tr.position_m[:2]) for tr in window] if self.p0 else []
+            at_kill = window[0].position_m[:2] if window else None
+            moved = [math.dist(at_kill, tr.position_m[:2]) for tr in window] if at_kill else []
+            out.append({**k, "dev_max_m": max(dev) if dev else float("nan"),
+                        "moved_max_m": max(moved) if moved else float("nan")})
         return out
 
 
@@ -354,7 +360,8 @@ def main(argv: list[str] | None = None) -> int:
             back = f"{k['back_s']:.1f} s" if k["back_s"] is not None else "never"
             jump = f"{k['jump_m'] * 100:.1f} cm" if k["jump_m"] is not None else "?"
             print(f"kill {k['stage']:<10} at {k['t'] - killer.t0:5.1f} s of HOLD: true deviation max "
-                  f"{k['dev_max_m'] * 100:5.1f} cm until the next kill; back in HOLD, vision good, no failsafe "
+                  f"{k['dev_max_m'] * 100:5.1f} cm from the HOLD start, {k['moved_max_m'] * 100:5.1f} cm from the "
+                  f"position at the kill, until the next kill; back in HOLD, vision good, no failsafe "
                   f"after {back}; hold point kept {k['hold_kept']}; estimate-truth offset moved {jump}; "
                   f"mode {k['mode']}\n    {k['resumed'] or 'no resume Event seen'}"
                   + (f"\n    RE-ANCHORED: {k['reanchored']}" if k["reanchored"] else ""))
