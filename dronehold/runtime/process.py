@@ -36,7 +36,9 @@ metered here at hand-off.
 Restart as resume (docs/restart.md): the supervisor starts a restarted stage
 with `StageSpec.restart` > 0. Its runner then publishes `StageJoined` (every
 JOIN_REPEAT_S) and waits, reading nothing else, for a `Snapshot` from each
-stage in the stage's `resume_from`, at most RESUME_WAIT_S; then it calls
+stage in the stage's `resume_from` and for its own StageJoined to come back
+(then its PUB is connected: a message sent earlier could be lost, and the
+resume Event and outputs must arrive), at most RESUME_WAIT_S; then it calls
 `stage.resume` with what came and publishes the one Event that says what the
 stage resumed from (`stage.resume_event`). Its inputs queue meanwhile (the
 CONFLATE ones keep their newest). Every runner answers a StageJoined that
@@ -144,6 +146,7 @@ class StageRunner:
         self._join_sub: zmq.Socket | None = None
         self._snapshots: dict[str, dict] = {}
         self._join_deadline = self._next_join = 0.0
+        self._heard_self = False             # our own StageJoined came back through the bus
         self._resume_pending = resuming      # started in the first periodic(), once subclasses are set up
 
     # ---------------------------------------------------------------- resume
@@ -152,17 +155,14 @@ class StageRunner:
         return self._join_sub is not None
 
     def _start_join(self, now: float) -> None:
-        if not self.stage.resume_from:
-            self._resume(now)
-            return
-        self._join_sub = self.bus.open_sub(self.ctx, (Snapshot,))
+        self._join_sub = self.bus.open_sub(self.ctx, (Snapshot, StageJoined))
         self._join_deadline = now + RESUME_WAIT_S
         self._next_join = now
 
     def _join_step(self, now: float) -> None:
-        """Repeat StageJoined until every source answered or the wait is over."""
+        """Repeat StageJoined until every source answered and it came back, or the wait is over."""
         missing = [s for s in self.stage.resume_from if s not in self._snapshots]
-        if not missing or now >= self._join_deadline:
+        if (not missing and self._heard_self) or now >= self._join_deadline:
             self._resume(now)
         elif now >= self._next_join:
             self._next_join = now + JOIN_REPEAT_S
@@ -175,8 +175,11 @@ class StageRunner:
             except zmq.Again:
                 return
             msg = self.receive(frame)
-            if isinstance(msg, Snapshot) and msg.stage == self.name and msg.pid == os.getpid():
+            mine = isinstance(msg, (Snapshot, StageJoined)) and msg.stage == self.name and msg.pid == os.getpid()
+            if mine and isinstance(msg, Snapshot):
                 self._snapshots.setdefault(msg.source, msg.state)
+            elif mine:
+                self._heard_self = True
 
     def _resume(self, now: float) -> None:
         if self._join_sub is not None:
@@ -458,6 +461,8 @@ class LinkRunner(StageRunner):
         # the IO's threads talk to the drone at once: a restarted core must have resumed
         # before (a REF sent before the take-over could land a flying drone)
         self.periodic()
+        while self.joining and not self.stop.requested:
+            self.step(self.periodic())
         self.io.start()
         self._watch_io()
         super().run()
