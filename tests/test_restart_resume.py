@@ -276,17 +276,21 @@ def test_link_takes_a_flying_session_over_without_landing_or_reconfiguring():
 
 
 def test_recorder_goes_on_in_the_numbered_next_part(tmp_path):
+    from dronehold.api.stage import ApiStage
     from dronehold.recorder.mcapfile import read_messages
     from dronehold.recorder.stage import RecorderStage, next_part
 
     assert next_part(tmp_path / "flight-1.mcap").name == "flight-1.part2.mcap"
     assert next_part(tmp_path / "flight-1.part2.mcap").name == "flight-1.part3.mcap"
     settings = Settings().replace(recorder={"directory": str(tmp_path)})
+    api = ApiStage(settings)
     first = RecorderStage(settings, tmp_path / "flight-1.mcap")
     first.handle(Event(t=1.0, source="test", kind="info", name="before"))
+    api.handle(Heartbeat(t=1.0, stage="recorder", pid=10, info=first.info()))
     first.close()
     new = RecorderStage(settings, tmp_path / "flight-2.mcap")
-    res = new.resume({"api": {"path": str(tmp_path / "flight-1.mcap"), "t": 1.0}}, 4.0)
+    api.handle(Heartbeat(t=3.9, stage="recorder", pid=11, info=new.info()))    # while it waits: no file named
+    res = new.resume({"api": _wire(api.snapshot("recorder"))}, 4.0)
     assert not res.fresh and "flight-1.part2.mcap" in res.text
     new.handle(Event(t=4.1, source="test", kind="info", name="after"))
     new.close()

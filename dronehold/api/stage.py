@@ -130,6 +130,7 @@ class ApiStage(Stage):
         self.trajectory: deque[tuple[float, float]] = deque(maxlen=TRAJECTORY_POINTS)
         self._traj_t = -math.inf
         self.hold_history: list[float] = []
+        self.recording: tuple[str, float] | None = None    # the recorder's newest file and when it said so
         self.map_updates = 0
         self.requests = 0
         self.rejected = 0
@@ -185,6 +186,9 @@ class ApiStage(Stage):
         elif prev is None or hb.pid != prev.pid:
             self.rates[hb.stage] = {"cpu_pct": 0.0, "rate_in_hz": 0.0, "rate_out_hz": 0.0}
         self.heartbeats[hb.stage] = hb
+        path = hb.info.get("path") if hb.stage == "recorder" else None
+        if isinstance(path, str) and path:       # a restarted recorder says none until it resumed
+            self.recording = (path, hb.t)
         hold = self._hold_point(hb.info) if hb.stage == "controller" else None
         if isinstance(hold, list) and len(hold) >= 2 and all(isinstance(v, (int, float)) for v in hold[:2]):
             xy = [float(hold[0]), float(hold[1])]
@@ -323,9 +327,7 @@ class ApiStage(Stage):
                 out["gains"] = gains
             return out
         if joiner == "recorder":
-            hb = self.heartbeats.get("recorder")
-            path = hb.info.get("path") if hb is not None else None
-            return {"path": path, "t": hb.t} if isinstance(path, str) and path else {}
+            return {"path": self.recording[0], "t": self.recording[1]} if self.recording else {}
         return None
 
     def resume(self, snapshots: dict, now: float) -> Resumed:

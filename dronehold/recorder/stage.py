@@ -73,6 +73,10 @@ class RecorderStage(Stage):
         self._last_flush_t: float | None = None
         self.side_inputs: dict[str, tuple] = {}
         self.truth_count = 0
+        # the file goes into the heartbeat once the stage runs (a first message or tick): a restarted
+        # recorder, which has neither while it waits for its snapshot, must not make the api forget
+        # its predecessor's file
+        self._running = False
         if not settings.recorder.enabled:
             return
         if path is None:
@@ -134,6 +138,7 @@ class RecorderStage(Stage):
             self.writer = None
 
     def handle(self, msg: m.Message) -> list[m.Message]:
+        self._running = True
         if self.writer is not None:
             try:
                 self.writer.write(msg)
@@ -150,6 +155,7 @@ class RecorderStage(Stage):
         return out
 
     def tick(self, now: float) -> list[m.Message]:
+        self._running = True
         if self.writer is not None:
             try:
                 self.writer.flush()
@@ -160,7 +166,7 @@ class RecorderStage(Stage):
 
     def info(self) -> dict:
         w = self.writer
-        return {"path": str(w.path) if w else "", "messages": w.count if w else 0,
+        return {"path": str(w.path) if w and self._running else "", "messages": w.count if w else 0,
                 "bytes": w.bytes_in if w else 0, "truth": self.truth_count, "error": self.error}
 
     def close(self) -> None:
