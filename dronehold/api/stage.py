@@ -13,7 +13,9 @@ sockets and no clock of its own.
 - every other input is aggregated: the newest State/PredictedState/VisualPose/
   Navdata/Frame, Events (failsafes on/off), Heartbeats (per-stage CPU, rates,
   drops; the supervisor's heartbeat adds restarts; the link's adds latency),
-  MapUpdate counts. `tick(now)` at telemetry_hz emits one `Telemetry`.
+  MapUpdate counts. `tick(now)` at telemetry_hz emits one `Telemetry`, and
+  a `MapView` when the map summary (dronehold.mapview, for the TUI's map
+  view) is due.
 - "status" answers from the same aggregate (`status(now)`).
 
 Restart as resume (docs/restart.md): the aggregate is the api's whole state and
@@ -32,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from dronehold.config import Settings
+from dronehold.mapview import MapSummarizer
 from dronehold.messages import (REQUEST_ACTIONS, Command, Event, Frame, Heartbeat, MapUpdate, Message,
                                 Navdata, OperatorReply, OperatorRequest, PredictedState, State, Telemetry,
                                 VisualPose)
@@ -132,6 +135,7 @@ class ApiStage(Stage):
         self.hold_history: list[float] = []
         self.recording: tuple[str, float] | None = None    # the recorder's newest file and when it said so
         self.map_updates = 0
+        self.map_summary = MapSummarizer(settings.runtime.map_view_points, settings.runtime.map_view_hz)
         self.requests = 0
         self.rejected = 0
         self._last_now = 0.0
@@ -144,6 +148,7 @@ class ApiStage(Stage):
             self.predicted = msg
         elif isinstance(msg, State):
             self.state = msg
+            self.map_summary.set_scale(msg.scale)
             if msg.t - self._traj_t >= 1.0 / self.settings.runtime.telemetry_hz:
                 self._traj_t = msg.t
                 self.trajectory.append((msg.x, msg.y))
@@ -159,6 +164,7 @@ class ApiStage(Stage):
             self.mode = msg.mode
         elif isinstance(msg, MapUpdate):
             self.map_updates += 1
+            self.map_summary.apply(msg)
         elif isinstance(msg, Event):
             self._event(msg)
         elif isinstance(msg, Heartbeat):
@@ -315,7 +321,8 @@ class ApiStage(Stage):
 
     def tick(self, now: float) -> list[Message]:
         self._last_now = now
-        return [self.telemetry(now)]
+        view = self.map_summary.summary(now)
+        return [self.telemetry(now)] + ([view] if view is not None else [])
 
     def snapshot(self, joiner: str) -> dict | None:
         if joiner == "controller":

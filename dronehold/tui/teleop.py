@@ -113,8 +113,8 @@ class TeleopSession:
             self.quit = True
         elif binding.command == "help":
             self.help_requested = True
-        elif binding.command == "toggle_points":
-            self.last_result = "no camera view in teleop (use dronehold tui)"
+        elif binding.local:         # camera and map keys: only the textual TUI has those views
+            self.last_result = "no camera or map view in teleop (use dronehold tui)"
         elif binding.motion:
             _, args = keys.request_for(binding, self.settings)
             self._motion_active = True
@@ -250,7 +250,7 @@ def main(argv: list[str]) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--connect", metavar="ENDPOINT", help="the daemon's operator API (default from the config)")
     ap.add_argument("--telemetry", metavar="ENDPOINT", help="the daemon's telemetry PUB (default from the config)")
-    ap.add_argument("--config", metavar="FILE", help="configuration file (default etc/dronehold.toml)")
+    ap.add_argument("--config", metavar="FILE", help="configuration file (default: the shipped configuration)")
     args = ap.parse_args(argv)
     try:
         fd_in = sys.stdin.fileno()
