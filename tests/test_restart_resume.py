@@ -72,7 +72,7 @@ def held_flight(tmp_path_factory):
     rt.request("takeoff")
     assert _run_until(rt, rt.now + 10.0, lambda: ctl.flying)
     _run_until(rt, rt.now + 2.0)
-    for attempt in range(3):                  # the seed's init: keyframe, ~10 cm sideways, keyframe
+    for attempt in range(3):                  # the reference thesis's init: keyframe, ~10 cm sideways, keyframe
         p = tap.predicted
         rt.request("init_map")
         rt.request("goto", x=p.x + (0.1 if attempt % 2 == 0 else -0.1), y=p.y, z=p.z, yaw_deg=p.yaw_deg)
