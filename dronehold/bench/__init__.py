@@ -10,7 +10,8 @@ import importlib
 import sys
 
 BENCHMARKS: dict[str, tuple[str, str]] = {
-    "ekf": ("dronehold.bench.ekf", "EKF accuracy vs ground truth, delay compensation, scale, timing"),
+    "realism": ("dronehold.bench.realism", "real AR.Drone 2 vs simulated sensor and image statistics"),
+    "ekf": ("dronehold.bench.ekf", "EKF accuracy vs ground truth, delay compensation, scale, timing; --real: on a real flight vs mocap"),
     "tracker": ("dronehold.bench.tracker", "tracker ms/frame by step at 1k/5k/20k map points; local BA time"),
     "mapper": ("dronehold.bench.mapper", "keyframe insertion CPU ms by step at 5/10/20 keyframes; longest global-BA tick"),
     "hold": ("dronehold.bench.hold", "the seed's experiment: hold, push, deviation after 20 s, vs baselines"),

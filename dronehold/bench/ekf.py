@@ -14,6 +14,10 @@ filter) through `EkfStage` and prints:
   delayed visual pose (its re-propagation), per navdata through the stage.
 
 Figures are measured each run; nothing here asserts on timing.
+
+`--real [DIR]`: instead, the EKF on a real AR.Drone 2 flight with motion capture
+(`dronehold.bench.ekf_real`; DIR defaults to ../shared/data/ardrone2_flight beside
+the repository).
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import numpy as np  # noqa: E402
 
 from dronehold.config import Settings  # noqa: E402
 from dronehold.bench import ekf_scenario as sc  # noqa: E402
+from dronehold.bench.ekf_real import DEFAULT_FLIGHT, print_result as print_real, run as run_real  # noqa: E402
 from dronehold.ekf import sensors  # noqa: E402
 from dronehold.ekf.delay import DelayedFusion, NavEntry, NoiseModel, VisionEntry  # noqa: E402
 from dronehold.ekf.filter import Ekf  # noqa: E402
@@ -206,10 +211,19 @@ def main(argv: list[str]) -> int:
     p.add_argument("--duration", type=float, default=20.0, help="length of the accuracy flight, s")
     p.add_argument("--navdata-hz", type=float, default=200.0, choices=(200.0, 100.0, 50.0, 40.0, 25.0, 20.0))
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--real", nargs="?", const=str(DEFAULT_FLIGHT), default=None, metavar="DIR",
+                   help="the EKF on a real flight with motion capture (default: %(const)s)")
     try:
         args = p.parse_args(argv)
     except SystemExit as exc:
         return int(exc.code or 0)
+    if args.real is not None:
+        res = run_real(args.real)
+        if args.json:
+            print(json.dumps(res, indent=2))
+        else:
+            print_real(res)
+        return 0
     if args.duration < 3.0:
         print("dronehold bench ekf: --duration must be at least 3 s", file=sys.stderr)
         return 2

@@ -1,4 +1,5 @@
-"""`dronehold log info FILE` and `dronehold log export FILE --tum OUT [--truth OUT] [--csv OUT]`.
+"""`dronehold log info FILE`, `dronehold log export FILE --tum OUT [--truth OUT] [--csv OUT]`
+and `dronehold log import DIR OUT`.
 
 info: what a recording holds (duration, messages per type and link channel,
 rates, metadata, whether it was closed cleanly).
@@ -7,6 +8,9 @@ TUM format `t tx ty tz qx qy qz qw` for `evo_ape tum gt.txt est.txt -as`; the
 simulator's ground truth (`Truth`) the same way when the recording has it (on
 the same clock as the States: host monotonic from a daemon run, simulated in
 lockstep); or a CSV of every State field for spreadsheets.
+import: a real flight recorded with ardrone_autonomy + motion capture (CSV files)
+as a recording that `dronehold replay` feeds to the pipeline, the motion capture
+as its Truth channel (`dronehold.recorder.flight_import`).
 """
 
 from __future__ import annotations
@@ -108,6 +112,16 @@ def export(path: str | Path, tum: str | None = None, truth: str | None = None, c
     return written
 
 
+def _import(args) -> int:
+    from dronehold import config
+    from dronehold.recorder.flight_import import read_flight, write_recording
+    flight = read_flight(args.directory)
+    if args.t_from > 0.0 or math.isfinite(args.t_to):
+        flight = flight.slice(args.t_from, args.t_to)
+    print_mapping(write_recording(flight, args.out, config.Settings()), args.json)
+    return 0
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="dronehold log", description="Summarise or export a recording.")
     sub = ap.add_subparsers(dest="action", required=True)
@@ -119,7 +133,15 @@ def main(argv: list[str]) -> int:
     e.add_argument("--tum", help="estimated body trajectory (TUM format)")
     e.add_argument("--truth", help="simulator ground truth (TUM format)")
     e.add_argument("--csv", dest="csv_out", help="every State field as CSV")
+    im = sub.add_parser("import", help="a real ardrone_autonomy + motion-capture flight (CSV) as a recording")
+    im.add_argument("directory", help="navdata.csv, imu.csv, odometry.csv, optitrack.csv")
+    im.add_argument("out", help="the MCAP file to write")
+    im.add_argument("--from", dest="t_from", type=float, default=0.0, help="first second of the flight to import")
+    im.add_argument("--to", dest="t_to", type=float, default=math.inf, help="last second of the flight to import")
+    im.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    if args.action == "import":
+        return _import(args)
     if args.action == "info":
         s = summarise(args.file)
         print_mapping(s, args.json)
