@@ -252,9 +252,11 @@ class RecorderSettings:
 
 @dataclass(frozen=True)
 class SimSettings:
-    """`dronehold sim`'s ground-truth side channel (not part of the drone protocol; never fed to the pipeline)."""
+    """`dronehold sim`'s ground-truth side channel (not part of the drone protocol; never fed to the pipeline)
+    and its sensor model."""
     truth_endpoint: str = setting("", doc="ZeroMQ PUB for msgpack Truth messages (t on the host monotonic clock), e.g. tcp://127.0.0.1:5600; empty = off")
     truth_hz: float = setting(50.0, min=1.0, max=200.0, doc="Truth messages per second on truth_endpoint / --truth-file")
+    sensor_model: str = setting("synthetic", choices=("synthetic", "ardrone2"), doc="the simulated sensors' errors: synthetic (hand-set) or ardrone2 (fitted to a real AR.Drone 2 flight, docs/real-drone.md)")
 
 
 @dataclass(frozen=True)

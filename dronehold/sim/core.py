@@ -45,7 +45,7 @@ from dronehold.sim import physics
 from dronehold.sim.firmware import Firmware
 from dronehold.sim.physics import Body
 from dronehold.sim.scene import Disturbance, Scene, Wind
-from dronehold.sim.sensors import Reading, Sensors
+from dronehold.sim.sensors import SENSOR_MODELS, Reading, Sensors
 
 log = logging.getLogger(__name__)
 
@@ -123,7 +123,8 @@ class SimDrone:
         self._rng_latency = np.random.default_rng([seed, scene.seed, 1])
         self._rng_wind = np.random.default_rng([seed, scene.seed, 2])
         self._rng_video = np.random.default_rng([seed, scene.seed, 3])
-        self.sensors = Sensors(scene, np.random.default_rng([seed, scene.seed, 4]), battery_pct)
+        self.sensors = Sensors(scene, np.random.default_rng([seed, scene.seed, 4]), battery_pct,
+                               SENSOR_MODELS[settings.sim.sensor_model])
         self.firmware = Firmware(settings)
         self.counters = SimCounters()
         ground, _ = scene.floor_below(*scene.start_xy_m)
