@@ -118,6 +118,7 @@ class EkfSettings:
     nav_yaw_sigma_deg: float = setting(2.0, min=0.01)
     nav_altitude_sigma_m: float = setting(0.03, min=0.001)
     floor_step_m: float = setting(0.12, min=0.02, max=1.0, doc="ultrasonic jump treated as a floor step, not motion")
+    yaw_step_deg: float = setting(10.0, min=2.0, max=180.0, doc="navdata yaw jump (beyond the predicted turn) between two packets treated as the firmware re-basing its yaw (at take-off), not a turn")
     ultrasonic_min_m: float = setting(0.22, min=0.0, max=1.0, doc="ultrasonic readings below this (its minimum range, on the ground) are not fused")
     vision_xy_sigma_m: float = setting(0.03, min=0.001, doc="visual position noise at good tracking")
     vision_z_sigma_m: float = setting(0.03, min=0.001)

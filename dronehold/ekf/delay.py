@@ -41,7 +41,7 @@ import numpy as np
 
 from dronehold.ekf import sensors
 from dronehold.ekf.filter import Ekf
-from dronehold.ekf.model import DX, DY, N_STATE, PITCH, ROLL, X, Y, YAW, Z, FlightModel
+from dronehold.ekf.model import DX, DY, DYAW, N_STATE, PITCH, ROLL, X, Y, YAW, Z, FlightModel
 from dronehold.geometry import wrap_deg
 
 
@@ -50,6 +50,7 @@ FLOW_CHECK_MIN_MOTION_M = 0.1   # windows in which vision saw less motion say no
 FLOW_CHECK_SAMPLES = 45      # median over this many moving windows
 FLOW_UNLOCKED_RATIO = 0.7    # the flow misses more than this share of the motion: no lock
 FLOW_LOCKED_RATIO = 0.4      # ... less than this: locked again
+YAW_STEP_MAX_GAP_S = 0.1     # a yaw step is judged between packets at most this far apart
 COAST_GRACE_S = 0.25         # no fused pose for longer than this is a coast (poses come 100-150 ms late)
 
 
@@ -71,6 +72,7 @@ class NoiseModel:
     command_timeout_s: float = 0.2
     nav_velocity_unlocked_m_s: float = 3.0   # velocity noise while the optical flow has no lock
     flow_unverified_drift_m_s: float = 0.4   # coasting on an unverified flow: drift it may hide
+    yaw_step_deg: float = 10.0               # a navdata yaw jump this much beyond the predicted turn is a re-base
 
 
 @dataclass
@@ -85,6 +87,7 @@ class NavEntry:
     flying: bool
     vision_good: bool          # vision state at arrival: chooses the velocity noise
     floor_step: bool = False   # set at first application
+    yaw_step: bool = False     # set at first application
 
 
 @dataclass
@@ -108,10 +111,11 @@ class _Context:
     yaw_offset_deg: float = 0.0      # world yaw = navdata yaw + offset (moves with vision)
     flying: bool = False
     t_vision: float | None = None    # capture time of the newest fused visual pose (None: never)
+    yaw_nav_deg: float = 0.0         # previous packet's navdata yaw
 
     def copy(self) -> "_Context":
         return _Context(self.t, self.altitude_m, self.z_m, self.altitude_offset_m, self.yaw_offset_deg, self.flying,
-                        self.t_vision)
+                        self.t_vision, self.yaw_nav_deg)
 
 
 @dataclass
@@ -123,6 +127,7 @@ class FusionCounters:
     vision_reanchored: int = 0
     too_old: int = 0
     floor_steps: int = 0
+    yaw_steps: int = 0
     velocity_gated: int = 0
     replays: int = 0
     replayed_entries: int = 0
@@ -347,6 +352,7 @@ class DelayedFusion:
             self._initialise(e)
         else:
             x = self.ekf.x
+            self._yaw_step(e, float(x[DYAW]))
             yaw_obs = wrap_deg(e.yaw_deg + c.yaw_offset_deg)
             d_alt = e.altitude_m - c.altitude_m
             d_pred = x[Z] - c.z_m
@@ -384,7 +390,23 @@ class DelayedFusion:
         if c.t is None:
             c.altitude_offset_m = float(x[Z]) - e.altitude_m
             c.yaw_offset_deg = wrap_deg(float(x[YAW]) - e.yaw_deg)
-        c.t, c.altitude_m, c.z_m, c.flying = e.t, e.altitude_m, float(x[Z]), e.flying
+        c.t, c.altitude_m, c.z_m, c.flying, c.yaw_nav_deg = e.t, e.altitude_m, float(x[Z]), e.flying, e.yaw_deg
+
+    def _yaw_step(self, e: NavEntry, yaw_rate_deg_s: float) -> None:
+        """The firmware re-bases its yaw (the real AR.Drone at take-off): a navdata yaw
+        change between two packets that the filter's yaw rate does not explain by more
+        than yaw_step_deg (no drone turns 10 deg in 5 ms) moves the yaw offset instead of
+        turning the world frame, as a floor step moves the altitude offset."""
+        c = self.ctx
+        if e.t - c.t > YAW_STEP_MAX_GAP_S:
+            return      # after a navdata gap a real turn can explain any change
+        jump = wrap_deg(wrap_deg(e.yaw_deg - c.yaw_nav_deg) - yaw_rate_deg_s * (e.t - c.t))
+        if abs(jump) <= self.noise.yaw_step_deg:
+            return
+        c.yaw_offset_deg = wrap_deg(c.yaw_offset_deg - jump)
+        if not e.yaw_step:
+            e.yaw_step = True
+            self.counters.yaw_steps += 1
 
     def _coast_variance(self, t: float) -> None:
         """Grow the horizontal position variance while coasting on an unverified flow

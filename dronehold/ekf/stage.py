@@ -71,7 +71,7 @@ class EkfStage(Stage):
                            e.ultrasonic_min_m,
                            e.vision_yaw_sigma_deg, e.vision_gate_sigma, e.vision_reanchor_after,
                            e.vision_reanchor_spread_m, e.command_timeout_s, e.nav_velocity_unlocked_sigma_m_s,
-                           e.flow_unverified_drift_m_s)
+                           e.flow_unverified_drift_m_s, e.yaw_step_deg)
         self.fusion = DelayedFusion(model, noise, e.predict_dt_s, e.history_s)
         self.sonar = SonarCheck(e.sonar_gate_m, e.sonar_follow_m_s, e.sonar_reinit_after, e.ultrasonic_min_m,
                                 e.ultrasonic_max_m)
@@ -395,7 +395,7 @@ class EkfStage(Stage):
             "scale_confidence": round(self.scale_confidence, 3), "map_id": self.map_id,
             "self_anchored": sorted(self._self_anchored),
             "vision_fused": c.vision_fused, "vision_gated": c.vision_rejected,
-            "vision_reanchored": c.vision_reanchored, "floor_steps": c.floor_steps,
+            "vision_reanchored": c.vision_reanchored, "floor_steps": c.floor_steps, "yaw_steps": c.yaw_steps,
             "vision_altitude_rejected": self.sonar.rejected, "anchors_rejected": self.sonar.anchors_rejected,
             "flow": "unlocked" if self.fusion.flow_unlocked else "locked" if self.fusion.flow_verified else "unverified",
             "navdata_late": c.navdata_late, "duplicates": self.duplicates, "too_old": c.too_old,
