@@ -27,14 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
-from dronehold.config import Settings
+from dronehold.config import REPO_ROOT, Settings
 from dronehold.ekf.stage import EkfStage
 from dronehold.link.core import LinkCore
 from dronehold.messages import Navdata, PredictedState, State, Truth
 from dronehold.recorder import flight_import as fi
 from dronehold.recorder.mcapfile import read_messages
 
-DEFAULT_FLIGHT = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "ardrone2_flight"
+DEFAULT_FLIGHT = REPO_ROOT.parent / "shared" / "data" / "ardrone2_flight"
 DRIFT_AFTER_S = (5.0, 10.0, 15.0, 20.0)
 
 

@@ -41,15 +41,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dronehold.config import Settings
+from dronehold.config import REPO_ROOT, SCENES_DIR, Settings
 from dronehold.link.video import H264Decoder
 from dronehold.protocol import pave
 from dronehold.recorder import flight_import as fi
 
-SHARED = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
+SHARED = REPO_ROOT.parent / "shared" / "data"
 REAL_FLIGHT = SHARED / "ardrone2_flight"
 REAL_VIDEO = SHARED / "ardrone2" / "video-pave64.bin"
-SCENES_DIR = Path(__file__).resolve().parents[2] / "etc" / "scenes"
 DEFAULT_SCENES = ("room", "corridor", "facade")
 STAT_KEYS = ("velocity_error_hover_m_s", "velocity_error_moving_m_s", "velocity_error_turning_m_s", "velocity_scale",
              "dr_drift_10s_median_m", "dr_drift_10s_max_m", "altitude_bias_m", "altitude_noise_m",
@@ -170,6 +169,9 @@ def fly_sim(scene_path: str | Path, settings: Settings, seed: int = 1, script=FL
     drone = SimDrone.from_scene_file(scene_path, settings, seed=seed, video=video_fps > 0, video_fps=video_fps or None)
     pilot = Pilot(drone)
     pilot.configure(navdata_demo=False)
+    if video_fps:
+        # the simulated firmware takes video:codec_fps like the real one (which allows 15-30 only)
+        pilot.send(pilot.enc.config("video:codec_fps", str(int(video_fps))))
     rows, video = [], []
     segments = [(0.5, 0, 0, 0, 0, False), (TAKEOFF_WAIT_S, 0, 0, 0, 0, True)] + [s + (True,) for s in script] \
         + [(4.0, 0, 0, 0, 0, False)]
