@@ -58,8 +58,8 @@ class SensorModel:
 # "ardrone2": fitted to a real AR.Drone 2 flight with motion capture (docs/real-drone.md)
 SENSOR_MODELS: dict[str, SensorModel] = {
     "synthetic": SensorModel(),
-    "ardrone2": SensorModel(attitude_noise_deg=0.045, flow_noise_m_s=0.05, flow_noise_tau_s=0.25,
-                            flow_noise_per_yaw_rate=0.11, flow_bias_m_s=0.04, flow_scale_mean=0.82,
+    "ardrone2": SensorModel(attitude_noise_deg=0.045, flow_noise_m_s=0.015, flow_noise_tau_s=0.25,
+                            flow_noise_per_yaw_rate=0.11, flow_bias_m_s=0.01, flow_scale_mean=0.82,
                             ultrasonic_noise_m=0.014, ultrasonic_bias_m=-0.023, ultrasonic_period_s=1.0 / 57.0),
 }
 
@@ -170,5 +170,8 @@ class Sensors:
         altitude = min(ULTRASONIC_MAX_M, max(ULTRASONIC_MIN_M, height / max(tilt, 0.5)))
         altitude += m.ultrasonic_bias_m + self.rng.normal(0.0, m.ultrasonic_noise_m)
         self._altitude_held = altitude
-        self._altitude_next_t = t + m.ultrasonic_period_s
+        # the next reading one period after this one's slot, so the mean rate is exactly 1/period
+        self._altitude_next_t += m.ultrasonic_period_s
+        if self._altitude_next_t <= t:
+            self._altitude_next_t = t + m.ultrasonic_period_s
         return altitude
