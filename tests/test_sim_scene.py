@@ -10,7 +10,7 @@ from dronehold.errors import ConfigError
 from dronehold.sim.scene import Scene
 
 
-@pytest.mark.parametrize("name", ["room", "facade", "corridor"])
+@pytest.mark.parametrize("name", ["room", "facade", "corridor", "office"])
 def test_shipped_scenes_load(name):
     scene = Scene.load(SCENES_DIR / f"{name}.toml")
     assert scene.name == name
