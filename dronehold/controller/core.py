@@ -32,7 +32,7 @@ from dronehold.controller import modes
 from dronehold.controller.failsafe import Failsafes
 from dronehold.controller.position import PositionController, Target
 from dronehold.errors import DroneholdError
-from dronehold.messages import Command, Event, Heartbeat, Message, Navdata, OperatorRequest, PredictedState, State, VisualPose
+from dronehold.messages import Command, Event, Heartbeat, Message, Navdata, OperatorRequest, PredictedState, State, VisualPose, event
 
 # ctrl_state major values (ardrone2-protocol.md)
 CTRL_LANDED = 2
@@ -74,7 +74,6 @@ class Controller:
         self.last_step_t: float | None = None
         self.dt_s = 0.0
         self.override: str | None = None    # failsafe action applied at the last step
-        self.seq = 0
         self.commands = 0
 
     # ------------------------------------------------------------- flight status
@@ -152,8 +151,8 @@ class Controller:
                 return self._request(msg)
             except DroneholdError as exc:
                 # same shape as the process runtime's report of a stage refusing a request
-                return [self._event("error", "request_refused", f"{msg.action} ({msg.request_id or '?'}): {exc}",
-                                    severity="warning")]
+                return [event("controller", self.now, "request_refused", f"{msg.action} ({msg.request_id or '?'}): {exc}",
+                              kind="error", severity="warning")]
         return []
 
     def _take_pose(self, state_nav_t: float) -> None:
@@ -224,13 +223,10 @@ class Controller:
                 raise
             except Exception as exc:
                 raise DroneholdError(str(exc)) from None
-            return [self._event("gains", str(args.get("axis")), f"gains now {self.position.gains()}")]
+            return [event("controller", self.now, str(args.get("axis")), f"gains now {self.position.gains()}", kind="gains")]
         return []           # keyframe, init_map, status, ping: other stages' business
 
     # --------------------------------------------------------------------- modes
-    def _event(self, kind: str, name: str, text: str, severity: str = "info", active: bool = True) -> Event:
-        return Event(t=self.now, source="controller", kind=kind, name=name, text=text, severity=severity, active=active)
-
     def _switch(self, mode: modes.Mode, why: str) -> list[Message]:
         old = self.mode.name
         self.mode = mode
@@ -238,11 +234,10 @@ class Controller:
         mode.enter(self)
         target = mode.target()
         text = f"{old} -> {mode.name}: {why}" + (f" target {[round(v, 3) for v in target.as_list()]}" if target else "")
-        return [self._event("mode", mode.name, text)]
+        return [event("controller", self.now, mode.name, text, kind="mode")]
 
     def _command(self, kind: str, roll: float = 0.0, pitch: float = 0.0, gaz: float = 0.0, yaw: float = 0.0,
                  cause: str = "", send_now: bool = False) -> Command:
-        self.seq += 1
         self.commands += 1
         target = self.mode.target()
         s = self.steer
@@ -250,7 +245,7 @@ class Controller:
         # navdata's capture time, not t = that + horizon), so the link's latency meter
         # finds the navdata behind the command and not a newer one
         state_t = 0.0 if s is None else s.t - s.horizon_s if isinstance(s, PredictedState) else s.t
-        return Command(t=self.now, seq=self.seq, kind=kind, roll=roll, pitch=pitch, gaz=gaz, yaw=yaw,
+        return Command(t=self.now, kind=kind, roll=roll, pitch=pitch, gaz=gaz, yaw=yaw,
                        mode=self.mode.name, cause=cause, state_t=state_t,
                        frame_t_arrival=self.frame_t_arrival, target=target.as_list() if target else [],
                        send_now=send_now)

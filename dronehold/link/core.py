@@ -81,7 +81,7 @@ from dronehold.link.dejitter import DroneClock
 from dronehold.link.latency import LatencyMeter
 from dronehold.link.readback import ConfigDump, compare
 from dronehold.link.video import H264Decoder
-from dronehold.messages import COMMAND_KINDS, Command, Event, Frame, LinkBytes, Message, Navdata, OperatorRequest
+from dronehold.messages import COMMAND_KINDS, Command, Frame, LinkBytes, Message, Navdata, OperatorRequest, event
 from dronehold.protocol import at, navdata as nd, pave
 
 log = logging.getLogger(__name__)
@@ -116,7 +116,6 @@ class LinkCore:
         self.framer = pave.PaveFramer()
         self.decoder = H264Decoder(settings.link.video_threads)
         self._outputs: list[Message] = []
-        self._out_seq = 0
         self._counts: dict[str, int] = {}
         self._event_last_t: dict[str, float] = {}
         self._now = 0.0                        # newest time seen (for Events outside a call that carries one)
@@ -164,11 +163,7 @@ class LinkCore:
     def _count(self, name: str, n: int = 1) -> None:
         self._counts[name] = self._counts.get(name, 0) + n
 
-    def _next_seq(self) -> int:
-        self._out_seq += 1
-        return self._out_seq
-
-    def _event(self, t: float, name: str, text: str, severity: str = "warning", kind: str = "error",
+    def _event(self, t: float, name: str, text: str, *, severity: str = "warning", kind: str = "error",
                active: bool = True, rate_limited: bool = True) -> list[Message]:
         """An Event for a problem, at most one per name per EVENT_INTERVAL_S."""
         last = self._event_last_t.get(name)
@@ -179,12 +174,11 @@ class LinkCore:
         if total > 1:
             text = f"{text} ({total} so far)"
         (log.warning if severity in ("warning", "error", "critical") else log.info)("link %s: %s", name, text)
-        return [Event(t=t, seq=self._next_seq(), source="link", kind=kind, name=name, active=active,
-                      text=text, severity=severity)]
+        return [event("link", t, name, text, kind=kind, severity=severity, active=active)]
 
     def _problem(self, t: float, name: str, text: str, severity: str = "warning") -> list[Message]:
         self._count(name)
-        return self._event(t, name, text, severity)
+        return self._event(t, name, text, severity=severity)
 
     # ------------------------------------------------------------------ navdata
 
@@ -194,7 +188,7 @@ class LinkCore:
 
     def on_navdata(self, data: bytes, t_arrival: float) -> list[Message]:
         self._now = max(self._now, t_arrival)
-        out: list[Message] = [LinkBytes(t=t_arrival, seq=self._next_seq(), channel="navdata", data=bytes(data))]
+        out: list[Message] = [LinkBytes(t=t_arrival, channel="navdata", data=bytes(data))]
         self._count("navdata_packets")
         try:
             pkt = nd.parse(data)
@@ -219,7 +213,7 @@ class LinkCore:
         if not self._seen_navdata:
             self._seen_navdata = True
             out += self._event(t_arrival, "navdata_started", f"navdata arriving (state 0x{pkt.state:08x})",
-                               "info", kind="info", rate_limited=False)
+                               severity="info", kind="info", rate_limited=False)
         if pkt.state & nd.StateBits.EMERGENCY and self._emergency_sends_left:
             self._emergency_sends_left = 0       # the drone took it: stop toggling
         if not pkt.state & nd.StateBits.EMERGENCY and self._reset_sends_left:
@@ -257,7 +251,7 @@ class LinkCore:
         arrival = t_arrival
         if pkt.drone_time_s is not None:
             arrival = min(t_arrival, self._navdata_clock.arrival(pkt.drone_time_s, t_arrival))
-        return Navdata(t=arrival - self.settings.delays.navdata_s, seq=self._next_seq(), t_arrival=t_arrival,
+        return Navdata(t=arrival - self.settings.delays.navdata_s, t_arrival=t_arrival,
                        drone_seq=pkt.sequence, state=pkt.state, ctrl_state=d.ctrl_state,
                        battery_pct=max(0, min(100, d.battery_pct)),
                        roll_deg=d.phi_mdeg / 1000.0, pitch_deg=d.theta_mdeg / 1000.0,
@@ -290,7 +284,7 @@ class LinkCore:
                                f"({self.framer.discarded_bytes} bytes discarded so far)")
         for header, payload, raw_header in records:
             self._count("video_records")
-            out.append(LinkBytes(t=t_arrival, seq=self._next_seq(), channel="video", data=raw_header + payload))
+            out.append(LinkBytes(t=t_arrival, channel="video", data=raw_header + payload))
             if self._last_frame_number is not None and header.frame_number > self._last_frame_number + 1:
                 self._count("video_frames_lost", header.frame_number - self._last_frame_number - 1)
             self._last_frame_number = header.frame_number
@@ -306,7 +300,7 @@ class LinkCore:
                 continue
             h, w = image.shape
             self._count("video_frames")
-            out.append(Frame(t=t_capture, seq=self._next_seq(), t_arrival=t_arrival,
+            out.append(Frame(t=t_capture, t_arrival=t_arrival,
                              frame_number=header.frame_number, drone_timestamp_ms=header.timestamp_ms,
                              width=w, height=h, image=image.tobytes()))
         return out
@@ -365,7 +359,7 @@ class LinkCore:
                 # the firmware ignores take-off while in emergency: toggle it off first
                 self._reset_sends_left = self.settings.link.emergency_max_sends
                 self._outputs += self._event(t, "emergency_reset", "take-off requested while in emergency: "
-                                             "resetting the emergency first", "info", kind="info",
+                                             "resetting the emergency first", severity="info", kind="info",
                                              rate_limited=False)
         elif msg.kind == "land":
             self._flying = False
@@ -383,12 +377,12 @@ class LinkCore:
         if self._state & nd.StateBits.EMERGENCY:
             # already cut: toggling bit 8 now would clear the emergency instead
             self._outputs += self._event(t, "emergency", f"emergency requested ({why}); the drone is already "
-                                         "in emergency", "critical", kind="failsafe", rate_limited=False)
+                                         "in emergency", severity="critical", kind="failsafe", rate_limited=False)
             return
         self._emergency_sends_left = self.settings.link.emergency_max_sends
         self.urgent = True
         self.urgent_gap_s = 0.0
-        self._outputs += self._event(t, "emergency", f"EMERGENCY: motors cut ({why})", "critical",
+        self._outputs += self._event(t, "emergency", f"EMERGENCY: motors cut ({why})", severity="critical",
                                      kind="failsafe", rate_limited=False)
 
     # --------------------------------------------------------------- config
@@ -478,7 +472,7 @@ class LinkCore:
                     self._config_phase = "done"
                     self._readback, self._readback_tries = "request", 0
                     self._outputs += self._event(now, "config_done", f"drone configured ({len(self._config_done)} "
-                                                 f"keys, {len(self._config_failed)} failed)", "info", kind="info",
+                                                 f"keys, {len(self._config_failed)} failed)", severity="info", kind="info",
                                                  rate_limited=False)
                 return []
             key, value = self._config_queue[0]
@@ -501,7 +495,7 @@ class LinkCore:
             self._outputs += self._event(now, "config_readback", "the drone sent no configuration dump on "
                                          f"TCP {self.settings.drone.control_port} after {self._readback_tries} "
                                          "requests: the configured values are acknowledged but not verified",
-                                         "warning", rate_limited=False)
+                                         severity="warning", rate_limited=False)
             return []
         self._readback, self._readback_t = "waiting", now
         self._readback_tries += 1
@@ -511,7 +505,7 @@ class LinkCore:
         """Bytes from the control port (TCP 5559): a `LinkBytes("control")` for the recorder and,
         once a whole dump is in, an Event saying whether the drone holds the values the link sent."""
         self._now = max(self._now, t_arrival)
-        out: list[Message] = [LinkBytes(t=t_arrival, seq=self._next_seq(), channel="control", data=bytes(data))]
+        out: list[Message] = [LinkBytes(t=t_arrival, channel="control", data=bytes(data))]
         self._count("control_bytes", len(data))
         reported = self._dump.feed(data)
         if reported is None:
@@ -524,14 +518,14 @@ class LinkCore:
         if self._readback_mismatches:
             self._readback = "mismatch"
             out += self._event(t_arrival, "config_mismatch", "the drone does not hold the configured values: "
-                               + "; ".join(self._readback_mismatches), "error", rate_limited=False)
+                               + "; ".join(self._readback_mismatches), severity="error", rate_limited=False)
         else:
             self._readback = "verified"
             absent = f" ({len(self._readback_missing)} not in its dump: {', '.join(self._readback_missing)})" \
                 if self._readback_missing else ""
             out += self._event(t_arrival, "config_verified", f"the drone's configuration dump confirms "
                                f"{len(sent) - len(self._readback_missing)} of {len(sent)} keys{absent}",
-                               "info", kind="info", rate_limited=False)
+                               severity="info", kind="info", rate_limited=False)
         return out
 
     # ----------------------------------------------------------------- sending
@@ -571,7 +565,7 @@ class LinkCore:
                 self._count("command_stale")
             self._outputs += self._event(now, "command_stale",
                                          f"no command for {self.settings.link.command_stale_s:g} s: hovering"
-                                         if stale else "commands resumed", "warning" if stale else "info",
+                                         if stale else "commands resumed", severity="warning" if stale else "info",
                                          kind="failsafe", active=stale, rate_limited=False)
         flag, roll, pitch, gaz, yaw = (0, 0.0, 0.0, 0.0, 0.0) if stale else self._pcmd
         commands.append(self.encoder.pcmd(flag, roll, pitch, gaz, yaw))
@@ -580,7 +574,7 @@ class LinkCore:
             self._unsent = None
         datagrams = at.pack_datagrams(commands)
         for d in datagrams:
-            self._outputs.append(LinkBytes(t=now, seq=self._next_seq(), channel="at", data=d))
+            self._outputs.append(LinkBytes(t=now, channel="at", data=d))
         self._count("at_datagrams", len(datagrams))
         return datagrams
 
