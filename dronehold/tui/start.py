@@ -1,9 +1,10 @@
-"""The seed's start dialog (§6.1): fly (and record under a name) or replay a
+"""The start dialog of the reference thesis (Škoda 2014, §6.1): fly (and record under a name) or replay a
 recording. On the command line it is `--record NAME` / `--replay FILE`; without
 `--no-interactive` (or `[application] no_interactive = true`) the TUI first
 shows this screen, pre-filled from those options and from
-`[application] replay_file`. Space (or a click) picks the mode, Enter accepts
-the dialog from any field, Esc takes the pre-filled choice.
+`[application] replay_file`. Enter accepts the dialog from any field; in the
+mode list the arrows move and Space (or a click) picks the mode; Esc takes the
+pre-filled choice.
 
 The choice itself is a `StartChoice`; the TUI shows it in its header and hands
 it to its `on_start` callback — whoever starts the daemon or the replay
@@ -98,7 +99,7 @@ class StartScreen(ModalScreen[StartChoice]):
 
 class _StartApp(App[StartChoice]):
     """Only the start screen, for a launcher that must know the choice before it
-    starts anything (the seed asks first, then connects or replays)."""
+    starts anything (the thesis asks first, then connects or replays)."""
 
     def __init__(self, initial: StartChoice) -> None:
         super().__init__()
