@@ -41,7 +41,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dronehold.config import REPO_ROOT, SCENES_DIR, Settings
+from dronehold.config import REPO_ROOT, SCENES_DIR, Settings, scene_path
 from dronehold.link.video import H264Decoder
 from dronehold.protocol import pave
 from dronehold.recorder import flight_import as fi
@@ -225,7 +225,7 @@ def run(scenes=DEFAULT_SCENES, seed: int = 1, settings: Settings | None = None,
         settings = dataclasses.replace(settings, sim=dataclasses.replace(settings.sim, sensor_model=sensor_model))
     sim = {}
     for name in scenes:
-        path = Path(name) if name.endswith(".toml") else SCENES_DIR / f"{name}.toml"
+        path = scene_path(name)
         sim[path.stem] = sim_stats(path, settings, seed)
     return {"real": real_stats(flight_dir, video), "sim": sim}
 
@@ -253,7 +253,7 @@ def print_table(r: dict) -> None:
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="dronehold bench realism", description=__doc__.split("\n")[0])
     p.add_argument("--json", action="store_true", help="print {'real': {...}, 'sim': {'<scene>': {...}}}")
-    p.add_argument("--scene", action="append", help="scene name in etc/scenes or a .toml path (repeatable; "
+    p.add_argument("--scene", action="append", help="a shipped scene's name or a .toml path (repeatable; "
                    f"default {', '.join(DEFAULT_SCENES)})")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--sensors", choices=("synthetic", "ardrone2"), default=None,
