@@ -136,7 +136,7 @@ class Keyframe(Message):
     """A frame the tracker hands to the mapper to become a keyframe."""
     TYPE: ClassVar[str] = "keyframe"
     frame_number: int = 0
-    reason: str = "auto"                # "user" | "auto" | "init"
+    reason: str = "auto"                # "user" | "auto" | "coverage" | "init"
     width: int = 0
     height: int = 0
     image: bytes = b""

@@ -103,19 +103,22 @@ def test_occlusion_is_lost_then_relocalised_within_a_second(room, cover):
     assert all(q == "good" for q in qualities[int(recovered_at * FPS):])
 
 
-def test_relocaliser_turns_a_thumbnail_shift_into_the_right_rotation(room):
+def test_relocaliser_turns_a_thumbnail_motion_into_the_right_rotation(room):
     settings, cam, scene, renderer, update = room
     replica = MapReplica(cam)
     reloc = Relocaliser(cam)
     replica.thumbnail_fn = reloc.thumbnail
     replica.apply(update)
-    T_true = pose(0.0, 0.0, 1.0, 3.0, 0.0, 1.5)          # keyframe 0's place, turned 3 deg right, 1.5 deg pitch
-    cands = reloc.candidates(renderer.render(T_true, noise_seed=5), replica.keyframes)
-    assert cands and cands[0][0] in (0, 1)
-    kf_id, T_guess, _ = cands[0]
-    _, rot_guess = errors(T_guess, T_true)
-    _, rot_kf = errors(replica.keyframes[kf_id].T_map_from_cam, T_true)
-    assert rot_guess < 0.5 * rot_kf
+    # keyframe 0's place, turned 3 deg right and 1.5 deg down; then rolled 15 deg (a shift-only
+    # alignment cannot explain an in-plane rotation)
+    for T_true in (pose(0.0, 0.0, 1.0, 3.0, 0.0, 1.5), pose(0.0, 0.0, 1.0, 2.0, 15.0, 0.0)):
+        cands = reloc.candidates(renderer.render(T_true, noise_seed=5), replica.keyframes)
+        # every candidate goes to the tracker's coarse screening: the one of keyframe 0 must be right
+        assert {c[0] for c in cands} == {0, 1}
+        T_guess = next(T for kf_id, T, _ in cands if kf_id == 0)
+        _, rot_guess = errors(T_guess, T_true)
+        _, rot_kf = errors(replica.keyframes[0].T_map_from_cam, T_true)
+        assert rot_guess < min(0.5, 0.2 * rot_kf)
     assert reloc.candidates(np.full((cam.height, cam.width), 20, np.uint8), replica.keyframes) == []
 
 
@@ -194,10 +197,12 @@ def test_adaptive_fine_radius_shrinks_in_a_hover_and_widens_again_on_a_jump(room
     fixed_err = runs[False][2]
     assert np.median(pos_err) < 0.01 and np.median(pos_err) < 1.5 * np.median(fixed_err) + 1e-3
     assert max(pos_err) < 0.03
-    # a jump: the camera yaws ~6 px between two frames (a gust), the motion model predicts no such thing
+    # a jump: the camera yaws ~6 px between two frames (a gust) and the prior (in flight the
+    # EKF's; here the constant-velocity one passed as such, so the thumbnails' rotation
+    # estimate does not step in) predicts no such thing
     radius_before = tracker.last_fine_radius_px
     T_jump = hover(29 / FPS, extra_yaw_deg=0.6)
-    res = tracker.track(renderer.render(T_jump, noise_seed=99))
+    res = tracker.track(renderer.render(T_jump, noise_seed=99), tracker.motion_prior())
     assert res.quality == "good"
     assert tracker.adaptive_retries == 1 and tracker.last_fine_radius_px == full > radius_before
     e_p, e_r = errors(res.T_map_from_cam, T_jump)

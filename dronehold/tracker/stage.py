@@ -24,9 +24,11 @@ waits for the mapper's `MapUpdate(reset=True)`; the mapper's "init_failed"
 event (or INIT_TIMEOUT_S without a map) returns it to waiting.
 
 Keyframe insertion (map exists): "keyframe" sends `Keyframe(reason="user")`;
-with [mapper] auto_keyframes, a good-quality frame whose camera is farther than
-keyframe_distance_ratio x scene depth from every keyframe (sent ones included),
-at least keyframe_min_interval_s after the last, sends `Keyframe(reason="auto")`.
+with [mapper] auto_keyframes, a good-quality frame at least keyframe_min_interval_s
+after the last keyframe sends `Keyframe(reason="auto")` when its camera is farther than
+keyframe_distance_ratio x scene depth from every keyframe (sent ones included), or
+`Keyframe(reason="coverage")` when it sees fewer than KEYFRAME_COVERAGE_FRACTION of the
+map points the last keyframe's view saw (a turning camera leaves the map behind).
 The stage never waits for the mapper.
 """
 
@@ -61,6 +63,9 @@ INIT_ANGLE_PERIOD_S = 0.25      # the angle costs a 5-point RANSAC and two-view 
 INIT_MIN_TRACKS = 30            # fewer KLT tracks than this: the init keyframe is no longer followed
 INIT_TIMEOUT_S = 10.0           # waiting longer than this for the mapper's first map: start over
 PENDING_KEYFRAME_S = 3.0        # a sent keyframe counts as "in the map" for the distance rule this long
+# a good frame that sees fewer map points than this fraction of what the last keyframe's view saw
+# sends a keyframe (reason "coverage"), however close it is to the keyframes
+KEYFRAME_COVERAGE_FRACTION = 0.5
 MAX_POINTS_2D = 400             # matched points sent per VisualPose (for the operator's overlay)
 
 
@@ -100,6 +105,7 @@ class TrackerStage(Stage):
         self.user_keyframe_requested = False
         self.pending_keyframes: list[tuple[float, np.ndarray]] = []   # (sent t, camera centre)
         self.last_keyframe_t = -math.inf
+        self.keyframe_view_points: int | None = None   # map points in view when the last keyframe went (coverage rule)
         self.last_quality = "lost"
         self.counts = {"frames": 0, "good": 0, "bad": 0, "lost": 0, "keyframes_sent": 0, "init_keyframes": 0,
                        "ekf_priors": 0, "relocalised": 0, "map_updates": 0, "init_failures": 0}
@@ -139,6 +145,7 @@ class TrackerStage(Stage):
                 self.tracker.reset()
                 self.init_phase = "idle"
                 self.pending_keyframes.clear()
+                self.keyframe_view_points = None
             return []
         if isinstance(msg, OperatorRequest):
             return self._request(msg)
@@ -339,6 +346,12 @@ class TrackerStage(Stage):
             return []
         if len(self.replica.keyframes) + len(self.pending_keyframes) >= ms.max_keyframes:
             return []
+        if self.keyframe_view_points is None:
+            self.keyframe_view_points = res.n_searched
+        if res.n_searched < KEYFRAME_COVERAGE_FRACTION * self.keyframe_view_points:
+            # the view turned off the map: a keyframe here is what lets the map follow
+            # (the distance rule never fires for a camera that mostly rotates)
+            return [self._send_keyframe(frame, "coverage", res)]
         centre = res.T_map_from_cam[:3, 3]
         centres = [kf.centre for kf in self.replica.keyframes.values()] + [c for _, c in self.pending_keyframes]
         nearest = min(float(np.linalg.norm(c - centre)) for c in centres) if centres else math.inf
@@ -348,6 +361,7 @@ class TrackerStage(Stage):
 
     def _send_keyframe(self, frame: Frame, reason: str, res: TrackResult) -> Keyframe:
         self.last_keyframe_t = frame.t
+        self.keyframe_view_points = res.n_searched
         self.pending_keyframes.append((frame.t, res.T_map_from_cam[:3, 3].copy()))
         return self._keyframe(frame, reason, res)
 

@@ -44,6 +44,7 @@ from dronehold.tracker.relocaliser import Relocaliser
 from dronehold.tracker.replica import MapReplica
 from dronehold.vision.patch import PATCH_SIZE, extract_patches, refine_subpixel, refinement_rows, warp_patches
 from dronehold.vision.pyramid import Pyramid, build_pyramid, from_level, to_level
+from dronehold.vision.sbi import SmallBlurryImage, rotation_between, small_blurry_image
 
 MIN_CORNERS = 20            # fewer FAST corners than this in the whole pyramid: nothing to track (covered lens)
 WARP_REUSE_TOL = 0.05       # re-warp a cached template when its sampling matrix changed by more than this
@@ -109,6 +110,8 @@ class Tracker:
         self.T_prev: np.ndarray | None = None      # the one before (motion model)
         self.lost_frames = 0
         self.frames = 0
+        self._sbi_last: SmallBlurryImage | None = None   # small blurry image of the last tracked frame
+        self.sbi_priors = 0                        # frames whose prior rotation came from the thumbnails
         self._cache_key: tuple | None = None
         # adaptive fine radius: largest level-0 inlier distance from the prediction
         # in the last ADAPTIVE_FRAMES good frames
@@ -130,17 +133,30 @@ class Tracker:
     def reset(self) -> None:
         """Forget the motion model (a new map, or the map frame changed)."""
         self.T_last = self.T_prev = None
+        self._sbi_last = None
         self.lost_frames = 0
         self._cache_key = None
         self._disp_hist.clear()
 
-    def motion_prior(self) -> np.ndarray | None:
-        """Constant-velocity extrapolation of the last two tracked poses (T_cam_from_map)."""
+    def motion_prior(self, sbi: SmallBlurryImage | None = None) -> np.ndarray | None:
+        """Constant-velocity extrapolation of the last two tracked poses (T_cam_from_map).
+        With `sbi` (this frame's small blurry image) the rotation is instead the one that
+        aligns the last tracked frame's thumbnail with this one (PTAM's rotation
+        estimator): a hand-held camera turns faster and more abruptly than a constant
+        velocity predicts, and blurred frames in between do not break the chain."""
         if self.T_last is None:
             return None
         if self.T_prev is None or self.lost_frames > 0:
-            return self.T_last.copy()
-        return orthonormalised((self.T_last @ invert(self.T_prev)) @ self.T_last)
+            D = np.eye(4)
+        else:
+            D = self.T_last @ invert(self.T_prev)
+        if sbi is not None and self._sbi_last is not None:
+            R = rotation_between(self.camera, self._sbi_last, sbi)
+            if R is not None:
+                D = D.copy()
+                D[:3, :3] = R
+                self.sbi_priors += 1
+        return orthonormalised(D @ self.T_last)
 
     def track(self, image: np.ndarray, prior_T_cam_from_map: np.ndarray | None = None,
               pyramid: Pyramid | None = None) -> TrackResult:
@@ -152,24 +168,33 @@ class Tracker:
         empty = TrackResult("lost", None, np.eye(6) * 1e6, 0, 0, np.zeros((0, 2)), corners, {"pyramid": t_pyr})
         if self.replica.n_points == 0:
             return empty
-        priors: list[np.ndarray] = []
-        if prior_T_cam_from_map is not None:
-            priors.append(orthonormalised(np.asarray(prior_T_cam_from_map, float)))
-        mp = self.motion_prior()
-        if mp is not None:
-            priors.append(mp)
-        reloc = self.lost_frames >= self.s.lost_frames_before_reloc
         if sum(corners) < MIN_CORNERS:
             self._lost()
             return empty
+        # this frame's small blurry image: the rotation prior without an external one
+        # (the EKF's attitude in flight) or after a lost frame, and the relocaliser's query
+        reloc = self.lost_frames >= self.s.lost_frames_before_reloc
+        sbi = small_blurry_image(pyr.levels[0].image) if prior_T_cam_from_map is None or self.lost_frames else None
+        priors: list[np.ndarray] = []
+        if prior_T_cam_from_map is not None:
+            priors.append(orthonormalised(np.asarray(prior_T_cam_from_map, float)))
+        mp = self.motion_prior(sbi)
+        if mp is not None:
+            priors.append(mp)
         n_own = len(priors)                   # priors before the relocaliser's
         if reloc:
-            for _, T_map_from_cam, _ in self.relocaliser.candidates(pyr.levels[0].image, self.replica.keyframes):
+            for _, T_map_from_cam, _ in self.relocaliser.candidates(sbi, self.replica.keyframes):
                 priors.append(invert(T_map_from_cam))
         if not priors:
-            # no pose yet: start from the first keyframe's view
-            kf = next(iter(self.replica.keyframes.values()))
-            priors.append(invert(kf.T_map_from_cam))
+            # no pose yet (a new map): start from the newest keyframe's view, the init's
+            # second keyframe, turned by the thumbnails' rotation when they align
+            kf = self.replica.keyframes[max(self.replica.keyframes)]
+            T0 = invert(kf.T_map_from_cam)
+            R = rotation_between(self.camera, kf.thumbnail, sbi) if sbi is not None and kf.thumbnail is not None else None
+            if R is not None:
+                T0[:3, :3] = R @ T0[:3, :3]
+                T0[:3, 3] = R @ T0[:3, 3]
+            priors.append(T0)
         timings = {"pyramid": t_pyr, "projection": 0.0, "search": 0.0, "pose": 0.0}
         best: TrackResult | None = None
         if len(priors) > 2 or reloc:
@@ -198,6 +223,7 @@ class Tracker:
             if self.lost_frames:
                 self.T_prev = None
             self.lost_frames = 0
+            self._sbi_last = sbi if sbi is not None else small_blurry_image(pyr.levels[0].image)
         return best
 
     def _lost(self) -> None:
