@@ -24,6 +24,18 @@ def _find_shared() -> Path:
 
 
 @pytest.fixture(scope="session")
+def tum_fr1_rpy() -> Path:
+    """TUM RGB-D fr1/rpy (grey JPEGs, calib.toml, times.txt, gt.tum); the test skips without it."""
+    try:
+        d = _find_shared() / "data" / "tum_fr1_rpy"
+    except RuntimeError:
+        d = None
+    if d is None or not (d / "images").is_dir():
+        pytest.skip("shared/data/tum_fr1_rpy is not beside the clone (set DRONEHOLD_SHARED)")
+    return d
+
+
+@pytest.fixture(scope="session")
 def ardrone_data() -> Path:
     """Folder with the real captures navdata-full.bin and video-pave64.bin."""
     return _find_shared() / "data" / "ardrone2"

@@ -207,3 +207,38 @@ def test_adaptive_fine_radius_shrinks_in_a_hover_and_widens_again_on_a_jump(room
     assert tracker.adaptive_retries == 1 and tracker.last_fine_radius_px == full > radius_before
     e_p, e_r = errors(res.T_map_from_cam, T_jump)
     assert e_p < 0.03 and e_r < 1.0
+
+
+def _yaw_flick(i: int) -> float:
+    """Yaw (deg) of a fast turn: still for 5 frames, 16 deg right at 4 deg per frame
+    (120 deg/s at 30 fps: ~40 px of image motion per frame), still, and back."""
+    steps = [0.0] * 5 + [4.0] * 4 + [0.0] * 5 + [-4.0] * 4 + [0.0] * 4
+    return float(sum(steps[: i + 1]))
+
+
+def test_fast_yaw_turn_is_tracked_through_with_the_thumbnail_rotation_prior(room):
+    """A hand-held-like flick of 120 deg/s starts and stops within a frame; the constant-velocity
+    prior is 4 deg (~40 px) off at each start and stop. Without an external prior the
+    tracker takes the rotation from the small blurry images and tracks every frame; with
+    only the constant-velocity prior (passed as an external one) it does not."""
+    settings, cam, scene, renderer, update = room
+    frames = [(pose(0.0, 0.0, 1.0, _yaw_flick(i)), i) for i in range(22)]
+    images = [renderer.render(T, noise_seed=300 + i) for T, i in frames]
+    lost = {}
+    for with_sbi in (True, False):
+        replica = MapReplica(cam)
+        replica.apply(update)
+        tracker = Tracker(cam, replica, settings.tracker)
+        qualities, worst = [], (0.0, 0.0)
+        for (T, _), img in zip(frames, images):
+            res = tracker.track(img, None if with_sbi else tracker.motion_prior())
+            qualities.append(res.quality)
+            if res.quality != "lost":
+                e = errors(res.T_map_from_cam, T)
+                worst = (max(worst[0], e[0]), max(worst[1], e[1]))
+        lost[with_sbi] = qualities.count("lost")
+        if with_sbi:
+            assert qualities.count("good") == len(frames), qualities
+            assert worst[0] < 0.03 and worst[1] < 0.5
+            assert tracker.sbi_priors >= len(frames) - 2
+    assert lost[False] > 0

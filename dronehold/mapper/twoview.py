@@ -3,7 +3,9 @@
 The mapper (`MapMaker.initialise`) calls `initialise_two_view` with the two
 "init" keyframe images (the seed's flow: keyframe 1, move the drone ~10 cm to
 the right, keyframe 2). Correspondences come from KLT optical flow between the
-two images (forward-backward checked), or from matches the tracker passed.
+two images (forward-backward checked; a second run starts from the global image
+motion of the two small blurry images when that is beyond the KLT window, for a
+view that turned between the keyframes), or from matches the tracker passed.
 The pixels are undistorted to normalised coordinates with `dronehold.camera`,
 the essential matrix is found with RANSAC (`cv2.findEssentialMat`, 5-point
 solver) and decomposed with `cv2.recoverPose`; the pose is refined by a
@@ -32,6 +34,7 @@ import numpy as np
 from dronehold.camera import Camera
 from dronehold.errors import DroneholdError
 from dronehold.geometry import so3_log
+from dronehold.vision.sbi import align, small_blurry_image
 
 
 class InitError(DroneholdError):
@@ -87,9 +90,30 @@ def klt_matches(img1: np.ndarray, img2: np.ndarray, p: TwoViewParams | None = No
     if corners is None or len(corners) < p.min_matches:
         n = 0 if corners is None else len(corners)
         raise InitError("few_corners", f"too few corners in the first keyframe ({n} < {p.min_matches}): point the camera at a textured scene")
+    best = _klt_checked(img1, img2, corners, None, p)
+    # a hand-held view that turned between the keyframes moves further than the pyramid's
+    # reach: start a second run from the thumbnails' global image motion, keep the better
+    W = align(small_blurry_image(img1), small_blurry_image(img2))
+    if W is not None and float(np.abs(W[:, 2]).max()) > p.klt_window_px:
+        guided = _klt_checked(img1, img2, corners, corners.reshape(-1, 2) @ W[:, :2].T + W[:, 2], p)
+        if len(guided[0]) > len(best[0]):
+            best = guided
+    return best
+
+
+def _klt_checked(img1: np.ndarray, img2: np.ndarray, corners: np.ndarray, guess: np.ndarray | None,
+                 p: TwoViewParams) -> tuple[np.ndarray, np.ndarray]:
+    """Pyramidal KLT of `corners` from img1 into img2 (from `guess` pixels when given),
+    forward-backward checked and inside img2: (uv1, uv2)."""
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
     win = (p.klt_window_px, p.klt_window_px)
-    fwd, st1, _ = cv2.calcOpticalFlowPyrLK(img1, img2, corners, None, winSize=win, maxLevel=p.klt_levels, criteria=crit)
+    if guess is None:
+        fwd, st1, _ = cv2.calcOpticalFlowPyrLK(img1, img2, corners, None, winSize=win, maxLevel=p.klt_levels,
+                                               criteria=crit)
+    else:
+        fwd, st1, _ = cv2.calcOpticalFlowPyrLK(img1, img2, corners, np.asarray(guess, np.float32).reshape(-1, 1, 2),
+                                               winSize=win, maxLevel=p.klt_levels, criteria=crit,
+                                               flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     back, st2, _ = cv2.calcOpticalFlowPyrLK(img2, img1, fwd, None, winSize=win, maxLevel=p.klt_levels, criteria=crit)
     ok = (st1.ravel() == 1) & (st2.ravel() == 1)
     ok &= np.linalg.norm((back - corners).reshape(-1, 2), axis=1) < p.fb_max_error_px

@@ -13,7 +13,10 @@ Initialisation is automatic: an "init_map" request goes to both stages before
 the first frame (the tracker takes it as keyframe 1, then sends the second init
 keyframe when the parallax is enough, `[mapper] auto_init`); when the mapper
 reports a failed initialisation (too little parallax, ...) the request is
-repeated on the next frame.
+repeated on the next frame. When tracking stays lost for REINIT_LOST_S of footage
+(the relocaliser did not find the map again), the map is dropped and a new one
+initialised the same way; the output says so, and since each map has its own
+frame and scale, the poses of each map are also written to OUT.map0.txt, ...
 
 Output: the camera trajectory in TUM format, one line per frame with a pose
 (tracking not lost): `t tx ty tz qx qy qz qw`, camera-to-world (the map frame;
@@ -69,7 +72,15 @@ class VoResult:
     points: int = 0
     init_attempts: int = 0
     init_frame: int = -1                                      # first frame with a map
+    relocalisations: int = 0                                  # lost -> tracked again against the same map
+    reinit_frames: list[int] = field(default_factory=list)    # frames where a long loss started a new map
+    map_index: list[int] = field(default_factory=list)        # per pose: 0 for the first map, 1 after the first re-init, ...
     events: list[Event] = field(default_factory=list)
+
+    def segments(self) -> list[np.ndarray]:
+        """Pose indices of each map (each its own frame and scale), in map order."""
+        idx = np.asarray(self.map_index, np.int64)
+        return [np.flatnonzero(idx == k) for k in range(len(self.reinit_frames) + 1)]
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -170,9 +181,16 @@ def settings_for_camera(settings: Settings, camera: Camera) -> Settings:
     return settings.replace(camera={**keys, "width": camera.width, "height": camera.height, "calib_file": ""})
 
 
+# lost for this long (footage time) with a map that relocalisation cannot find again: start a new map
+REINIT_LOST_S = 3.0
+
+
 def run_vo(images: Iterable[np.ndarray], times: list[float], camera: Camera, settings: Settings | None = None,
-           progress: Callable[[int, VoResult], None] | None = None, ba_slices_per_frame: int = 1) -> VoResult:
-    """Track and map an image sequence in-process; the trajectory of the frames with a pose."""
+           progress: Callable[[int, VoResult], None] | None = None, ba_slices_per_frame: int = 1,
+           reinit_lost_s: float = REINIT_LOST_S) -> VoResult:
+    """Track and map an image sequence in-process; the trajectory of the frames with a pose.
+    When tracking stays lost for `reinit_lost_s` of footage the map is dropped and a new one
+    initialised (`VoResult.reinit_frames`; the poses after it are in the new map's frame)."""
     settings = settings_for_camera(settings or Settings(), camera)
     tracker = TrackerStage(settings, camera)
     mapper = MapperStage(settings, camera)
@@ -209,6 +227,7 @@ def run_vo(images: Iterable[np.ndarray], times: list[float], camera: Camera, set
 
     pending_poses: list[VisualPose] = []
     failures_seen = 0
+    lost_since: float | None = None       # footage time of the first lost frame since the map last tracked
     for i, (img, t) in enumerate(zip(images, times)):
         failures = sum(1 for e in res.events if e.name in INIT_RESTART_EVENTS)
         frame = Frame(t=t, t_arrival=t, seq=i + 1, frame_number=i, width=img.shape[1], height=img.shape[0],
@@ -216,6 +235,13 @@ def run_vo(images: Iterable[np.ndarray], times: list[float], camera: Camera, set
         # automatic initialisation: ask at the start and again after each failure
         if i == 0 or (failures > failures_seen and not mapper.maker.initialised):
             failures_seen = failures
+            request_init(t)
+        elif lost_since is not None and t - lost_since >= reinit_lost_s and mapper.maker.initialised:
+            # relocalisation has not found the map again: a new map (its own frame and scale)
+            res.reinit_frames.append(i)
+            lost_since = None
+            res.events.append(Event(t=t, seq=0, source="vo", kind="info", name="vo_reinit",
+                                    text=f"lost for {reinit_lost_s:g} s at frame {i}: started a new map"))
             request_init(t)
         route(tracker.handle(frame), t)
         route(tracker.tick(t), t)
@@ -230,12 +256,17 @@ def run_vo(images: Iterable[np.ndarray], times: list[float], camera: Camera, set
             res.good += q == "good"
             res.bad += q == "bad"
             res.lost += q == "lost"
+            if q == "lost":
+                lost_since = vp.t if lost_since is None else lost_since
+            else:
+                lost_since = None
             if q != "lost" and len(vp.T_map_from_cam) == 16 and mapper.maker.initialised:
                 T = np.asarray(vp.T_map_from_cam, float).reshape(4, 4)
                 T_w = anchor.world_from_map_pose(T) if anchor is not None else T
                 res.times.append(vp.t)
                 res.T_world_from_cam.append(T_w)
                 res.frame_index.append(vp.frame_number)
+                res.map_index.append(len(res.reinit_frames))
                 if res.init_frame < 0:
                     res.init_frame = vp.frame_number
         pending_poses.clear()
@@ -244,15 +275,19 @@ def run_vo(images: Iterable[np.ndarray], times: list[float], camera: Camera, set
             progress(i, res)
     m = mapper.maker.map
     res.points = len(m.points) if m else 0
+    res.relocalisations = tracker.counts["relocalised"]
     return res
 
 
-def ate(res: VoResult, gt_times: np.ndarray, gt_xyz: np.ndarray, max_dt_s: float = 0.02) -> tuple[float, float, int]:
-    """(ATE RMSE after Sim(3) alignment, ground-truth path length over the matched frames, matched frames)."""
-    if not res.times:
+def ate(res: VoResult, gt_times: np.ndarray, gt_xyz: np.ndarray, max_dt_s: float = 0.02,
+        poses: np.ndarray | None = None) -> tuple[float, float, int]:
+    """(ATE RMSE after Sim(3) alignment, ground-truth path length over the matched frames, matched
+    frames) of the poses with these indices (default: all; one map's at a time after a re-init)."""
+    sel = np.arange(len(res.times)) if poses is None else np.asarray(poses, np.int64)
+    if len(sel) == 0:
         raise DroneholdError("no tracked frames to compare")
     est, gt = [], []
-    for t, T in zip(res.times, res.T_world_from_cam):
+    for t, T in ((res.times[k], res.T_world_from_cam[k]) for k in sel):
         k = int(np.argmin(np.abs(gt_times - t)))
         if abs(gt_times[k] - t) <= max_dt_s:
             est.append(T[:3, 3])
@@ -294,18 +329,34 @@ def main(argv: list[str]) -> int:
                   f"keyframes {r.keyframes}", file=sys.stderr, flush=True)
 
     res = run_vo(iter_images(files, camera, flip), times, camera, settings, progress)
+    segments = res.segments()
     write_tum(args.out, res.times, res.T_world_from_cam)
-    print(f"frames {res.frames}: {res.before_map} before the map was initialised, then tracked good {res.good}, "
-          f"bad {res.bad}, lost {res.lost}; poses written {len(res.times)} to {args.out}")
-    print(f"map: {res.keyframes} keyframes, {res.points} points; initialisation attempts {res.init_attempts}, "
-          f"first pose at frame {res.init_frame}")
+    if len(segments) > 1:
+        # each map has its own frame and scale: one file per map for a Sim(3)-aligned score each
+        stem = Path(args.out)
+        for k, seg in enumerate(segments):
+            write_tum(stem.with_suffix(f".map{k}{stem.suffix}"), [res.times[j] for j in seg],
+                      [res.T_world_from_cam[j] for j in seg])
+    t_first = f", {times[res.init_frame] - times[0]:.2f} s into the footage" if res.init_frame >= 0 else ""
+    print(f"frames {res.frames}: {res.before_map} before the map was initialised (first pose at frame "
+          f"{res.init_frame}{t_first}, {res.init_attempts} initialisation attempts), then tracked good {res.good}, "
+          f"bad {res.bad}, lost {res.lost}; relocalisations {res.relocalisations}, re-initialisations "
+          f"{len(res.reinit_frames)}; poses written {len(res.times)} to {args.out}")
+    print(f"map: {res.keyframes} keyframes, {res.points} points")
     for e in res.events:
-        if e.name in INIT_RESTART_EVENTS:
+        if e.name in INIT_RESTART_EVENTS or e.name == "vo_reinit":
             print(f"  {e.text}")
+    if len(segments) > 1:
+        print(f"  {len(segments)} maps, each in its own frame and scale: also written as "
+              f"{Path(args.out).with_suffix('.mapN' + Path(args.out).suffix).name} (score each on its own)")
     if gt is not None:
-        rmse, length, n = ate(res, *gt)
-        pct = 100.0 * rmse / length if length > 0 else math.nan
-        print(f"ATE after Sim(3) alignment: {rmse * 100:.2f} cm RMSE over {n} frames, path {length:.2f} m ({pct:.2f} %)")
+        for k, seg in enumerate(segments if len(segments) > 1 else [None]):
+            if seg is not None and len(seg) < 3:
+                continue
+            rmse, length, n = ate(res, *gt, poses=seg)
+            pct = 100.0 * rmse / length if length > 0 else math.nan
+            which = f"map {k}: " if seg is not None else ""
+            print(f"ATE after Sim(3) alignment: {which}{rmse * 100:.2f} cm RMSE over {n} frames, path {length:.2f} m ({pct:.2f} %)")
     if not res.times:
         print("dronehold vo: no poses: the map was never initialised (the camera must translate, about 10 cm "
               "sideways for a scene 2-3 m away, early in the sequence)", file=sys.stderr)
