@@ -65,7 +65,8 @@ INIT_TIMEOUT_S = 10.0           # waiting longer than this for the mapper's firs
 PENDING_KEYFRAME_S = 3.0        # a sent keyframe counts as "in the map" for the distance rule this long
 # a good frame that sees fewer map points than this fraction of what the last keyframe's view saw
 # sends a keyframe (reason "coverage"), however close it is to the keyframes
-KEYFRAME_COVERAGE_FRACTION = 0.5
+KEYFRAME_COVERAGE_FRACTION = 0.7
+COVERAGE_MIN_INTERVAL_S = 0.1
 MAX_POINTS_2D = 400             # matched points sent per VisualPose (for the operator's overlay)
 
 
@@ -340,18 +341,21 @@ class TrackerStage(Stage):
             if res.quality == "lost" or res.T_map_from_cam is None:
                 return [self._event(frame.t, "keyframe_refused", "keyframe refused: tracking is lost", severity="warning")]
             return [self._send_keyframe(frame, "user", res)]
-        if not ms.auto_keyframes or res.quality != "good" or res.T_map_from_cam is None:
-            return []
-        if frame.t - self.last_keyframe_t < ms.keyframe_min_interval_s:
+        if not ms.auto_keyframes or res.quality == "lost" or res.T_map_from_cam is None:
             return []
         if len(self.replica.keyframes) + len(self.pending_keyframes) >= ms.max_keyframes:
             return []
         if self.keyframe_view_points is None:
             self.keyframe_view_points = res.n_searched
-        if res.n_searched < KEYFRAME_COVERAGE_FRACTION * self.keyframe_view_points:
-            # the view turned off the map: a keyframe here is what lets the map follow
-            # (the distance rule never fires for a camera that mostly rotates)
+        since = frame.t - self.last_keyframe_t
+        if res.n_searched < KEYFRAME_COVERAGE_FRACTION * self.keyframe_view_points and since >= COVERAGE_MIN_INTERVAL_S:
+            # the view is turning off the map: a keyframe while it still overlaps the last one
+            # is what lets the map follow (the distance rule never fires for a camera that
+            # mostly rotates, and a fast turn leaves the map within keyframe_min_interval_s);
+            # a "bad" frame too: on real footage a turn rarely has "good" ones
             return [self._send_keyframe(frame, "coverage", res)]
+        if res.quality != "good" or since < ms.keyframe_min_interval_s:
+            return []
         centre = res.T_map_from_cam[:3, 3]
         centres = [kf.centre for kf in self.replica.keyframes.values()] + [c for _, c in self.pending_keyframes]
         nearest = min(float(np.linalg.norm(c - centre)) for c in centres) if centres else math.inf

@@ -263,8 +263,14 @@ class Tracker:
         timings["projection"] += (time.thread_time() - t0) * 1e3
         if s.coarse_points <= 0 or self.levels < 2 or len(proj.slots) == 0:
             return 0, T, proj
+        # the coarsest levels that hold coarse_points candidates: a young map made on
+        # blurred real footage has few points at the top levels, and a screening that
+        # finds none there can never relocalise
         coarse_level = max(1, self.levels - 2)
         idx = np.flatnonzero(proj.level >= coarse_level)
+        while len(idx) < s.coarse_points and coarse_level > 0:
+            coarse_level -= 1
+            idx = np.flatnonzero(proj.level >= coarse_level)
         if len(idx) < MIN_POINTS * 2:
             return 0, T, proj
         if len(idx) > s.coarse_points:

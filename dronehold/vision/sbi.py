@@ -101,6 +101,8 @@ def rotation_from_warp(camera, W: np.ndarray) -> np.ndarray | None:
     K_inv = np.array([[1.0 / camera.fx, 0.0, -camera.cx / camera.fx], [0.0, 1.0 / camera.fy, -camera.cy / camera.fy]])
     ra = np.c_[uv_a, np.ones(len(uv_a))] @ np.vstack([K_inv, [0.0, 0.0, 1.0]]).T
     rb = np.c_[uv_b, np.ones(len(uv_b))] @ np.vstack([K_inv, [0.0, 0.0, 1.0]]).T
+    if not np.all(np.isfinite(rb)):
+        return None
     ra /= np.linalg.norm(ra, axis=1, keepdims=True)
     rb /= np.linalg.norm(rb, axis=1, keepdims=True)
     U, _, Vt = np.linalg.svd(rb.T @ ra)
