@@ -162,6 +162,7 @@ class TrackerSettings:
     quality_lost: float = setting(0.13, min=0.0, max=1.0)
     lost_frames_before_reloc: int = setting(3, min=1, max=100)
     adaptive_fine_radius: bool = setting(True, doc="shrink the fine search radius to the prior's recent error (full radius again when tracking is not good)")
+    rotation_prior: bool = setting(True, doc="small-blurry-image rotation estimate (PTAM's): the prior after a lost frame, and a second try when the first prior does not track well (fast turns)")
 
 
 @dataclass(frozen=True)

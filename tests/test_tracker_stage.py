@@ -118,6 +118,32 @@ def test_user_and_auto_keyframes(world):
     assert len(sent) <= 3
 
 
+def test_a_camera_turning_off_the_map_sends_coverage_keyframes(world):
+    """Turning on the spot (no translation: the distance rule never fires) until the view
+    holds under 70 % of the map points the first view saw: a "coverage" keyframe,
+    at most one per COVERAGE_MIN_INTERVAL_S; none while the view stays on the map."""
+    from dronehold.tracker.stage import COVERAGE_MIN_INTERVAL_S, KEYFRAME_COVERAGE_FRACTION
+
+    settings, cam, scene, renderer = world
+    st = TrackerStage(settings, cam)
+    st.handle(known_map(world))
+    results = []
+    track = st.tracker.track
+    st.tracker.track = lambda *a, **k: results.append(track(*a, **k)) or results[-1]
+    sent, in_view = [], []
+    for i in range(24):
+        yaw = min(1.0 * i, 18.0)
+        out = st.handle(frame(renderer, pose(0.05, yaw_deg=yaw), i))
+        assert of(out, VisualPose)[0].quality != "lost"
+        in_view.append(results[-1].n_in_view)
+        sent += [(i, k) for k in of(out, Keyframe)]
+    assert sent and all(k.reason == "coverage" for _, k in sent)
+    first = sent[0][0]
+    assert in_view[first] < KEYFRAME_COVERAGE_FRACTION * in_view[0] <= min(in_view[:first])
+    times = [i / 30 for i, _ in sent]
+    assert all(b - a >= COVERAGE_MIN_INTERVAL_S - 1e-9 for a, b in zip(times, times[1:]))
+
+
 def test_ekf_prior_is_the_state_pose_in_the_map_frame(world):
     settings, cam, scene, renderer = world
     anchor = WorldFromMap(1.0, rot_z(0.3), np.array([0.4, -0.2, 0.1]))

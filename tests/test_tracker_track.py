@@ -218,9 +218,9 @@ def _yaw_flick(i: int) -> float:
 
 def test_fast_yaw_turn_is_tracked_through_with_the_thumbnail_rotation_prior(room):
     """A hand-held-like flick of 120 deg/s starts and stops within a frame; the constant-velocity
-    prior is 4 deg (~40 px) off at each start and stop. Without an external prior the
-    tracker takes the rotation from the small blurry images and tracks every frame; with
-    only the constant-velocity prior (passed as an external one) it does not."""
+    prior is 4 deg (~40 px) off at each start and stop. The tracker's second try from the
+    small blurry images' rotation tracks every frame; without it ([tracker]
+    rotation_prior = false) frames are lost."""
     settings, cam, scene, renderer, update = room
     frames = [(pose(0.0, 0.0, 1.0, _yaw_flick(i)), i) for i in range(22)]
     images = [renderer.render(T, noise_seed=300 + i) for T, i in frames]
@@ -228,10 +228,10 @@ def test_fast_yaw_turn_is_tracked_through_with_the_thumbnail_rotation_prior(room
     for with_sbi in (True, False):
         replica = MapReplica(cam)
         replica.apply(update)
-        tracker = Tracker(cam, replica, settings.tracker)
+        tracker = Tracker(cam, replica, settings.replace(tracker={"rotation_prior": with_sbi}).tracker)
         qualities, worst = [], (0.0, 0.0)
         for (T, _), img in zip(frames, images):
-            res = tracker.track(img, None if with_sbi else tracker.motion_prior())
+            res = tracker.track(img)
             qualities.append(res.quality)
             if res.quality != "lost":
                 e = errors(res.T_map_from_cam, T)
@@ -240,5 +240,5 @@ def test_fast_yaw_turn_is_tracked_through_with_the_thumbnail_rotation_prior(room
         if with_sbi:
             assert qualities.count("good") == len(frames), qualities
             assert worst[0] < 0.03 and worst[1] < 0.5
-            assert tracker.sbi_priors >= len(frames) - 2
+            assert tracker.sbi_priors >= 2              # at least where the turn starts and stops
     assert lost[False] > 0

@@ -346,9 +346,9 @@ class TrackerStage(Stage):
         if len(self.replica.keyframes) + len(self.pending_keyframes) >= ms.max_keyframes:
             return []
         if self.keyframe_view_points is None:
-            self.keyframe_view_points = res.n_searched
+            self.keyframe_view_points = res.n_in_view
         since = frame.t - self.last_keyframe_t
-        if res.n_searched < KEYFRAME_COVERAGE_FRACTION * self.keyframe_view_points and since >= COVERAGE_MIN_INTERVAL_S:
+        if res.n_in_view < KEYFRAME_COVERAGE_FRACTION * self.keyframe_view_points and since >= COVERAGE_MIN_INTERVAL_S:
             # the view is turning off the map: a keyframe while it still overlaps the last one
             # is what lets the map follow (the distance rule never fires for a camera that
             # mostly rotates, and a fast turn leaves the map within keyframe_min_interval_s);
@@ -365,7 +365,7 @@ class TrackerStage(Stage):
 
     def _send_keyframe(self, frame: Frame, reason: str, res: TrackResult) -> Keyframe:
         self.last_keyframe_t = frame.t
-        self.keyframe_view_points = res.n_searched
+        self.keyframe_view_points = res.n_in_view
         self.pending_keyframes.append((frame.t, res.T_map_from_cam[:3, 3].copy()))
         return self._keyframe(frame, reason, res)
 

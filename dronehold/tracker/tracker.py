@@ -81,6 +81,7 @@ class TrackResult:
     corners_per_level: list[int]
     timings_ms: dict = field(default_factory=dict)   # pyramid, projection, search, pose
     relocalised: bool = False
+    n_in_view: int = 0                    # map points projecting into the image (searched: at most fine_points of them)
 
     @property
     def T_map_from_cam(self) -> np.ndarray | None:
@@ -110,7 +111,8 @@ class Tracker:
         self.T_prev: np.ndarray | None = None      # the one before (motion model)
         self.lost_frames = 0
         self.frames = 0
-        self._sbi_last: SmallBlurryImage | None = None   # small blurry image of the last tracked frame
+        self._image_last: np.ndarray | None = None        # level-0 image of the last tracked frame
+        self._sbi_last: SmallBlurryImage | None = None   # its small blurry image, made when first needed
         self.sbi_priors = 0                        # frames whose prior rotation came from the thumbnails
         self._cache_key: tuple | None = None
         # adaptive fine radius: largest level-0 inlier distance from the prediction
@@ -133,7 +135,7 @@ class Tracker:
     def reset(self) -> None:
         """Forget the motion model (a new map, or the map frame changed)."""
         self.T_last = self.T_prev = None
-        self._sbi_last = None
+        self._image_last = self._sbi_last = None
         self.lost_frames = 0
         self._cache_key = None
         self._disp_hist.clear()
@@ -143,19 +145,23 @@ class Tracker:
         With `sbi` (this frame's small blurry image) the rotation is instead the one that
         aligns the last tracked frame's thumbnail with this one (PTAM's rotation
         estimator): a hand-held camera turns faster and more abruptly than a constant
-        velocity predicts, and blurred frames in between do not break the chain."""
+        velocity predicts, and blurred frames in between do not break the chain. None
+        with `sbi` when the thumbnails do not align."""
         if self.T_last is None:
             return None
         if self.T_prev is None or self.lost_frames > 0:
             D = np.eye(4)
         else:
             D = self.T_last @ invert(self.T_prev)
-        if sbi is not None and self._sbi_last is not None:
-            R = rotation_between(self.camera, self._sbi_last, sbi)
-            if R is not None:
-                D = D.copy()
-                D[:3, :3] = R
-                self.sbi_priors += 1
+        if sbi is not None:
+            if self._sbi_last is None and self._image_last is not None:
+                self._sbi_last = small_blurry_image(self._image_last)
+            R = rotation_between(self.camera, self._sbi_last, sbi) if self._sbi_last is not None else None
+            if R is None:
+                return None
+            D = D.copy()
+            D[:3, :3] = R
+            self.sbi_priors += 1
         return orthonormalised(D @ self.T_last)
 
     def track(self, image: np.ndarray, prior_T_cam_from_map: np.ndarray | None = None,
@@ -171,14 +177,17 @@ class Tracker:
         if sum(corners) < MIN_CORNERS:
             self._lost()
             return empty
-        # this frame's small blurry image: the rotation prior without an external one
-        # (the EKF's attitude in flight) or after a lost frame, and the relocaliser's query
+        use_sbi = self.s.rotation_prior
         reloc = self.lost_frames >= self.s.lost_frames_before_reloc
-        sbi = small_blurry_image(pyr.levels[0].image) if prior_T_cam_from_map is None or self.lost_frames else None
+        # this frame's small blurry image, made when needed: after a lost frame (the prior's
+        # rotation, the relocaliser's query), for a new map, or when the first try is not good
+        sbi = small_blurry_image(pyr.levels[0].image) if self.lost_frames or reloc or self.T_last is None else None
         priors: list[np.ndarray] = []
         if prior_T_cam_from_map is not None:
             priors.append(orthonormalised(np.asarray(prior_T_cam_from_map, float)))
-        mp = self.motion_prior(sbi)
+        mp = self.motion_prior(sbi if use_sbi and self.lost_frames else None)
+        if mp is None and self.lost_frames:
+            mp = self.motion_prior()
         if mp is not None:
             priors.append(mp)
         n_own = len(priors)                   # priors before the relocaliser's
@@ -190,7 +199,7 @@ class Tracker:
             # second keyframe, turned by the thumbnails' rotation when they align
             kf = self.replica.keyframes[max(self.replica.keyframes)]
             T0 = invert(kf.T_map_from_cam)
-            R = rotation_between(self.camera, kf.thumbnail, sbi) if sbi is not None and kf.thumbnail is not None else None
+            R = rotation_between(self.camera, kf.thumbnail, sbi) if use_sbi and kf.thumbnail is not None else None
             if R is not None:
                 T0[:3, :3] = R @ T0[:3, :3]
                 T0[:3, 3] = R @ T0[:3, 3]
@@ -210,10 +219,19 @@ class Tracker:
         else:
             for T0 in priors:
                 res = self._track_from(pyr, T0, timings, coarse=self._needs_coarse(T0))
-                if best is None or res.n_found > best.n_found or (best.quality == "lost" and res.quality != "lost"):
+                if best is None or _better(res, best):
                     best = res
                 if res.quality != "lost":
                     break
+            if best.quality != "good" and use_sbi and not self.lost_frames and self.T_last is not None:
+                # the view jumped further than the priors predict (a fast turn starting or
+                # stopping): once more from the thumbnails' rotation
+                sbi = small_blurry_image(pyr.levels[0].image)
+                T_sbi = self.motion_prior(sbi)
+                if T_sbi is not None:
+                    res = self._track_from(pyr, T_sbi, timings, coarse=self._needs_coarse(T_sbi))
+                    if _better(res, best):
+                        best = res
         assert best is not None
         best.timings_ms = timings
         if best.quality == "lost":
@@ -223,7 +241,7 @@ class Tracker:
             if self.lost_frames:
                 self.T_prev = None
             self.lost_frames = 0
-            self._sbi_last = sbi if sbi is not None else small_blurry_image(pyr.levels[0].image)
+            self._image_last, self._sbi_last = pyr.levels[0].image, sbi
         return best
 
     def _lost(self) -> None:
@@ -315,6 +333,7 @@ class Tracker:
             radius = radius_full
             res, disp = self._fine_search(pyr, T, proj, idx, radius, timings)
         self.last_fine_radius_px = radius
+        res.n_in_view = n
         if res.quality == "good" and np.isfinite(disp):
             self._disp_hist.append(disp)
         else:
@@ -519,6 +538,14 @@ class Tracker:
             buf = (np.empty((m, k), np.float32), np.empty((m, k), np.float32))
             self._pair_buf = buf
         return buf[0][:n], buf[1][:n]
+
+
+_RANK = {"lost": 0, "bad": 1, "good": 2}
+
+
+def _better(a: TrackResult, b: TrackResult) -> bool:
+    """Whether result a beats b: better quality, or the same quality and more inliers."""
+    return (_RANK[a.quality], a.n_found) > (_RANK[b.quality], b.n_found)
 
 
 def _no_matches():
