@@ -1,7 +1,7 @@
-"""The seed's experiment in lockstep, in every shipped scene: take off, initialise
+"""The experiment of the reference thesis (Škoda 2014) in lockstep, in every shipped scene: take off, initialise
 the map, HOLD, push 20 cm, and the drone must be back near the hold point 20 s
-later (measured on the simulator's ground truth). The bound is the seed's
-result (8 cm); the real figures are in the README and `dronehold bench hold`.
+later (measured on the simulator's ground truth). The bound is the thesis's
+result (8 cm); the real figures are in docs/results.md and `dronehold bench hold`.
 
 The same flight scores the visual SLAM (issue 5): the tracker's camera path of the
 last map, from its initialisation to the end, Sim(3)-aligned to the true camera
@@ -15,7 +15,7 @@ import pytest
 
 from dronehold.config import SCENES_DIR, Settings
 from dronehold.errors import DroneholdError
-from dronehold.runtime.bench_hold import figures, PROFILES, run_experiment, vision_figures
+from dronehold.bench.hold import figures, PROFILES, run_experiment, vision_figures
 from hold_helpers import assert_held_within_seed_bound
 
 SCENES = sorted(SCENES_DIR.glob("*.toml"))
@@ -62,7 +62,7 @@ def test_bad_arguments_are_clear_errors():
 
 
 def test_figures_from_a_synthetic_trace():
-    from dronehold.runtime.bench_hold import SAMPLE_S, Trace
+    from dronehold.bench.hold import SAMPLE_S, Trace
 
     tr = Trace("dronehold", t_hold=0.0, t_push=10.0, ref_xy=(1.0, 2.0))
     n = int(32.0 / SAMPLE_S)

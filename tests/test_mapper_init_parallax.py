@@ -1,4 +1,4 @@
-"""Map initialisation at the seed's small baselines: the triangulation angle of two
+"""Map initialisation at the small baselines of the reference thesis (Škoda 2014): the triangulation angle of two
 views (`twoview.views_parallax_deg`), the initialisation's pose at 10 cm over a deep
 scene, and the tracker's second init keyframe by angle in the far facade."""
 
@@ -13,7 +13,7 @@ import pytest
 from dronehold import config, geometry
 from dronehold.camera import camera_from_settings_or_file
 from dronehold.geometry import rot_x, rot_y
-from dronehold.mapper.twoview import InitError, initialise_two_view, views_parallax_deg
+from dronehold.vision.twoview import InitError, initialise_two_view, views_parallax_deg
 from dronehold.messages import Frame, Keyframe, OperatorRequest
 from dronehold.tracker.stage import AUTO_INIT_PARALLAX_PX, INIT_REQUEST_MIN_DEG, TrackerStage
 
@@ -103,7 +103,7 @@ def test_a_requested_second_init_keyframe_waits_for_parallax_in_the_far_facade(c
 
 
 def test_a_requested_second_init_keyframe_goes_at_once_with_parallax_enough(cam):
-    """The room at ~3 m: the seed's 10 cm gives well over the angle, the request is not delayed."""
+    """The room at ~3 m: the thesis's 10 cm gives well over the angle, the request is not delayed."""
     from dronehold.sim.render import Renderer
     from dronehold.sim.scene import Scene
 
@@ -232,7 +232,7 @@ def test_the_init_gate_judges_the_motion_with_the_same_attitude_prior(cam):
     """views_parallax_deg (the tracker's gate) takes the same prior: on the gusty pair's FAST-corner
     matches the look-alike reads ~0.3 deg, the prior's motion > 1 deg (the mapper's own answer)."""
     from dronehold.mapper.mapper import MapMaker, spread_corners
-    from dronehold.mapper.twoview import klt_matches
+    from dronehold.vision.twoview import klt_matches
 
     (im1, im2), _, _, R21_ekf = _gusty_room_pair()
     maker = MapMaker(cam, config.Settings())

@@ -8,8 +8,8 @@ import pytest
 from dronehold.camera import Camera
 from dronehold.config import Settings
 from dronehold.geometry import invert, so3_exp, so3_log
-from dronehold.mapper.synthetic import hover_pose
-from dronehold.mapper.twoview import InitError, initialise_two_view
+from dronehold.bench.synthetic_map import hover_pose
+from dronehold.vision.twoview import InitError, initialise_two_view
 
 CAM = Camera.from_settings(Settings().camera)
 REPO = Path(__file__).resolve().parent.parent
@@ -52,7 +52,7 @@ def test_recovers_known_relative_pose_synthetic():
 
 
 def test_rendered_room_two_views():
-    """Two simulator renders 10 cm apart (the seed's init move): KLT + 5-point."""
+    """Two simulator renders 10 cm apart (the init move of the reference thesis, Škoda 2014): KLT + 5-point."""
     from dronehold.sim.render import Renderer
     from dronehold.sim.scene import Scene
 

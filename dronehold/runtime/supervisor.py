@@ -38,12 +38,13 @@ from pathlib import Path
 
 import zmq
 
-from dronehold.api.server import bind, secure_server, stop_authenticator
 from dronehold.config import Settings
 from dronehold.errors import ConfigError, DroneholdError, MessageError
-from dronehold.messages import Event, Heartbeat, Navdata, OperatorRequest
-from dronehold.runtime import bus as busmod
-from dronehold.runtime import paths
+from dronehold.messages import Heartbeat, Navdata, OperatorRequest, event
+from dronehold.transport import bus as busmod
+from dronehold.transport import endpoints as paths
+from dronehold.transport.curve import secure_server, stop_authenticator
+from dronehold.transport.endpoints import bind
 from dronehold.runtime.notify import Notifier
 from dronehold.runtime.process import StageSpec, run_stage
 
@@ -131,7 +132,7 @@ def check_free(endpoint: str, key: str) -> None:
 
 def check_security(settings: Settings, eps: dict[str, str]) -> None:
     """Every network endpoint needs CURVE keys; present keys must load."""
-    from dronehold.api import keys as curve_keys
+    from dronehold.transport import curve as curve_keys
     keys_dir = settings.runtime.curve_keys_dir
     for key, ep in eps.items():
         if ep.startswith("tcp://") and not keys_dir and not paths.is_loopback(ep):
@@ -205,7 +206,7 @@ class Supervisor:
 
     def _spawn(self, child: Child) -> None:
         child.process = self.mp.Process(target=run_stage, name=f"dronehold-{child.spec.name}",
-                                        args=(child.spec, self.settings, self.endpoints), daemon=False)
+                                        args=(child.spec, self.settings, self.endpoints, os.getpid()), daemon=False)
         child.process.start()
         child.state = "starting"
         child.started_at = time.monotonic()
@@ -246,8 +247,8 @@ class Supervisor:
         """Event(kind="stage"): the controller hovers at once when a stage it
         needs goes down, without waiting for the heartbeat timeout."""
         self._hb_seq += 1
-        ev = Event(t=time.monotonic(), seq=self._hb_seq, source="supervisor", kind="stage", name=name, active=up,
-                   text=f"{name} {text}", severity="info" if up else "warning")
+        ev = event("supervisor", time.monotonic(), name, f"{name} {text}", kind="stage", active=up,
+                   severity="info" if up else "warning").replace(seq=self._hb_seq)
         try:
             self.pub.send(busmod.pack(ev), zmq.NOBLOCK)
         except zmq.ZMQError:

@@ -2,7 +2,7 @@
 
 Renders a hover sequence (640x360, the simulator's `room` scene, small random
 motion like a holding drone) and tracks it against maps built from the known
-geometry (`tracker.known_map`): ~1000 points in view, then the same view with
+geometry (`bench.known_map`): ~1000 points in view, then the same view with
 5k and 20k map points in total (extra keyframes looking elsewhere in the room)
 to show the visible-set index keeps the cost flat, plus the 20k map with the
 index switched off (every point projected) for contrast, the 1k map with the
@@ -13,7 +13,7 @@ not inflate it; the wall-clock median is printed beside it), split into pyramid+
 found/searched; position error against the true poses; median fine search
 radius. Single-threaded (OpenCV
 threads off). Local bundle-adjustment time for 5/10/20 keyframes comes from the
-mapper's `dronehold.mapper.bench.local_ba_timings(sizes)` when it exists.
+mapper's `dronehold.bench.mapper.local_ba_timings(sizes)` when it exists.
 Prints figures; asserts nothing.
 """
 
@@ -24,7 +24,6 @@ import json
 import math
 import os
 import time
-from pathlib import Path
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
@@ -34,12 +33,12 @@ import numpy as np  # noqa: E402
 
 from dronehold import config, geometry  # noqa: E402
 from dronehold.camera import camera_from_settings_or_file  # noqa: E402
-from dronehold.tracker.known_map import map_update_from_views, scene_depth_fn  # noqa: E402
+from dronehold.bench.known_map import map_update_from_views, scene_depth_fn  # noqa: E402
 from dronehold.tracker.replica import MapReplica  # noqa: E402
 from dronehold.tracker.tracker import Tracker  # noqa: E402
 
 STEPS = ("pyramid", "projection", "search", "pose")
-SCENE = Path(__file__).resolve().parents[2] / "etc" / "scenes" / "room.toml"
+SCENE = config.SCENES_DIR / "room.toml"
 
 
 def hover_poses(n: int, seed: int = 0, altitude_m: float = 1.0) -> list[np.ndarray]:
@@ -133,12 +132,12 @@ def run_case(camera, settings, update, images, poses, use_index: bool = True) ->
 
 def local_ba() -> dict:
     try:
-        from dronehold.mapper import bench as mapper_bench  # type: ignore[attr-defined]
+        from dronehold.bench import mapper as mapper_bench  # type: ignore[attr-defined]
     except ImportError as exc:
-        return {"missing": f"dronehold.mapper.bench not importable ({exc})"}
+        return {"missing": f"dronehold.bench.mapper not importable ({exc})"}
     fn = getattr(mapper_bench, "local_ba_timings", None)
     if fn is None:
-        return {"missing": "dronehold.mapper.bench.local_ba_timings(sizes) does not exist yet"}
+        return {"missing": "dronehold.bench.mapper.local_ba_timings(sizes) does not exist yet"}
     try:
         return {"ms": fn([5, 10, 20])}
     except Exception as exc:  # a benchmark of someone else's code: report, do not crash

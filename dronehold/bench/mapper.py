@@ -29,12 +29,11 @@ import argparse
 import copy
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 
 from dronehold.geometry import invert, se3_exp
-from dronehold.mapper.ba import BAProblem, BundleAdjuster
+from dronehold.vision.ba import BAProblem, BundleAdjuster
 
 NEXT_KEYFRAMES = 3            # insertions measured per map size
 REFINE_TICKS_PER_KEYFRAME = 2
@@ -67,16 +66,16 @@ def _map_rms_px(maker) -> float:
 def room_costs(sizes=(5, 10, 20), seed: int = 0) -> dict:
     """{"insertion": {N: {...}}, "global_ba": {N: {...}}} on the room (see the module docstring)."""
     from dronehold.camera import Camera
-    from dronehold.config import Settings
+    from dronehold.config import SCENES_DIR, Settings
     from dronehold.mapper.mapper import MapMaker
     from dronehold.mapper.stage import MapperStage
-    from dronehold.mapper.synthetic import hover_pose
+    from dronehold.bench.synthetic_map import hover_pose
     from dronehold.sim.render import Renderer
     from dronehold.sim.scene import Scene
 
     settings = Settings()
     cam = Camera.from_settings(settings.camera)
-    renderer = Renderer(Scene.load(Path(__file__).resolve().parents[2] / "etc" / "scenes" / "room.toml"), cam)
+    renderer = Renderer(Scene.load(SCENES_DIR / "room.toml"), cam)
     sizes = sorted({int(n) for n in sizes})
     path = lawnmower_path(max(sizes) + NEXT_KEYFRAMES)
     T_w_c1 = hover_pose(0.0)

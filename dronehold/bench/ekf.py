@@ -1,6 +1,6 @@
 """`dronehold bench ekf [--json]`: the EKF's figures against ground truth, and its cost.
 
-Runs synthetic flights from `dronehold.ekf.scenario` (truth independent of the
+Runs synthetic flights from `dronehold.bench.ekf_scenario` (truth independent of the
 filter) through `EkfStage` and prints:
 
 - position RMSE vs truth: raw visual (at capture time, true scale), the newest
@@ -31,7 +31,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 from dronehold.config import Settings  # noqa: E402
-from dronehold.ekf import scenario as sc  # noqa: E402
+from dronehold.bench import ekf_scenario as sc  # noqa: E402
 from dronehold.ekf import sensors  # noqa: E402
 from dronehold.ekf.delay import DelayedFusion, NavEntry, NoiseModel, VisionEntry  # noqa: E402
 from dronehold.ekf.filter import Ekf  # noqa: E402
@@ -106,7 +106,8 @@ def _timing() -> dict:
             fn(i)
         return (time.perf_counter() - t0) / n * 1e6
 
-    ekf = Ekf(FlightModel())
+    e = Settings().ekf
+    ekf = Ekf(FlightModel.from_settings(e))
     u = (0.1, -0.1, 0.05, 0.2)
     predict = per_call(lambda i: ekf.predict(0.005, u, True), 2000)
     nav = sensors.navdata_measurement(ekf.x, 0.1, 0.1, 1.0, 1.0, 0.0, 1.0, 0.4, 1.0, 2.0, 0.03)
@@ -114,7 +115,7 @@ def _timing() -> dict:
     vis = sensors.visual_measurement(ekf.x, np.zeros(3), 0.0, np.eye(3) * 0.03 ** 2, 3.0)
     update_vis = per_call(lambda i: ekf.update(vis), 2000)
 
-    fusion = DelayedFusion(FlightModel(), NoiseModel())
+    fusion = DelayedFusion(FlightModel.from_settings(e), NoiseModel.from_settings(e), e.predict_dt_s, e.history_s)
     t = 0.0
     for k in range(400):
         t = k * 0.005
