@@ -226,7 +226,7 @@ def test_fast_yaw_turn_is_tracked_through_with_the_thumbnail_rotation_prior(room
     images = [renderer.render(T, noise_seed=300 + i) for T, i in frames]
     lost = {}
     for with_sbi in (True, False):
-        replica = MapReplica(cam)
+        replica = MapReplica(cam, settings.tracker.levels, settings.tracker.fast_thresholds)
         replica.apply(update)
         tracker = Tracker(cam, replica, settings.replace(tracker={"rotation_prior": with_sbi}).tracker)
         qualities, worst = [], (0.0, 0.0)

@@ -6,7 +6,7 @@ the pipeline sees it."""
 import numpy as np
 
 from dronehold.geometry import R_from_quat, so3_log
-from dronehold.vision import vo
+from dronehold.app import vo
 from dronehold.vision.sbi import rotation_between, small_blurry_image
 
 SLICE = 90          # frames: 3 s of footage
