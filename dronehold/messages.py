@@ -18,7 +18,7 @@ Flow (see docs/architecture.md):
   mapper    -> MapUpdate (to the tracker's replica), Event
   ekf       -> State (now), PredictedState (now + control delay)
   controller-> Command (to the link), Event
-  api       -> OperatorRequest (to stages), Telemetry (to operators); OperatorReply back
+  api       -> OperatorRequest (to stages), Telemetry and MapView (to operators); OperatorReply back
   every stage -> Heartbeat
 """
 
@@ -280,6 +280,30 @@ class Telemetry(Message):
     stages: dict = field(default_factory=dict)                 # name -> {"alive", "cpu", "rate_hz", ...}
 
 
+@dataclass(frozen=True, kw_only=True)
+class MapView(Message):
+    """The operator's picture of the map (api -> operators and the recorder),
+    made by `dronehold.mapview.MapSummarizer`: at most `[runtime] map_view_points`
+    points, sent at most `map_view_hz` and only when the map changed, as deltas on
+    the previous summary (`number` - 1) with a full one every few seconds for
+    clients that join late. Points are in the map frame, float32 little-endian
+    x y z per id; keyframe poses are float32 3x4 rows of T_map_from_cam;
+    `world_from_map` (8 numbers, see dronehold.frames) and the EKF's `scale` put
+    both into the world frame."""
+    TYPE: ClassVar[str] = "map_view"
+    map_id: int = 0
+    number: int = 0                     # summaries of this map so far; a delta applies to number - 1
+    full: bool = False                  # True: replaces what the client holds
+    point_ids: list[int] = field(default_factory=list)      # added or moved points
+    point_xyz: bytes = b""
+    removed_point_ids: list[int] = field(default_factory=list)
+    keyframe_ids: list[int] = field(default_factory=list)   # every keyframe shown (always complete)
+    keyframe_poses: bytes = b""
+    world_from_map: list[float] = field(default_factory=list)
+    scale: float = 1.0
+    points_total: int = 0               # points in the map (more than shown when over the bound)
+
+
 # ------------------------------------------------------------------------------ health
 
 @dataclass(frozen=True, kw_only=True)
@@ -336,11 +360,20 @@ class Truth(Message):
 
 # ----------------------------------------------------------------------------- codec
 
+_WIRE_NUMBERS = {float: (int, float), int: (int,)}   # what msgpack gives for a float / int field
+
+
 def _valid(tp: Any, value: Any) -> bool:
     origin = typing.get_origin(tp)
     if origin is list:
         (item,) = typing.get_args(tp) or (Any,)
-        return isinstance(value, list) and all(_valid(item, v) for v in value)
+        if not isinstance(value, list):
+            return False
+        # fast path for number lists (covariances, point arrays): exact wire types, no per-item recursion
+        exact = _WIRE_NUMBERS.get(item)
+        if exact is not None and all(type(v) in exact for v in value):
+            return True
+        return all(_valid(item, v) for v in value)
     if origin is dict or tp is dict:
         return isinstance(value, dict) and all(isinstance(k, str) for k in value)
     if tp is Any:
