@@ -179,6 +179,7 @@ class TrackerSettings:
     quality_lost: float = setting(0.13, min=0.0, max=1.0)
     lost_frames_before_reloc: int = setting(3, min=1, max=100)
     adaptive_fine_radius: bool = setting(True, doc="shrink the fine search radius to the prior's recent error (full radius again when tracking is not good)")
+    rotation_prior: bool = setting(True, doc="small-blurry-image rotation estimate (PTAM's): the prior after a lost frame, and a second try when the first prior does not track well (fast turns)")
 
 
 @dataclass(frozen=True)
@@ -252,6 +253,8 @@ class RuntimeSettings:
     restart_backoff_s: float = setting(0.5, min=0.0, max=60.0)
     restart_backoff_max_s: float = setting(10.0, min=0.0, max=600.0)
     telemetry_hz: float = setting(10.0, min=0.5, max=60.0)
+    map_view_hz: float = setting(2.0, min=0.0, max=10.0, doc="map summaries for the TUI's map view at most this often (only when the map changed); 0 = none")
+    map_view_points: int = setting(2000, min=0, max=20000, doc="map points in a map summary at most (a stable subset of a bigger map)")
     remote_stages: tuple[str, ...] = setting((), doc="stages the daemon does not start because they run on another host")
     stage_hung_s: float = setting(5.0, min=0.1, max=600.0, doc="a running stage silent this long is killed and restarted")
     land_timeout_s: float = setting(8.0, min=0.0, max=120.0, doc="on SIGTERM/SIGINT while flying: wait this long for the landing before stopping")

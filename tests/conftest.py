@@ -24,9 +24,31 @@ def _find_shared() -> Path:
 
 
 @pytest.fixture(scope="session")
+def tum_fr1_rpy() -> Path:
+    """TUM RGB-D fr1/rpy (grey JPEGs, calib.toml, times.txt, gt.tum); the test skips without it."""
+    try:
+        d = _find_shared() / "data" / "tum_fr1_rpy"
+    except RuntimeError:
+        d = None
+    if d is None or not (d / "images").is_dir():
+        pytest.skip("shared/data/tum_fr1_rpy is not beside the clone (set DRONEHOLD_SHARED)")
+    return d
+
+
+@pytest.fixture(scope="session")
 def ardrone_data() -> Path:
     """Folder with the real captures navdata-full.bin and video-pave64.bin."""
     return _find_shared() / "data" / "ardrone2"
+
+
+@pytest.fixture(scope="session")
+def recorded_flight(tmp_path_factory):
+    """A simulated flight (take off, the map initialisation of the reference thesis, 3 s HOLD) recorded
+    in lockstep, once per session: the replay and the views tests share it (read only)."""
+    from dronehold.bench.recorder import record_flight
+    path = tmp_path_factory.mktemp("flight") / "flight.mcap"
+    rec = record_flight(config.Settings(), path, hold_s=3.0)
+    return path, rec
 
 
 @pytest.fixture

@@ -24,9 +24,11 @@ waits for the mapper's `MapUpdate(reset=True)`; the mapper's "init_failed"
 event (or INIT_TIMEOUT_S without a map) returns it to waiting.
 
 Keyframe insertion (map exists): "keyframe" sends `Keyframe(reason="user")`;
-with [mapper] auto_keyframes, a good-quality frame whose camera is farther than
-keyframe_distance_ratio x scene depth from every keyframe (sent ones included),
-at least keyframe_min_interval_s after the last, sends `Keyframe(reason="auto")`.
+with [mapper] auto_keyframes, a good-quality frame at least keyframe_min_interval_s
+after the last keyframe sends `Keyframe(reason="auto")` when its camera is farther than
+keyframe_distance_ratio x scene depth from every keyframe (sent ones included), or
+`Keyframe(reason="coverage")` when it sees fewer than KEYFRAME_COVERAGE_FRACTION of the
+map points the last keyframe's view saw (a turning camera leaves the map behind).
 The stage never waits for the mapper.
 """
 
@@ -61,6 +63,10 @@ INIT_ANGLE_PERIOD_S = 0.25      # the angle costs a 5-point RANSAC and two-view 
 INIT_MIN_TRACKS = 30            # fewer KLT tracks than this: the init keyframe is no longer followed
 INIT_TIMEOUT_S = 10.0           # waiting longer than this for the mapper's first map: start over
 PENDING_KEYFRAME_S = 3.0        # a sent keyframe counts as "in the map" for the distance rule this long
+# a good frame that sees fewer map points than this fraction of what the last keyframe's view saw
+# sends a keyframe (reason "coverage"), however close it is to the keyframes
+KEYFRAME_COVERAGE_FRACTION = 0.7
+COVERAGE_MIN_INTERVAL_S = 0.1
 MAX_POINTS_2D = 400             # matched points sent per VisualPose (for the operator's overlay)
 
 
@@ -95,6 +101,7 @@ class TrackerStage(Stage):
         self.user_keyframe_requested = False
         self.pending_keyframes: list[tuple[float, np.ndarray]] = []   # (sent t, camera centre)
         self.last_keyframe_t = -math.inf
+        self.keyframe_view_points: int | None = None   # map points in view when the last keyframe went (coverage rule)
         self.last_quality = "lost"
         self.counts = {"frames": 0, "good": 0, "bad": 0, "lost": 0, "keyframes_sent": 0, "init_keyframes": 0,
                        "ekf_priors": 0, "relocalised": 0, "map_updates": 0, "init_failures": 0}
@@ -123,6 +130,7 @@ class TrackerStage(Stage):
                 self.tracker.reset()
                 self.init_phase = "idle"
                 self.pending_keyframes.clear()
+                self.keyframe_view_points = None
             return []
         if isinstance(msg, OperatorRequest):
             return self._request(msg)
@@ -308,11 +316,20 @@ class TrackerStage(Stage):
             if res.quality == "lost" or res.T_map_from_cam is None:
                 return [event(self.name, frame.t, "keyframe_refused", "keyframe refused: tracking is lost", severity="warning")]
             return [self._send_keyframe(frame, "user", res)]
-        if not ms.auto_keyframes or res.quality != "good" or res.T_map_from_cam is None:
-            return []
-        if frame.t - self.last_keyframe_t < ms.keyframe_min_interval_s:
+        if not ms.auto_keyframes or res.quality == "lost" or res.T_map_from_cam is None:
             return []
         if len(self.replica.keyframes) + len(self.pending_keyframes) >= ms.max_keyframes:
+            return []
+        if self.keyframe_view_points is None:
+            self.keyframe_view_points = res.n_in_view
+        since = frame.t - self.last_keyframe_t
+        if res.n_in_view < KEYFRAME_COVERAGE_FRACTION * self.keyframe_view_points and since >= COVERAGE_MIN_INTERVAL_S:
+            # the view is turning off the map: a keyframe while it still overlaps the last one
+            # is what lets the map follow (the distance rule never fires for a camera that
+            # mostly rotates, and a fast turn leaves the map within keyframe_min_interval_s);
+            # a "bad" frame too: on real footage a turn rarely has "good" ones
+            return [self._send_keyframe(frame, "coverage", res)]
+        if res.quality != "good" or since < ms.keyframe_min_interval_s:
             return []
         centre = res.T_map_from_cam[:3, 3]
         centres = [kf.centre for kf in self.replica.keyframes.values()] + [c for _, c in self.pending_keyframes]
@@ -323,6 +340,7 @@ class TrackerStage(Stage):
 
     def _send_keyframe(self, frame: Frame, reason: str, res: TrackResult) -> Keyframe:
         self.last_keyframe_t = frame.t
+        self.keyframe_view_points = res.n_in_view
         self.pending_keyframes.append((frame.t, res.T_map_from_cam[:3, 3].copy()))
         return self._keyframe(frame, reason, res)
 

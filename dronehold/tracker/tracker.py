@@ -44,6 +44,7 @@ from dronehold.tracker.relocaliser import Relocaliser
 from dronehold.tracker.replica import MapReplica
 from dronehold.vision.patch import PATCH_SIZE, extract_patches, refine_subpixel, refinement_rows, warp_patches
 from dronehold.vision.pyramid import Pyramid, build_pyramid, from_level, to_level
+from dronehold.vision.sbi import SmallBlurryImage, rotation_between, small_blurry_image
 
 MIN_CORNERS = 20            # fewer FAST corners than this in the whole pyramid: nothing to track (covered lens)
 WARP_REUSE_TOL = 0.05       # re-warp a cached template when its sampling matrix changed by more than this
@@ -80,6 +81,7 @@ class TrackResult:
     corners_per_level: list[int]
     timings_ms: dict = field(default_factory=dict)   # pyramid, projection, search, pose
     relocalised: bool = False
+    n_in_view: int = 0                    # map points projecting into the image (searched: at most fine_points of them)
 
     @property
     def T_map_from_cam(self) -> np.ndarray | None:
@@ -109,6 +111,9 @@ class Tracker:
         self.T_prev: np.ndarray | None = None      # the one before (motion model)
         self.lost_frames = 0
         self.frames = 0
+        self._image_last: np.ndarray | None = None        # level-0 image of the last tracked frame
+        self._sbi_last: SmallBlurryImage | None = None   # its small blurry image, made when first needed
+        self.sbi_priors = 0                        # frames whose prior rotation came from the thumbnails
         self._cache_key: tuple | None = None
         # adaptive fine radius: largest level-0 inlier distance from the prediction
         # in the last ADAPTIVE_FRAMES good frames
@@ -132,17 +137,34 @@ class Tracker:
     def reset(self) -> None:
         """Forget the motion model (a new map, or the map frame changed)."""
         self.T_last = self.T_prev = None
+        self._image_last = self._sbi_last = None
         self.lost_frames = 0
         self._cache_key = None
         self._disp_hist.clear()
 
-    def motion_prior(self) -> np.ndarray | None:
-        """Constant-velocity extrapolation of the last two tracked poses (T_cam_from_map)."""
+    def motion_prior(self, sbi: SmallBlurryImage | None = None) -> np.ndarray | None:
+        """Constant-velocity extrapolation of the last two tracked poses (T_cam_from_map).
+        With `sbi` (this frame's small blurry image) the rotation is instead the one that
+        aligns the last tracked frame's thumbnail with this one (PTAM's rotation
+        estimator): a hand-held camera turns faster and more abruptly than a constant
+        velocity predicts, and blurred frames in between do not break the chain. None
+        with `sbi` when the thumbnails do not align."""
         if self.T_last is None:
             return None
         if self.T_prev is None or self.lost_frames > 0:
-            return self.T_last.copy()
-        return orthonormalised((self.T_last @ invert(self.T_prev)) @ self.T_last)
+            D = np.eye(4)
+        else:
+            D = self.T_last @ invert(self.T_prev)
+        if sbi is not None:
+            if self._sbi_last is None and self._image_last is not None:
+                self._sbi_last = small_blurry_image(self._image_last)
+            R = rotation_between(self.camera, self._sbi_last, sbi) if self._sbi_last is not None else None
+            if R is None:
+                return None
+            D = D.copy()
+            D[:3, :3] = R
+            self.sbi_priors += 1
+        return orthonormalised(D @ self.T_last)
 
     def track(self, image: np.ndarray, prior_T_cam_from_map: np.ndarray | None = None,
               pyramid: Pyramid | None = None) -> TrackResult:
@@ -154,24 +176,36 @@ class Tracker:
         empty = TrackResult("lost", None, np.eye(6) * 1e6, 0, 0, np.zeros((0, 2)), corners, {"pyramid": t_pyr})
         if self.replica.n_points == 0:
             return empty
-        priors: list[np.ndarray] = []
-        if prior_T_cam_from_map is not None:
-            priors.append(orthonormalised(np.asarray(prior_T_cam_from_map, float)))
-        mp = self.motion_prior()
-        if mp is not None:
-            priors.append(mp)
-        reloc = self.lost_frames >= self.s.lost_frames_before_reloc
         if sum(corners) < MIN_CORNERS:
             self._lost()
             return empty
+        use_sbi = self.s.rotation_prior
+        reloc = self.lost_frames >= self.s.lost_frames_before_reloc
+        # this frame's small blurry image, made when needed: after a lost frame (the prior's
+        # rotation, the relocaliser's query), for a new map, or when the first try is not good
+        sbi = small_blurry_image(pyr.levels[0].image) if self.lost_frames or reloc or self.T_last is None else None
+        priors: list[np.ndarray] = []
+        if prior_T_cam_from_map is not None:
+            priors.append(orthonormalised(np.asarray(prior_T_cam_from_map, float)))
+        mp = self.motion_prior(sbi if use_sbi and self.lost_frames else None)
+        if mp is None and self.lost_frames:
+            mp = self.motion_prior()
+        if mp is not None:
+            priors.append(mp)
         n_own = len(priors)                   # priors before the relocaliser's
         if reloc:
-            for _, T_map_from_cam, _ in self.relocaliser.candidates(pyr.levels[0].image, self.replica.keyframes):
+            for _, T_map_from_cam, _ in self.relocaliser.candidates(sbi, self.replica.keyframes):
                 priors.append(invert(T_map_from_cam))
         if not priors:
-            # no pose yet: start from the first keyframe's view
-            kf = next(iter(self.replica.keyframes.values()))
-            priors.append(invert(kf.T_map_from_cam))
+            # no pose yet (a new map): start from the newest keyframe's view, the init's
+            # second keyframe, turned by the thumbnails' rotation when they align
+            kf = self.replica.keyframes[max(self.replica.keyframes)]
+            T0 = invert(kf.T_map_from_cam)
+            R = rotation_between(self.camera, kf.thumbnail, sbi) if use_sbi and kf.thumbnail is not None else None
+            if R is not None:
+                T0[:3, :3] = R @ T0[:3, :3]
+                T0[:3, 3] = R @ T0[:3, 3]
+            priors.append(T0)
         timings = {"pyramid": t_pyr, "projection": 0.0, "search": 0.0, "pose": 0.0}
         best: TrackResult | None = None
         if len(priors) > 2 or reloc:
@@ -187,10 +221,19 @@ class Tracker:
         else:
             for T0 in priors:
                 res = self._track_from(pyr, T0, timings, coarse=self._needs_coarse(T0))
-                if best is None or res.n_found > best.n_found or (best.quality == "lost" and res.quality != "lost"):
+                if best is None or _better(res, best):
                     best = res
                 if res.quality != "lost":
                     break
+            if best.quality != "good" and use_sbi and not self.lost_frames and self.T_last is not None:
+                # the view jumped further than the priors predict (a fast turn starting or
+                # stopping): once more from the thumbnails' rotation
+                sbi = small_blurry_image(pyr.levels[0].image)
+                T_sbi = self.motion_prior(sbi)
+                if T_sbi is not None:
+                    res = self._track_from(pyr, T_sbi, timings, coarse=self._needs_coarse(T_sbi))
+                    if _better(res, best):
+                        best = res
         assert best is not None
         best.timings_ms = timings
         if best.quality == "lost":
@@ -200,6 +243,7 @@ class Tracker:
             if self.lost_frames:
                 self.T_prev = None
             self.lost_frames = 0
+            self._image_last, self._sbi_last = pyr.levels[0].image, sbi
         return best
 
     def _lost(self) -> None:
@@ -239,8 +283,14 @@ class Tracker:
         timings["projection"] += (time.thread_time() - t0) * 1e3
         if s.coarse_points <= 0 or self.levels < 2 or len(proj.slots) == 0:
             return 0, T, proj
+        # the coarsest levels that hold coarse_points candidates: a young map made on
+        # blurred real footage has few points at the top levels, and a screening that
+        # finds none there can never relocalise
         coarse_level = max(1, self.levels - 2)
         idx = np.flatnonzero(proj.level >= coarse_level)
+        while len(idx) < s.coarse_points and coarse_level > 0:
+            coarse_level -= 1
+            idx = np.flatnonzero(proj.level >= coarse_level)
         if len(idx) < MIN_POINTS * 2:
             return 0, T, proj
         if len(idx) > s.coarse_points:
@@ -285,6 +335,7 @@ class Tracker:
             radius = radius_full
             res, disp = self._fine_search(pyr, T, proj, idx, radius, timings)
         self.last_fine_radius_px = radius
+        res.n_in_view = n
         if res.quality == "good" and np.isfinite(disp):
             self._disp_hist.append(disp)
         else:
@@ -494,6 +545,14 @@ class Tracker:
             buf = (np.empty((m, k), np.float32), np.empty((m, k), np.float32))
             self._pair_buf = buf
         return buf[0][:n], buf[1][:n]
+
+
+_RANK = {"lost": 0, "bad": 1, "good": 2}
+
+
+def _better(a: TrackResult, b: TrackResult) -> bool:
+    """Whether result a beats b: better quality, or the same quality and more inliers."""
+    return (_RANK[a.quality], a.n_found) > (_RANK[b.quality], b.n_found)
 
 
 def _no_matches():
