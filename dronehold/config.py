@@ -134,6 +134,7 @@ class EkfSettings:
     nav_yaw_sigma_deg: float = setting(2.0, min=0.01)
     nav_altitude_sigma_m: float = setting(0.03, min=0.001)
     floor_step_m: float = setting(0.12, min=0.02, max=1.0, doc="ultrasonic jump treated as a floor step, not motion")
+    yaw_step_deg: float = setting(10.0, min=2.0, max=180.0, doc="navdata yaw jump (beyond the predicted turn) between two packets treated as the firmware re-basing its yaw (at take-off), not a turn")
     ultrasonic_min_m: float = setting(0.22, min=0.0, max=1.0, doc="ultrasonic readings below this (its minimum range, on the ground) are not fused")
     vision_xy_sigma_m: float = setting(0.03, min=0.001, doc="visual position noise at good tracking")
     vision_z_sigma_m: float = setting(0.03, min=0.001)
@@ -178,6 +179,7 @@ class TrackerSettings:
     quality_lost: float = setting(0.13, min=0.0, max=1.0)
     lost_frames_before_reloc: int = setting(3, min=1, max=100)
     adaptive_fine_radius: bool = setting(True, doc="shrink the fine search radius to the prior's recent error (full radius again when tracking is not good)")
+    rotation_prior: bool = setting(True, doc="small-blurry-image rotation estimate (PTAM's): the prior after a lost frame, and a second try when the first prior does not track well (fast turns)")
 
 
 @dataclass(frozen=True)
@@ -271,10 +273,12 @@ class RecorderSettings:
 
 @dataclass(frozen=True)
 class SimSettings:
-    """`dronehold sim`'s side channels (not part of the drone protocol; never fed to the pipeline): ground truth out, disturbances in."""
+    """`dronehold sim`'s side channels (not part of the drone protocol; never fed to the pipeline): ground truth out,
+    disturbances in; and its sensor model."""
     truth_endpoint: str = setting("", doc="ZeroMQ PUB for msgpack Truth messages (t on the host monotonic clock), e.g. tcp://127.0.0.1:5600; empty = off")
     truth_hz: float = setting(50.0, min=1.0, max=200.0, doc="Truth messages per second on truth_endpoint / --truth-file")
     disturb_endpoint: str = setting("", doc="ZeroMQ PULL for disturbances while flying (push, occlusion, navdata/video dropout, wind; JSON), loopback only, e.g. tcp://127.0.0.1:5601; empty = off")
+    sensor_model: str = setting("synthetic", choices=("synthetic", "ardrone2"), doc="the simulated sensors' errors: synthetic (hand-set) or ardrone2 (fitted to a real AR.Drone 2 flight, docs/real-drone.md)")
 
 
 @dataclass(frozen=True)

@@ -418,7 +418,7 @@ class EkfStage(Stage):
             "scale_confidence": round(self.scale_confidence, 3), "map_id": self.map_id,
             "self_anchored": sorted(self._self_anchored),
             "vision_fused": c.vision_fused, "vision_gated": c.vision_rejected,
-            "vision_reanchored": c.vision_reanchored, "floor_steps": c.floor_steps,
+            "vision_reanchored": c.vision_reanchored, "floor_steps": c.floor_steps, "yaw_steps": c.yaw_steps,
             "vision_altitude_rejected": self.sonar.rejected, "anchors_rejected": self.sonar.anchors_rejected,
             "flow": "unlocked" if self.fusion.flow_unlocked else "locked" if self.fusion.flow_verified else "unverified",
             "navdata_late": c.navdata_late, "duplicates": self.duplicates, "too_old": c.too_old,

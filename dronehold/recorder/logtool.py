@@ -1,5 +1,5 @@
 """`dronehold log info FILE`, `dronehold log export FILE --tum OUT [--truth OUT] [--csv OUT]
-[--foxglove OUT.mcap]` and `dronehold log plot FILE --out report.png`.
+[--foxglove OUT.mcap]`, `dronehold log plot FILE --out report.png` and `dronehold log import DIR OUT`.
 
 info: what a recording holds (duration, messages per type and link channel,
 rates, metadata, whether it was closed cleanly).
@@ -10,6 +10,9 @@ the same clock as the States: host monotonic from a daemon run, simulated in
 lockstep); a CSV of every State field for spreadsheets; or a Foxglove file
 (recorder/foxglove.py: JSON channels with Foxglove's schemas).
 plot: the flight report PNG (recorder/plot.py).
+import: a real flight recorded with ardrone_autonomy + motion capture (CSV files)
+as a recording that `dronehold replay` feeds to the pipeline, the motion capture
+as its Truth channel (`dronehold.recorder.flight_import`).
 """
 
 from __future__ import annotations
@@ -112,6 +115,16 @@ def export(path: str | Path, tum: str | None = None, truth: str | None = None, c
     return written
 
 
+def _import(args) -> int:
+    from dronehold import config
+    from dronehold.recorder.flight_import import read_flight, write_recording
+    flight = read_flight(args.directory)
+    if args.t_from > 0.0 or math.isfinite(args.t_to):
+        flight = flight.slice(args.t_from, args.t_to)
+    print_mapping(write_recording(flight, args.out, config.Settings()), args.json)
+    return 0
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="dronehold log", description="Summarise or export a recording.")
     sub = ap.add_subparsers(dest="action", required=True)
@@ -128,7 +141,15 @@ def main(argv: list[str]) -> int:
     pl = sub.add_parser("plot", help="the flight report: path, deviation, scale, quality and failsafes")
     pl.add_argument("file")
     pl.add_argument("--out", required=True, metavar="PNG")
+    im = sub.add_parser("import", help="a real ardrone_autonomy + motion-capture flight (CSV) as a recording")
+    im.add_argument("directory", help="navdata.csv, imu.csv, odometry.csv, optitrack.csv")
+    im.add_argument("out", help="the MCAP file to write")
+    im.add_argument("--from", dest="t_from", type=float, default=0.0, help="first second of the flight to import")
+    im.add_argument("--to", dest="t_to", type=float, default=math.inf, help="last second of the flight to import")
+    im.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    if args.action == "import":
+        return _import(args)
     if args.action == "info":
         s = summarise(args.file)
         print_mapping(s, args.json)
