@@ -29,10 +29,10 @@ from dronehold.config import Settings
 from dronehold.errors import DroneholdError
 from dronehold.geometry import invert
 from dronehold.mapper.associate import AssociationParams, Found, find_points
-from dronehold.mapper.ba import BAProblem, BAResult, BundleAdjuster
+from dronehold.vision.ba import BAProblem, BAResult, BundleAdjuster
 from dronehold.mapper.epipolar import EpipolarParams, depth_range, search_new_points
 from dronehold.mapper.map import Map, MapKeyframe
-from dronehold.mapper.twoview import TwoViewParams, initialise_two_view
+from dronehold.vision.twoview import TwoViewParams, initialise_two_view
 from dronehold.vision.pyramid import shi_tomasi_scores
 
 # a point needs this many observations to stay in the map
