@@ -5,7 +5,6 @@ bad messages are counted and never raised, only loopback endpoints bind."""
 import threading
 import time
 
-import numpy as np
 import pytest
 
 from dronehold.bench.pilot import Pilot

@@ -24,7 +24,7 @@ import zmq
 
 from dronehold import messages
 from dronehold.config import Settings
-from dronehold.errors import ConfigError, DroneholdError, MessageError
+from dronehold.errors import MessageError
 from dronehold.messages import Event, Message, OperatorReply, OperatorRequest, Telemetry
 from dronehold.transport.curve import secure_server, stop_authenticator
 from dronehold.transport.endpoints import bind
