@@ -21,8 +21,7 @@ from pathlib import Path
 import pytest
 
 from dronehold import config
-from dronehold.client import Client
-from dronehold.app.demo import DemoStack, Truth, fly_mission
+from dronehold.app.demo import DemoStack, fly_mission
 
 pytestmark = pytest.mark.slow
 
@@ -45,12 +44,7 @@ def _killer_class():
 def test_each_pipeline_stage_killed_mid_hold_resumes(tmp_path):
     stack = DemoStack(config.Settings(), seed=1, ephemeral_ports=True, runtime_dir=str(tmp_path),
                       extra_sets=["recorder.enabled=false"])
-    client = truth = None
-    try:
-        stack.start()
-        client = Client(settings=stack.settings, name="resume-test")
-        truth = Truth(stack.truth_endpoint)
-        stack.wait_ready(client, 90.0)
+    with stack.connected("resume-test") as (client, truth):
         killer = _killer_class()(client, truth, BETWEEN_S, KILLED, rounds=1, give_up_s=GIVE_UP_S)
         map_points: list[int] = []
 
@@ -65,12 +59,6 @@ def test_each_pipeline_stage_killed_mid_hold_resumes(tmp_path):
         res = fly_mission(client, len(KILLED) * (GIVE_UP_S + BETWEEN_S), print, truth, during_hold=during_hold,
                           status_every_s=2.0)
         kills = killer.figures()
-    finally:
-        if client is not None:
-            client.close()
-        if truth is not None:
-            truth.close()
-        stack.stop()
     for k in kills:
         print(f"{k['stage']}: back after {k['back_s']} s, deviation {k['moved_max_m'] * 100:.1f} cm from the "
               f"position at the kill ({k['dev_max_m'] * 100:.1f} cm from the HOLD start), offset moved {k['jump_m']}; "

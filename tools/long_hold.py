@@ -298,49 +298,39 @@ def main(argv: list[str] | None = None) -> int:
                       extra_sets=sets, sim_args=["--fps", str(args.fps)] if args.fps else None)
     print(f"long_hold: hold {args.hold:.0f} s, seed {args.seed}, settings {args.set or 'defaults'}; "
           f"logs in {rt}; load average {os.getloadavg()[0]:.2f}", flush=True)
-    client = truth = None
     load0 = os.getloadavg()
     try:
-        stack.start()
-        client = Client(settings=stack.settings, name="long_hold")
-        truth = Truth(stack.truth_endpoint)
-        stack.wait_ready(client, 90.0)
-        cpu = CpuSampler(stack.daemon.pid, stack.sim.pid)
-        watch = HoldWatch(client, truth)
-        killer = Killer(client, truth, args.kill_every, args.kill.split(",")) if args.kill_every > 0 else None
-        pids: dict[int, str] = {}
+        with stack.connected("long_hold") as (client, truth):
+            cpu = CpuSampler(stack.daemon.pid, stack.sim.pid)
+            watch = HoldWatch(client, truth)
+            killer = Killer(client, truth, args.kill_every, args.kill.split(",")) if args.kill_every > 0 else None
+            pids: dict[int, str] = {}
 
-        def during_hold(tel: Telemetry) -> None:
-            if watch.t0 is None:
-                cpu.start()
-                try:
-                    st = client.call("status", timeout_s=2.0)
-                    pids.update({int(v.get("pid", 0)): name for name, v in st.get("stages", {}).items()})
-                except DroneholdError:
-                    pass
-            watch(tel)
-            if killer is not None:
-                killer(tel)
-            if watch.t0 is not None and time.monotonic() - watch.t0 >= args.hold - 1.0 and not cpu.t1:
+            def during_hold(tel: Telemetry) -> None:
+                if watch.t0 is None:
+                    cpu.start()
+                    try:
+                        st = client.call("status", timeout_s=2.0)
+                        pids.update({int(v.get("pid", 0)): name for name, v in st.get("stages", {}).items()})
+                    except DroneholdError:
+                        pass
+                watch(tel)
+                if killer is not None:
+                    killer(tel)
+                if watch.t0 is not None and time.monotonic() - watch.t0 >= args.hold - 1.0 and not cpu.t1:
+                    cpu.stop()
+                    watch._status(time.monotonic())
+
+            res = fly_mission(client, args.hold, lambda s: print(s, flush=True), truth, during_hold=during_hold,
+                              status_every_s=30.0 if killer is None else 2.0)
+            if not cpu.t1:
                 cpu.stop()
-                watch._status(time.monotonic())
-
-        res = fly_mission(client, args.hold, lambda s: print(s, flush=True), truth, during_hold=during_hold,
-                          status_every_s=30.0 if killer is None else 2.0)
-        if not cpu.t1:
-            cpu.stop()
-        st = client.call("status", timeout_s=2.0)
-        restarts = {n: v.get("restarts", 0) for n, v in st.get("stages", {}).items() if v.get("restarts")}
-        kills = killer.figures() if killer is not None else []
+            st = client.call("status", timeout_s=2.0)
+            restarts = {n: v.get("restarts", 0) for n, v in st.get("stages", {}).items() if v.get("restarts")}
+            kills = killer.figures() if killer is not None else []
     except DroneholdError as exc:
         print(f"long_hold: {exc}", file=sys.stderr)
         return 1
-    finally:
-        if client is not None:
-            client.close()
-        if truth is not None:
-            truth.close()
-        stack.stop()
     load1 = os.getloadavg()
 
     wall = cpu.t1 - cpu.t0

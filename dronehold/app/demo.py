@@ -27,6 +27,7 @@ Also used by the end-to-end tests (`tests/test_daemon_flight.py`) and
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import signal
@@ -36,7 +37,7 @@ import sys
 import time
 from collections import deque
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import zmq
 
@@ -243,6 +244,24 @@ class DemoStack:
             except subprocess.TimeoutExpired:
                 self.sim.kill()
                 self.sim.wait(5)
+
+    @contextlib.contextmanager
+    def connected(self, name: str, wait_s: float = 90.0) -> Iterator[tuple[Client, "Truth"]]:
+        """Start sim and daemon, connect an operator client and the truth stream, wait for
+        the stages; on leaving close both and stop the stack (the daemon lands first)."""
+        client = truth = None
+        try:
+            self.start()
+            client = Client(settings=self.settings, name=name)
+            truth = Truth(self.truth_endpoint)
+            self.wait_ready(client, wait_s)
+            yield client, truth
+        finally:
+            if client is not None:
+                client.close()
+            if truth is not None:
+                truth.close()
+            self.stop()
 
     def __enter__(self) -> "DemoStack":
         return self

@@ -292,12 +292,7 @@ def main(argv: list[str]) -> int:
     ep = f"tcp://127.0.0.1:{free_port()}"
     stack = DemoStack(settings, args.config, args.scene, args.seed, ephemeral_ports=True, runtime_dir=rundir,
                       sim_args=["--disturb-endpoint", ep])
-    client = truth = None
-    try:
-        stack.start()
-        client = Client(settings=stack.settings, name="bench-chaos")
-        truth = Truth(stack.truth_endpoint)
-        stack.wait_ready(client, 120.0)
+    with stack.connected("bench-chaos", 120.0) as (client, truth):
         chaos = Chaos(stack, client, truth, ep, random.Random(args.seed), kinds, _parse_every(args.every), say)
         mission = fly_mission(client, args.minutes * 60.0, say, truth, during_hold=chaos.during_hold,
                               status_every_s=10.0)
@@ -307,12 +302,6 @@ def main(argv: list[str]) -> int:
         out.update(minutes=args.minutes, seed=args.seed, fault_kinds=list(kinds),
                    mode_at_end=mission.get("mode_at_end"), landed=mission.get("landed"),
                    truth_rms_m=mission.get("truth_rms_m"))
-    finally:
-        if client is not None:
-            client.close()
-        if truth is not None:
-            truth.close()
-        stack.stop()
     if args.json:
         print(json.dumps(out, indent=2))
     else:
