@@ -42,3 +42,18 @@ def test_same_seed_same_inputs():
     a = fuzz.fuzz(TARGETS["navdata"], 500, seed=5)
     b = fuzz.fuzz(TARGETS["navdata"], 500, seed=5)
     assert (a.accepted, a.rejected) == (b.accepted, b.rejected)
+
+
+def test_a_parser_that_never_returns_is_stopped_and_counted(monkeypatch):
+    monkeypatch.setattr(fuzz, "ALARM_S", 0.2)
+    monkeypatch.setattr(fuzz, "HANG_S", 0.1)
+
+    def spins(data: bytes):
+        if data[:1] == b"\x00":
+            while True:
+                pass
+        raise ProtocolError("bad")
+
+    res = fuzz.fuzz(fuzz.Target("spins", lambda: [b"\x00abc", b"\x01abc"], spins, (ProtocolError,)), 20, seed=3)
+    assert res.inputs == 20 and res.hangs > 0 and res.rejected > 0
+    assert res.hangs + res.rejected == 20

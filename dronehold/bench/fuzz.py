@@ -16,8 +16,9 @@ Every input ends one of three ways: accepted, rejected with the parser's own
 error (ProtocolError, MessageError; the PaVE framer's resynchronisation past
 garbage: counted, as the daemon counts them), or a
 crash (any other exception: the harness keeps the first input of each kind).
-An input that runs longer than HANG_S is a hang (SIGALRM ends a parser that
-never returns). Deterministic for a seed; ~1e6 inputs per target is a long
+An input that takes more than HANG_S of CPU is a hang (a CPU-time timer,
+SIGPROF, ends a parser that never returns; CPU time, because on a busy machine
+the wall clock also counts the time the scheduler gave to others). Deterministic for a seed; ~1e6 inputs per target is a long
 run (minutes), the test suite runs a few thousand.
 """
 
@@ -37,8 +38,8 @@ from typing import Callable
 from dronehold import config, messages
 from dronehold.errors import MessageError, ProtocolError
 
-HANG_S = 1.0          # an input that takes longer is a hang (the parsers take microseconds)
-ALARM_S = 5           # ... and one that takes this long is stopped
+HANG_S = 1.0          # an input that takes more CPU time is a hang (the parsers take microseconds)
+ALARM_S = 5.0         # ... and one that takes this much is stopped
 BOUNDARY_INTS = (0, 1, 0x7F, 0x80, 0xFF, 0xFFFF, 0x7FFFFFFF, 0x80000000, 0xFFFFFFFF, 0xFFFFFFFFFFFFFFFF)
 SHARED_CAPTURES = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "ardrone2"
 
@@ -244,21 +245,21 @@ def fuzz(target: Target, inputs: int, seed: int = 1, progress: Callable[[int], N
 
     def alarm(*_):
         raise _Alarm()
-    old = signal.signal(signal.SIGALRM, alarm) if hasattr(signal, "SIGALRM") else None
+    old = signal.signal(signal.SIGPROF, alarm) if hasattr(signal, "SIGPROF") else None
     wall0 = time.perf_counter()
     try:
         for k in range(inputs):
             data = mutate(rng.choice(corpus), rng, corpus)
-            t0 = time.perf_counter()
+            t0 = time.thread_time()
             if old is not None:
-                signal.alarm(ALARM_S)
+                signal.setitimer(signal.ITIMER_PROF, ALARM_S)
             try:
                 target.run(data)
                 res.accepted += 1
             except target.rejects:
                 res.rejected += 1
             except _Alarm:
-                res.hangs += 1
+                pass                     # counted below: its CPU time is over HANG_S
             except Exception as exc:     # anything else is a bug in the parser
                 res.crashes += 1
                 where = traceback.extract_tb(exc.__traceback__)[-1]
@@ -268,8 +269,8 @@ def fuzz(target: Target, inputs: int, seed: int = 1, progress: Callable[[int], N
                     res.crash_samples.append({"error": f"{key[0]}: {exc}"[:200], "at": key[1], "input_hex": data[:256].hex()})
             finally:
                 if old is not None:
-                    signal.alarm(0)
-            dt = time.perf_counter() - t0
+                    signal.setitimer(signal.ITIMER_PROF, 0.0)
+            dt = time.thread_time() - t0
             res.max_ms = max(res.max_ms, dt * 1e3)
             if dt > HANG_S:
                 res.hangs += 1
@@ -278,7 +279,7 @@ def fuzz(target: Target, inputs: int, seed: int = 1, progress: Callable[[int], N
                 progress(k)
     finally:
         if old is not None:
-            signal.signal(signal.SIGALRM, old)
+            signal.signal(signal.SIGPROF, old)
     res.wall_s = time.perf_counter() - wall0
     return res
 
