@@ -20,6 +20,7 @@ Flow (see docs/architecture.md):
   controller-> Command (to the link), Event
   api       -> OperatorRequest (to stages), Telemetry and MapView (to operators); OperatorReply back
   every stage -> Heartbeat
+  a restarted stage -> StageJoined; the owners of what it needs -> Snapshot (docs/restart.md)
 """
 
 from __future__ import annotations
@@ -137,7 +138,7 @@ class Keyframe(Message):
     """A frame the tracker hands to the mapper to become a keyframe."""
     TYPE: ClassVar[str] = "keyframe"
     frame_number: int = 0
-    reason: str = "auto"                # "user" | "auto" | "init"
+    reason: str = "auto"                # "user" | "auto" | "coverage" | "init"
     width: int = 0
     height: int = 0
     image: bytes = b""
@@ -337,6 +338,29 @@ class Heartbeat(Message):
     msgs_out: int = 0
     dropped: int = 0            # malformed or overflowed input
     info: dict = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------ resume
+
+@dataclass(frozen=True, kw_only=True)
+class StageJoined(Message):
+    """A restarted stage announces itself (repeated until its snapshots came, see
+    dronehold.stage): the stages named in `sources` answer with a Snapshot."""
+    TYPE: ClassVar[str] = "stage_joined"
+    stage: str = ""
+    pid: int = 0
+    sources: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Snapshot(Message):
+    """What `source` holds of the state the restarted `stage` (process `pid`) lost:
+    a stage-specific map (`Stage.snapshot`), empty when the source has nothing."""
+    TYPE: ClassVar[str] = "snapshot"
+    stage: str = ""
+    pid: int = 0
+    source: str = ""
+    state: dict = field(default_factory=dict)
 
 
 # ------------------------------------------------------------------------- ground truth

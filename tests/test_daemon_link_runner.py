@@ -17,6 +17,7 @@ from dronehold.transport import endpoints as paths
 from dronehold.app.daemon import spec_for
 from dronehold.runtime.process import LatencyMeter, LinkRunner
 from dronehold.runtime.supervisor import Supervisor
+from dronehold.stage import LinkStage
 
 
 class FakeIO:
@@ -40,8 +41,12 @@ class FakeIO:
         pass
 
 
-class FakeCore:
+class FakeCore(LinkStage):
+    """A link core without a latency meter of its own (the runner meters at hand-off)."""
     inputs = (Command, OperatorRequest)
+
+    def __init__(self) -> None:
+        super().__init__(config.Settings())
 
 
 def test_emergency_reaches_the_link_socket_directly(tmp_path):

@@ -27,6 +27,7 @@ Also used by the end-to-end tests (`tests/test_daemon_flight.py`) and
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import signal
@@ -36,7 +37,7 @@ import sys
 import time
 from collections import deque
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import zmq
 
@@ -244,6 +245,24 @@ class DemoStack:
                 self.sim.kill()
                 self.sim.wait(5)
 
+    @contextlib.contextmanager
+    def connected(self, name: str, wait_s: float = 90.0) -> Iterator[tuple[Client, "Truth"]]:
+        """Start sim and daemon, connect an operator client and the truth stream, wait for
+        the stages; on leaving close both and stop the stack (the daemon lands first)."""
+        client = truth = None
+        try:
+            self.start()
+            client = Client(settings=self.settings, name=name)
+            truth = Truth(self.truth_endpoint)
+            self.wait_ready(client, wait_s)
+            yield client, truth
+        finally:
+            if client is not None:
+                client.close()
+            if truth is not None:
+                truth.close()
+            self.stop()
+
     def __enter__(self) -> "DemoStack":
         return self
 
@@ -300,15 +319,16 @@ INIT_WAIT_S = 5.0        # wait this long for the map to track after the second 
 
 
 def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] = print,
-                truth: Truth | None = None, during_hold: Callable[[Telemetry], None] | None = None,
+                truth: Truth | None = None, during_hold: Callable[[Telemetry], bool | None] | None = None,
                 status_every_s: float = 1.0) -> dict:
     """Take off, initialise the map, HOLD for hold_s, land. Returns figures:
     the hold point, the largest and final distance from it (EKF), and the
     true ones over the hold when `truth` is given (`truth_hold_figures`). `during_hold` is
     called with every Telemetry of the hold (tools/long_hold.py samples truth,
-    CPU and latency there); a status line is said every `status_every_s`."""
+    CPU and latency there, and kills stages); when it returns True the hold ends
+    before hold_s. A status line is said every `status_every_s`."""
     def event(ev: Event) -> None:
-        if ev.kind in ("failsafe", "error") or ev.name in ("map_ready", "map_initialised", "request_refused"):
+        if ev.kind in ("failsafe", "error", "resume") or ev.name in ("map_ready", "map_initialised", "request_refused"):
             say(f"  event {ev.source}/{ev.name}: {ev.text}")
 
     out: dict = {}
@@ -360,8 +380,8 @@ def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] 
         if tel is None:
             continue
         last = tel
-        if during_hold is not None:
-            during_hold(tel)
+        if during_hold is not None and during_hold(tel):
+            break
         if tel.state:
             worst = max(worst, math.dist(hold[:2], (tel.state["x"], tel.state["y"])))
         if time.monotonic() >= next_say:

@@ -42,7 +42,7 @@ import numpy as np
 from dronehold.config import EkfSettings
 from dronehold.ekf import sensors
 from dronehold.ekf.filter import Ekf
-from dronehold.ekf.model import DX, DY, N_STATE, PITCH, ROLL, X, Y, YAW, Z, FlightModel
+from dronehold.ekf.model import DX, DY, DYAW, N_STATE, PITCH, ROLL, X, Y, YAW, Z, FlightModel
 from dronehold.geometry import wrap_deg
 
 
@@ -51,6 +51,8 @@ FLOW_CHECK_MIN_MOTION_M = 0.1   # windows in which vision saw less motion say no
 FLOW_CHECK_SAMPLES = 45      # median over this many moving windows
 FLOW_UNLOCKED_RATIO = 0.7    # the flow misses more than this share of the motion: no lock
 FLOW_LOCKED_RATIO = 0.4      # ... less than this: locked again
+RESUME_DRIFT_M_S = 0.2       # a seeded start: how fast the firmware's hover may have drifted while no filter ran
+YAW_STEP_MAX_GAP_S = 0.1     # a yaw step is judged between packets at most this far apart
 COAST_GRACE_S = 0.25         # no fused pose for longer than this is a coast (poses come 100-150 ms late)
 
 
@@ -72,6 +74,7 @@ class NoiseModel:
     command_timeout_s: float
     nav_velocity_unlocked_m_s: float         # velocity noise while the optical flow has no lock
     flow_unverified_drift_m_s: float         # coasting on an unverified flow: drift it may hide
+    yaw_step_deg: float                      # a navdata yaw jump this much beyond the predicted turn is a re-base
 
     @classmethod
     def from_settings(cls, e: EkfSettings) -> "NoiseModel":
@@ -82,7 +85,7 @@ class NoiseModel:
                    vision_gate_sigma=e.vision_gate_sigma, reanchor_after=e.vision_reanchor_after,
                    reanchor_spread_m=e.vision_reanchor_spread_m, command_timeout_s=e.command_timeout_s,
                    nav_velocity_unlocked_m_s=e.nav_velocity_unlocked_sigma_m_s,
-                   flow_unverified_drift_m_s=e.flow_unverified_drift_m_s)
+                   flow_unverified_drift_m_s=e.flow_unverified_drift_m_s, yaw_step_deg=e.yaw_step_deg)
 
 
 @dataclass
@@ -97,6 +100,7 @@ class NavEntry:
     flying: bool
     vision_good: bool          # vision state at arrival: chooses the velocity noise
     floor_step: bool = False   # set at first application
+    yaw_step: bool = False     # set at first application
 
 
 @dataclass
@@ -120,10 +124,11 @@ class _Context:
     yaw_offset_deg: float = 0.0      # world yaw = navdata yaw + offset (moves with vision)
     flying: bool = False
     t_vision: float | None = None    # capture time of the newest fused visual pose (None: never)
+    yaw_nav_deg: float = 0.0         # previous packet's navdata yaw
 
     def copy(self) -> "_Context":
         return _Context(self.t, self.altitude_m, self.z_m, self.altitude_offset_m, self.yaw_offset_deg, self.flying,
-                        self.t_vision)
+                        self.t_vision, self.yaw_nav_deg)
 
 
 @dataclass
@@ -135,6 +140,7 @@ class FusionCounters:
     vision_reanchored: int = 0
     too_old: int = 0
     floor_steps: int = 0
+    yaw_steps: int = 0
     velocity_gated: int = 0
     replays: int = 0
     replayed_entries: int = 0
@@ -172,6 +178,14 @@ class DelayedFusion:
         self._flow_errors: deque[float] = deque(maxlen=FLOW_CHECK_SAMPLES)
         self.flow_miss_ratio = 0.0
         self._flow_unlocked = False
+        self._seed: tuple[float, np.ndarray, np.ndarray] | None = None
+
+    def seed(self, t: float, x: np.ndarray, P: np.ndarray) -> None:
+        """Start from (x, P), the estimate at t (a restarted EKF: the last published
+        State), instead of from the first navdata alone: that packet then gives only
+        what changed while nobody filtered (velocity, tilt); position and yaw come
+        from the seed, their variance grown by RESUME_DRIFT_M_S over the gap."""
+        self._seed = (float(t), np.asarray(x, float).copy(), np.asarray(P, float).copy())
 
     # ------------------------------------------------------------- commands
     def add_command(self, t_effect: float, u: tuple[float, float, float, float] | None) -> None:
@@ -340,16 +354,24 @@ class DelayedFusion:
 
     def _initialise(self, e: NavEntry) -> None:
         """The first navdata defines the world frame's height and heading until a map
-        anchors it: z = ultrasonic altitude, yaw = navdata yaw."""
-        psi = math.radians(e.yaw_deg)
+        anchors it: z = ultrasonic altitude, yaw = navdata yaw (or the seed's, see `seed`)."""
         x = np.zeros(N_STATE)
         x[Z] = e.altitude_m
-        x[DX] = e.vx_m_s * math.sin(psi) + e.vy_m_s * math.cos(psi)
-        x[DY] = e.vx_m_s * math.cos(psi) - e.vy_m_s * math.sin(psi)
-        x[ROLL], x[PITCH], x[YAW] = e.roll_deg, e.pitch_deg, wrap_deg(e.yaw_deg)
+        x[YAW] = wrap_deg(e.yaw_deg)
         sig = self.initial_sigma_m
         P = np.diag([sig ** 2] * 3 + [0.5 ** 2] * 3 + [self.noise.nav_attitude_deg ** 2] * 2
                     + [self.noise.nav_yaw_deg ** 2, 10.0 ** 2])
+        if self._seed is not None:
+            t_seed, xs, Ps = self._seed
+            self._seed = None
+            grow = (RESUME_DRIFT_M_S * max(0.0, e.t - t_seed)) ** 2
+            x[[X, Y, Z, YAW]] = xs[[X, Y, Z, YAW]]
+            P[:3, :3] = Ps[:3, :3] + grow * np.eye(3)
+            P[YAW, YAW] = Ps[YAW, YAW]
+        psi = math.radians(x[YAW])
+        x[DX] = e.vx_m_s * math.sin(psi) + e.vy_m_s * math.cos(psi)
+        x[DY] = e.vx_m_s * math.cos(psi) - e.vy_m_s * math.sin(psi)
+        x[ROLL], x[PITCH] = e.roll_deg, e.pitch_deg
         self.ekf.set(x, P)
 
     def _apply_navdata(self, e: NavEntry) -> None:
@@ -359,6 +381,7 @@ class DelayedFusion:
             self._initialise(e)
         else:
             x = self.ekf.x
+            self._yaw_step(e, float(x[DYAW]))
             yaw_obs = wrap_deg(e.yaw_deg + c.yaw_offset_deg)
             d_alt = e.altitude_m - c.altitude_m
             d_pred = x[Z] - c.z_m
@@ -396,7 +419,23 @@ class DelayedFusion:
         if c.t is None:
             c.altitude_offset_m = float(x[Z]) - e.altitude_m
             c.yaw_offset_deg = wrap_deg(float(x[YAW]) - e.yaw_deg)
-        c.t, c.altitude_m, c.z_m, c.flying = e.t, e.altitude_m, float(x[Z]), e.flying
+        c.t, c.altitude_m, c.z_m, c.flying, c.yaw_nav_deg = e.t, e.altitude_m, float(x[Z]), e.flying, e.yaw_deg
+
+    def _yaw_step(self, e: NavEntry, yaw_rate_deg_s: float) -> None:
+        """The firmware re-bases its yaw (the real AR.Drone at take-off): a navdata yaw
+        change between two packets that the filter's yaw rate does not explain by more
+        than yaw_step_deg (no drone turns 10 deg in 5 ms) moves the yaw offset instead of
+        turning the world frame, as a floor step moves the altitude offset."""
+        c = self.ctx
+        if e.t - c.t > YAW_STEP_MAX_GAP_S:
+            return      # after a navdata gap a real turn can explain any change
+        jump = wrap_deg(wrap_deg(e.yaw_deg - c.yaw_nav_deg) - yaw_rate_deg_s * (e.t - c.t))
+        if abs(jump) <= self.noise.yaw_step_deg:
+            return
+        c.yaw_offset_deg = wrap_deg(c.yaw_offset_deg - jump)
+        if not e.yaw_step:
+            e.yaw_step = True
+            self.counters.yaw_steps += 1
 
     def _coast_variance(self, t: float) -> None:
         """Grow the horizontal position variance while coasting on an unverified flow

@@ -23,9 +23,9 @@ from dronehold.mapper.map import Map
 FORMAT_VERSION = 1
 
 
-def save_map(path: str | Path, m: Map, world_from_map: WorldFromMap) -> None:
-    """Write `m` to `path` atomically (a temporary file renamed over the old one)."""
-    p = Path(path)
+def map_arrays(m: Map, world_from_map: WorldFromMap, images: bool = True) -> dict[str, np.ndarray]:
+    """The map as the archive's plain arrays (`images` False: without the keyframe
+    images, which the mapper's checkpoint writes once per keyframe instead)."""
     kfs = [m.keyframes[k] for k in sorted(m.keyframes)]
     if not kfs:
         raise DroneholdError("cannot save an empty map")
@@ -48,25 +48,46 @@ def save_map(path: str | Path, m: Map, world_from_map: WorldFromMap) -> None:
         obs=np.array(obs, float).reshape(-1, 5),
         world_from_map=np.array(world_from_map.to_list()),
     )
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + ".tmp.npz")
+    if not images:
+        del arrays["kf_images"]
+    return arrays
+
+
+def write_arrays(path: Path, arrays: dict[str, np.ndarray], compressed: bool = True) -> None:
+    """One .npz written atomically (a temporary file renamed over the old one)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
     try:
-        np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, p)
+        (np.savez_compressed if compressed else np.savez)(tmp, **arrays)
+        os.replace(tmp, path)
     except OSError as exc:
-        raise DroneholdError(f"{p}: cannot save the map: {exc}") from None
+        raise DroneholdError(f"{path}: cannot save the map: {exc}") from None
 
 
-def load_map(path: str | Path, camera: Camera, levels: int, fast_thresholds: tuple[int, ...]) -> tuple[Map, WorldFromMap]:
-    """Read a map written by `save_map`; errors name the file and what is wrong."""
+def save_map(path: str | Path, m: Map, world_from_map: WorldFromMap) -> None:
+    """Write `m` to `path` atomically."""
+    write_arrays(Path(path), map_arrays(m, world_from_map))
+
+
+def read_arrays(path: str | Path) -> dict[str, np.ndarray]:
     p = Path(path)
     try:
         with np.load(p, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
+            return {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise DroneholdError(f"{p}: map file not found") from None
     except (OSError, ValueError) as exc:
         raise DroneholdError(f"{p}: not a dronehold map file: {exc}") from None
+
+
+def load_map(path: str | Path, camera: Camera, levels: int, fast_thresholds: tuple[int, ...]) -> tuple[Map, WorldFromMap]:
+    """Read a map written by `save_map`; errors name the file and what is wrong."""
+    return map_from_arrays(Path(path), read_arrays(path), camera, levels, fast_thresholds)
+
+
+def map_from_arrays(p: Path, d: dict[str, np.ndarray], camera: Camera, levels: int,
+                    fast_thresholds: tuple[int, ...]) -> tuple[Map, WorldFromMap]:
+    """The map of `map_arrays` (with "kf_images"); `p` names the source in errors."""
     try:
         if int(d["format_version"]) != FORMAT_VERSION:
             raise DroneholdError(f"{p}: map format {int(d['format_version'])} is not {FORMAT_VERSION}")
@@ -78,8 +99,10 @@ def load_map(path: str | Path, camera: Camera, levels: int, fast_thresholds: tup
             m.add_keyframe(d["kf_images"][i], d["kf_T_map_from_cam"][i], float(d["kf_t"][i]), int(d["kf_frame"][i]), int(kid))
         for i, pid in enumerate(d["point_ids"]):
             m.add_point(d["point_xyz"][i], int(d["point_source"][i]), int(d["point_level"][i]), d["point_uv"][i], int(pid))
-        for pid, kid, u, v, lv in d["obs"]:
-            m.add_observation(int(pid), int(kid), np.array([u, v]), int(lv))
+        obs = np.asarray(d["obs"], float).reshape(-1, 5)
+        xy = camera.unproject(obs[:, 2:4])[:, :2] if len(obs) else np.zeros((0, 2))   # all at once: it iterates
+        for (pid, kid, u, v, lv), xy_k in zip(obs, xy):
+            m.add_observation(int(pid), int(kid), np.array([u, v]), int(lv), xy_k)
         anchor = WorldFromMap.from_list([float(v) for v in d["world_from_map"]])
     except KeyError as exc:
         raise DroneholdError(f"{p}: map file lacks {exc}") from None

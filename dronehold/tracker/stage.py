@@ -24,10 +24,17 @@ waits for the mapper's `MapUpdate(reset=True)`; the mapper's "init_failed"
 event (or INIT_TIMEOUT_S without a map) returns it to waiting.
 
 Keyframe insertion (map exists): "keyframe" sends `Keyframe(reason="user")`;
-with [mapper] auto_keyframes, a good-quality frame whose camera is farther than
-keyframe_distance_ratio x scene depth from every keyframe (sent ones included),
-at least keyframe_min_interval_s after the last, sends `Keyframe(reason="auto")`.
+with [mapper] auto_keyframes, a good-quality frame at least keyframe_min_interval_s
+after the last keyframe sends `Keyframe(reason="auto")` when its camera is farther than
+keyframe_distance_ratio x scene depth from every keyframe (sent ones included), or
+`Keyframe(reason="coverage")` when it sees fewer than KEYFRAME_COVERAGE_FRACTION of the
+map points the last keyframe's view saw (a turning camera leaves the map behind).
 The stage never waits for the mapper.
+
+Restart as resume (docs/restart.md): a restarted tracker gets the whole map
+from the mapper (`resume_from`; the map as one reset MapUpdate in the
+snapshot) and relocalises against it with the EKF's prior from the first frame;
+map updates are deltas, so without it the replica would stay empty.
 """
 
 from __future__ import annotations
@@ -44,8 +51,9 @@ from dronehold.errors import DroneholdError, MessageError
 from dronehold.frames import camera_pose_of
 from dronehold.geometry import T_world_from_cam, invert, pose16, wrap_deg
 from dronehold.vision.twoview import TwoViewParams, views_parallax_deg
-from dronehold.messages import Event, Frame, Keyframe, MapUpdate, Message, OperatorRequest, State, VisualPose, event
-from dronehold.stage import Stage
+from dronehold.messages import (SCHEMA_VERSION, Event, Frame, Keyframe, MapUpdate, Message, OperatorRequest, State,
+                                VisualPose, event, from_dict)
+from dronehold.stage import Resumed, Stage
 from dronehold.state_history import StateHistory
 from dronehold.tracker.replica import MapReplica
 from dronehold.tracker.tracker import TrackResult, Tracker
@@ -61,6 +69,10 @@ INIT_ANGLE_PERIOD_S = 0.25      # the angle costs a 5-point RANSAC and two-view 
 INIT_MIN_TRACKS = 30            # fewer KLT tracks than this: the init keyframe is no longer followed
 INIT_TIMEOUT_S = 10.0           # waiting longer than this for the mapper's first map: start over
 PENDING_KEYFRAME_S = 3.0        # a sent keyframe counts as "in the map" for the distance rule this long
+# a good frame that sees fewer map points than this fraction of what the last keyframe's view saw
+# sends a keyframe (reason "coverage"), however close it is to the keyframes
+KEYFRAME_COVERAGE_FRACTION = 0.7
+COVERAGE_MIN_INTERVAL_S = 0.1
 MAX_POINTS_2D = 400             # matched points sent per VisualPose (for the operator's overlay)
 
 
@@ -69,6 +81,7 @@ class TrackerStage(Stage):
     inputs = (Frame, MapUpdate, State, OperatorRequest, Event)
     latest_only = (Frame,)
     tick_hz = 0.0
+    resume_from = ("mapper",)
 
     def __init__(self, settings: Settings, camera: Camera | None = None) -> None:
         super().__init__(settings)
@@ -95,6 +108,7 @@ class TrackerStage(Stage):
         self.user_keyframe_requested = False
         self.pending_keyframes: list[tuple[float, np.ndarray]] = []   # (sent t, camera centre)
         self.last_keyframe_t = -math.inf
+        self.keyframe_view_points: int | None = None   # map points in view when the last keyframe went (coverage rule)
         self.last_quality = "lost"
         self.counts = {"frames": 0, "good": 0, "bad": 0, "lost": 0, "keyframes_sent": 0, "init_keyframes": 0,
                        "ekf_priors": 0, "relocalised": 0, "map_updates": 0, "init_failures": 0}
@@ -117,12 +131,15 @@ class TrackerStage(Stage):
             self.states.add(msg)
             return []
         if isinstance(msg, MapUpdate):
+            same_map = msg.map_id == self.replica.map_id and bool(self.replica.keyframes)
             self.replica.apply(msg)       # MessageError on a malformed update (nothing changed)
             self.counts["map_updates"] += 1
             if msg.reset:
-                self.tracker.reset()
+                if not same_map:          # the same map sent whole (a restarted mapper): same frame, tracking goes on
+                    self.tracker.reset()
                 self.init_phase = "idle"
                 self.pending_keyframes.clear()
+                self.keyframe_view_points = None
             return []
         if isinstance(msg, OperatorRequest):
             return self._request(msg)
@@ -309,11 +326,20 @@ class TrackerStage(Stage):
             if res.quality == "lost" or res.T_map_from_cam is None:
                 return [event(self.name, frame.t, "keyframe_refused", "keyframe refused: tracking is lost", severity="warning")]
             return [self._send_keyframe(frame, "user", res)]
-        if not ms.auto_keyframes or res.quality != "good" or res.T_map_from_cam is None:
-            return []
-        if frame.t - self.last_keyframe_t < ms.keyframe_min_interval_s:
+        if not ms.auto_keyframes or res.quality == "lost" or res.T_map_from_cam is None:
             return []
         if len(self.replica.keyframes) + len(self.pending_keyframes) >= ms.max_keyframes:
+            return []
+        if self.keyframe_view_points is None:
+            self.keyframe_view_points = res.n_in_view
+        since = frame.t - self.last_keyframe_t
+        if res.n_in_view < KEYFRAME_COVERAGE_FRACTION * self.keyframe_view_points and since >= COVERAGE_MIN_INTERVAL_S:
+            # the view is turning off the map: a keyframe while it still overlaps the last one
+            # is what lets the map follow (the distance rule never fires for a camera that
+            # mostly rotates, and a fast turn leaves the map within keyframe_min_interval_s);
+            # a "bad" frame too: on real footage a turn rarely has "good" ones
+            return [self._send_keyframe(frame, "coverage", res)]
+        if res.quality != "good" or since < ms.keyframe_min_interval_s:
             return []
         centre = res.T_map_from_cam[:3, 3]
         centres = [kf.centre for kf in self.replica.keyframes.values()] + [c for _, c in self.pending_keyframes]
@@ -324,8 +350,22 @@ class TrackerStage(Stage):
 
     def _send_keyframe(self, frame: Frame, reason: str, res: TrackResult) -> Keyframe:
         self.last_keyframe_t = frame.t
+        self.keyframe_view_points = res.n_in_view
         self.pending_keyframes.append((frame.t, res.T_map_from_cam[:3, 3].copy()))
         return self._keyframe(frame, reason, res)
+
+    # ------------------------------------------------------------------ resume
+    def resume(self, snapshots: dict, now: float) -> Resumed:
+        whole = snapshots.get("mapper", {}).get("map")
+        if not whole:
+            return Resumed("the mapper gave no map: the replica starts empty", fresh=True)
+        update = from_dict({**whole, "type": MapUpdate.TYPE, "v": SCHEMA_VERSION})     # MessageError: a bad snapshot
+        if not isinstance(update, MapUpdate) or not update.reset:
+            raise MessageError("the mapper's snapshot is not a whole map")
+        self.replica.apply(update)
+        r = self.replica
+        return Resumed(f"map {r.map_id} from the mapper ({len(r.keyframes)} keyframes, {r.n_points} points, "
+                       f"version {r.version}); relocalising against it")
 
     # ------------------------------------------------------------------ info
     def info(self) -> dict:
