@@ -89,3 +89,29 @@ def test_figures_from_a_synthetic_trace():
     assert f["dev_20s_vs_prepush_m"] == pytest.approx(0.01, abs=1e-6)
     assert f["vision_lost_s"] == pytest.approx(0.5, abs=SAMPLE_S + 1e-9)
     assert f["est_rms_hold_m"] == pytest.approx(0.005)
+
+
+def test_seed_summary_takes_median_and_worst_and_never_back_is_worst():
+    from dronehold.runtime.bench_hold import format_seed_table, parse_seeds, summarise_seeds
+
+    assert parse_seeds("1-3,7") == [1, 2, 3, 7] and parse_seeds("5") == [5]
+    for bad in ("3-1", "a", ","):
+        with pytest.raises(DroneholdError, match="seeds"):
+            parse_seeds(bad)
+
+    def one(seed, dev, ret, occ=None):
+        fig = {"dev_20s_m": dev, "rms_hold_m": dev / 2, "max_hold_m": dev, "return_s": ret,
+               "occlusion_max_m": occ, "init_ok": True}
+        return {"scene": "room", "scene_file": "room.toml", "profile": "calm", "seed": seed, "push_m": 0.2,
+                "push_direction_deg": 90.0, "duration_s": 21.0, "variants": {"dronehold": fig}}
+
+    s = summarise_seeds([one(1, 0.01, 1.0), one(2, 0.03, None), one(3, 0.02, 2.0)])
+    med, worst = s["median"]["dronehold"], s["worst"]["dronehold"]
+    assert med["dev_20s_m"] == pytest.approx(0.02) and worst["dev_20s_m"] == pytest.approx(0.03)
+    assert med["rms_hold_m"] == pytest.approx(0.01)
+    assert med["return_s"] == pytest.approx(2.0) and worst["return_s"] is None    # seed 2 never came back
+    assert med["occlusion_max_m"] is None                                          # does not apply
+    assert [r["seed"] for r in s["seeds"]] == s["seed_list"] == [1, 2, 3]
+    s2 = summarise_seeds([one(1, 0.01, None), one(2, 0.03, None), one(3, 0.02, 2.0), one(4, 0.02, 1.0)])
+    assert s2["median"]["dronehold"]["return_s"] is None                          # most seeds never came back
+    assert "never" in format_seed_table(s)

@@ -37,6 +37,12 @@ Variants (same scene, seed, start and disturbances):
              optical-flow hover, which drifts (flown without the camera
              pipeline, which it does not use; vision figures do not apply)
 
+Over seeds (`--seeds 1-5`): every seed is flown (each prints its table) and per scene x
+profile the median and the worst of each figure follow, median [worst]; in --json one
+object per scene x profile with "seeds" (the per-seed results), "seed_list", and
+"median" / "worst" ({variant: {figure: value}}, the same keys as a per-seed variant).
+A return that never happened counts as the worst possible (None in the JSON).
+
 Profiles: calm (the scene's own air), wind (steady 0.4 m/s + gusts), occlusion
 (camera covered for 2 s while holding). A scene file's own [[disturbance]]
 timeline is replaced by the benchmark's.
@@ -415,6 +421,69 @@ def run_experiment(settings: config.Settings, scene_file: Path, profile: str = "
     return result, traces
 
 
+# ------------------------------------------------------------------- over seeds
+
+# Figures summarised over seeds (larger is worse for each). return_s None means "never
+# back": that is the worst a seed can do, so it counts as +inf; for the others None means
+# "does not apply" (no occlusion, no vision in the firmware flight) and is left out.
+SEED_FIGURES = ("dev_20s_m", "rms_hold_m", "max_hold_m", "peak_push_m", "return_s", "overshoot_m",
+                "occlusion_max_m", "vision_lost_s", "dev_20s_vs_prepush_m", "est_rms_hold_m", "est_dev_20s_m",
+                "vision_ate_m", "vision_ate_pct", "vision_lost_frames")
+NEVER_IS_WORST = ("return_s",)
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'1-5' or '1,3,7' (or a mix, '1-3,9') -> the seeds in order, no repeats."""
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            part = part.strip()
+            if not part:
+                continue
+            lo, _, hi = part.partition("-")
+            a, b = int(lo), int(hi) if hi else int(lo)
+            if b < a:
+                raise ValueError
+            seeds += [s for s in range(a, b + 1) if s not in seeds]
+    except ValueError:
+        raise DroneholdError(f"bench hold: --seeds takes '1-5' or '1,3,7', got {text!r}") from None
+    if not seeds:
+        raise DroneholdError(f"bench hold: --seeds names no seed: {text!r}")
+    return seeds
+
+
+def _median(values: list[float]) -> float:
+    v = sorted(values)
+    n = len(v)
+    return v[n // 2] if n % 2 else 0.5 * (v[n // 2 - 1] + v[n // 2])
+
+
+def summarise_seeds(per_seed: list[dict]) -> dict:
+    """One scene x profile over seeds: the per-seed results under "seeds", and per variant the
+    median and the worst (largest) of each of SEED_FIGURES under "median" / "worst"."""
+    first = per_seed[0]
+    out = {k: first[k] for k in ("scene", "scene_file", "profile", "push_m", "push_direction_deg", "duration_s")}
+    out["seed_list"] = [r["seed"] for r in per_seed]
+    out["median"], out["worst"] = {}, {}
+    for variant in first["variants"]:
+        med, worst = {}, {}
+        for key in SEED_FIGURES:
+            vals = [r["variants"][variant].get(key) for r in per_seed]
+            if key in NEVER_IS_WORST:
+                vals = [math.inf if v is None else v for v in vals]
+            vals = [float(v) for v in vals if v is not None]
+            if not vals:
+                med[key] = worst[key] = None
+                continue
+            m, w = _median(vals), max(vals)
+            med[key] = None if math.isinf(m) else m
+            worst[key] = None if math.isinf(w) else w
+        med["init_ok"] = worst["init_ok"] = all(r["variants"][variant]["init_ok"] for r in per_seed)
+        out["median"][variant], out["worst"][variant] = med, worst
+    out["seeds"] = per_seed
+    return out
+
+
 # ------------------------------------------------------------------------ output
 
 ROWS = (("dev_20s_m", "deviation 20 s after push", "m"), ("rms_hold_m", "RMS while holding", "m"),
@@ -451,6 +520,32 @@ def format_table(result: dict) -> str:
                      "".join(f"{_cell(result['variants'][v][key]):>12}" for v in vs))
     comp = result["variants"][vs[0]]["compute_ms_per_frame"]
     lines.append(f"compute ms per frame ({vs[0]}): " + ", ".join(f"{k} {v:.2f}" for k, v in comp.items()))
+    return "\n".join(lines)
+
+
+def format_seed_table(summary: dict) -> str:
+    """Median [worst] over the seeds, per variant; "-" where a figure does not apply, and for
+    return_s "never" when the median (or worst) seed never came back within the band."""
+    vs = list(summary["median"])
+    seeds = summary["seed_list"]
+    lines = [f"scene {summary['scene']}, profile {summary['profile']}, seeds {','.join(map(str, seeds))}: "
+             f"median [worst], push {summary['push_m']:.2f} m toward {summary['push_direction_deg']:.0f} deg",
+             f"{'figure':<30}" + "".join(f"{v:>20}" for v in vs)]
+    for key, label, unit in ROWS:
+        if key not in SEED_FIGURES or (key == "occlusion_max_m" and summary["profile"] != "occlusion"):
+            continue
+        cells = []
+        for v in vs:
+            m, w = summary["median"][v][key], summary["worst"][v][key]
+            if key in NEVER_IS_WORST:
+                m = "never" if m is None else _cell(m)
+                w = "never" if w is None else _cell(w)
+            else:
+                m, w = _cell(m), _cell(w)
+            cells.append(f"{m} [{w}]")
+        lines.append(f"{(label + (' (' + unit + ')' if unit else '')):<30}" + "".join(f"{c:>20}" for c in cells))
+    lines.append("map initialised on every seed: " + ", ".join(
+        f"{v} {_cell(summary['median'][v]['init_ok'])}" for v in vs))
     return "\n".join(lines)
 
 
@@ -511,6 +606,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--push-direction", type=float, default=90.0, metavar="DEG", help="world heading of the push (90 = +x, right)")
     ap.add_argument("--duration", type=float, default=25.0, metavar="S", help="seconds of holding after the push (>= 20.5)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--seeds", default=None, metavar="LIST",
+                    help="fly every seed ('1-5' or '1,3,7') and report the median and worst of each figure")
     ap.add_argument("--config", default=None, help="settings file (default etc/dronehold.toml)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset of " + ",".join(VARIANTS))
     ap.add_argument("--all", action="store_true", help="every shipped scene x every profile")
@@ -525,18 +622,32 @@ def main(argv: list[str]) -> int:
         runs = [(p, prof) for p in sorted(config.SCENES_DIR.glob("*.toml")) for prof in PROFILES]
     else:
         runs = [(Path(args.scene), args.profile)]
+    seeds = parse_seeds(args.seeds) if args.seeds is not None else None
+    if seeds is not None and args.plot:
+        raise DroneholdError("bench hold: --plot draws one flight: use it with --seed, not --seeds")
     results = []
     for scene_file, prof in runs:
-        wall0 = time.perf_counter()
-        result, traces = run_experiment(settings, scene_file, prof, push_m=args.push, push_dir_deg=args.push_direction,
-                                        duration_s=args.duration, seed=args.seed, variants=variants)
-        result["wall_s"] = time.perf_counter() - wall0
-        results.append(result)
-        if args.plot and not args.all:
-            plot(traces, Path(args.plot), args.push_direction)
+        per_seed = []
+        for seed in seeds or [args.seed]:
+            wall0 = time.perf_counter()
+            result, traces = run_experiment(settings, scene_file, prof, push_m=args.push, push_dir_deg=args.push_direction,
+                                            duration_s=args.duration, seed=seed, variants=variants)
+            result["wall_s"] = time.perf_counter() - wall0
+            per_seed.append(result)
+            if args.plot and not args.all:
+                plot(traces, Path(args.plot), args.push_direction)
+            if not args.json:
+                print(format_table(result))
+                print(f"(wall {result['wall_s']:.1f} s)\n")
+                sys.stdout.flush()
+        if seeds is None:
+            results.append(per_seed[0])
+            continue
+        summary = summarise_seeds(per_seed)
+        results.append(summary)
         if not args.json:
-            print(format_table(result))
-            print(f"(wall {result['wall_s']:.1f} s)\n")
+            print(format_seed_table(summary))
+            print()
             sys.stdout.flush()
     if args.json:
         print(json.dumps(results if args.all else results[0], indent=2))
