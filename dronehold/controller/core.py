@@ -29,6 +29,7 @@ import math
 
 from dronehold.config import Settings
 from dronehold.controller import modes
+from dronehold.controller.disturbance import DisturbanceObserver
 from dronehold.controller.failsafe import Failsafes
 from dronehold.controller.position import PositionController, Target
 from dronehold.errors import DroneholdError
@@ -56,7 +57,11 @@ class Controller:
     def __init__(self, settings: Settings, needed_stages: tuple[str, ...] = ("link", "ekf")) -> None:
         self.settings = settings
         self.control = settings.control
-        self.position = PositionController(settings.control)
+        self.position = PositionController(settings.control, settings.drone.euler_angle_max_rad)
+        # the horizontal disturbance (wind, lean, trim) HOLD and GOTO cancel; None = off
+        self.disturbance = (DisturbanceObserver(settings.ekf.model_c, settings.drone.euler_angle_max_rad,
+                                                settings.delays.control_s, self.control.disturbance_bandwidth_rad_s)
+                            if self.control.disturbance_observer else None)
         self.failsafes = Failsafes(settings.failsafe, needed_stages)
         self.mode: modes.Mode = modes.Manual()
         self.mode_entered_t = 0.0
@@ -121,6 +126,8 @@ class Controller:
         elif isinstance(msg, State):
             self._advance(msg.t)
             self.latest = msg
+            if self.disturbance is not None:
+                self.disturbance.update(msg)
             if self.control.steer_on == "state":
                 self.steer = msg
                 self.failsafes.on_state(self._state_fresh_t(msg.t), msg.vision, msg.covariance)
@@ -244,6 +251,8 @@ class Controller:
                  cause: str = "", send_now: bool = False) -> Command:
         self.seq += 1
         self.commands += 1
+        if self.disturbance is not None:
+            self.disturbance.on_command(self.now, kind, roll, pitch)
         target = self.mode.target()
         s = self.steer
         # state_t: the filter time the state was computed at (for a PredictedState its

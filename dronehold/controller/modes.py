@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import ClassVar, Protocol
 
 from dronehold.config import ControlSettings
+from dronehold.controller.disturbance import DisturbanceObserver
 from dronehold.controller.position import PositionController, Target
 from dronehold.geometry import wrap_deg
 from dronehold.messages import Event, State
@@ -51,6 +52,7 @@ class Output:
 class ModeContext(Protocol):
     control: ControlSettings
     position: PositionController
+    disturbance: DisturbanceObserver | None    # the estimated wind/lean the PIDs' feed-forward cancels
     steer: State | None                 # the state to steer on (predicted or latest)
     teleop: Teleop | None               # fresh teleop input, None once expired
     flying: bool                        # airborne (flying, hovering, go-to-fix)
@@ -111,7 +113,7 @@ class _SteerTo(Mode):
         """The PID output toward the goal; hover while there is no steering state."""
         if ctx.steer is None:
             return Output("hover")
-        move = ctx.position.step(self.goal, ctx.steer, ctx.dt_s)
+        move = ctx.position.step(self.goal, ctx.steer, ctx.dt_s, ctx.disturbance)
         return Output("move", move.roll, move.pitch, move.gaz, move.yaw)
 
 

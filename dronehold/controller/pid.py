@@ -13,7 +13,10 @@ integral term is capped at +-integral_limit (in output units), and the integral
 is reset at the first zero crossing of the error after `reset()` (a new target),
 so what was wound up on the way there never pushes the drone through the target.
 Later crossings keep it: against a steady wind the integral is what holds the
-drone, and gusts cross zero all the time.
+drone, and gusts cross zero all the time. While the output is clipped and the
+error pushes further into the clip, the integral does not grow (conditional
+integration). An optional feed-forward (the disturbance observer's tilt,
+dronehold.controller.disturbance) is added before the clip.
 """
 
 from __future__ import annotations
@@ -67,20 +70,28 @@ class Pid:
         else:
             self.integral = 0.0
 
-    def update(self, error: float, error_rate: float, dt_s: float) -> PidTerms:
-        if not (math.isfinite(error) and math.isfinite(error_rate) and math.isfinite(dt_s)):
-            raise ValueError(f"PID input not finite: error={error}, rate={error_rate}, dt={dt_s}")
+    def update(self, error: float, error_rate: float, dt_s: float, feedforward: float = 0.0) -> PidTerms:
+        """feedforward (output units) is added before the clip: with it the limits and the
+        anti-windup see the whole command, not the PID's share alone."""
+        if not (math.isfinite(error) and math.isfinite(error_rate) and math.isfinite(dt_s) and math.isfinite(feedforward)):
+            raise ValueError(f"PID input not finite: error={error}, rate={error_rate}, dt={dt_s}, ff={feedforward}")
         dt_s = max(0.0, dt_s)
         last = self._last_error
         if not self._crossed and last is not None and (last > 0.0 > error or last < 0.0 < error):
             self.integral = 0.0             # first zero crossing: drop what was wound up on the way
             self._crossed = True
         self._last_error = error
+        before = self.integral
         self.integral += error * dt_s
         self._cap_integral()
         p = self.kp * error
         i = self.ki * self.integral
         d = self.kd * error_rate
-        raw = p + i + d
+        raw = p + i + d + feedforward
         out = max(self.out_min, min(self.out_max, raw))
+        if (raw > self.out_max and error > 0.0) or (raw < self.out_min and error < 0.0):
+            # conditional integration: a saturated command cannot use more integral, and
+            # what would wind up now has to unwind later as overshoot
+            self.integral = before
+            i = self.ki * before
         return PidTerms(error=error, p=p, i=i, d=d, output=out, saturated=out != raw)

@@ -10,6 +10,12 @@ fixed target). Output: PCMD fractions (roll, pitch, gaz, yaw) clipped to the
 `pid_z` and `pid_yaw` (per degree) and may be changed live with `set_gains`.
 `limit_error` caps the horizontal error the PIDs see (after a failsafe hover,
 dronehold.controller.failsafe) until the drone is back within the cap.
+
+With a `DisturbanceObserver` (dronehold.controller.disturbance) the step adds
+the tilt that cancels the estimated disturbance as a feed-forward, capped at
+`[control] disturbance_max_tilt` so that at least max_tilt minus that is left
+to the PIDs against gusts and pushes, and corrects a PredictedState for what the
+disturbance does over its horizon (the EKF predicts without it).
 """
 
 from __future__ import annotations
@@ -21,10 +27,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from dronehold.config import ControlSettings
+from dronehold.controller.disturbance import DisturbanceObserver
 from dronehold.controller.pid import Pid, PidTerms
 from dronehold.errors import DroneholdError
 from dronehold.geometry import R_world_from_body, wrap_deg
-from dronehold.messages import State
+from dronehold.messages import PredictedState, State
 
 log = logging.getLogger("dronehold.controller")
 
@@ -61,8 +68,9 @@ def world_to_body_xy(dx: float, dy: float, yaw_deg: float) -> tuple[float, float
 
 
 class PositionController:
-    def __init__(self, control: ControlSettings) -> None:
+    def __init__(self, control: ControlSettings, tilt_per_command_rad: float = 0.21) -> None:
         self.control = control
+        self.tilt_per_command_rad = tilt_per_command_rad     # [drone] euler_angle_max_rad: PCMD 1.0 -> this tilt
         tilt, lim = control.max_tilt, control.integral_limit
         self.pid_x = Pid(control.pid, -tilt, tilt, lim)        # body right -> roll
         self.pid_y = Pid(control.pid, -tilt, tilt, lim)        # body forward -> -pitch
@@ -97,8 +105,34 @@ class PositionController:
         stays bounded, so the return runs at about kp * max_m / kd instead of a lurch."""
         self.error_limit_m = max_m
 
-    def step(self, target: Target, state: State, dt_s: float) -> Move:
-        dx, dy = target.x - state.x, target.y - state.y
+    def feedforward(self, obs: DisturbanceObserver, yaw_deg: float) -> tuple[float, float]:
+        """(roll, forward) PCMD fractions whose tilt cancels the observer's disturbance,
+        the pair scaled down together to at most disturbance_max_tilt."""
+        fx, fy = obs.cancelling_tilt()
+        f_right, f_fwd = world_to_body_xy(fx, fy, yaw_deg)
+        m = self.tilt_per_command_rad
+        # F_right = sin(phi) cos(theta), F_fwd = -sin(theta) (flight-model.md); small angles
+        roll = math.asin(max(-1.0, min(1.0, f_right))) / m
+        fwd = math.asin(max(-1.0, min(1.0, f_fwd))) / m
+        cap, size = self.control.disturbance_max_tilt, math.hypot(roll, fwd)
+        if size > cap:
+            roll, fwd = roll * cap / size, fwd * cap / size
+        return roll, fwd
+
+    def step(self, target: Target, state: State, dt_s: float, disturbance: DisturbanceObserver | None = None) -> Move:
+        sx, sy, svx, svy = state.x, state.y, state.vx, state.vy
+        ff_roll = ff_fwd = 0.0
+        if disturbance is not None:
+            if isinstance(state, PredictedState):
+                # the EKF predicted to t + horizon with its model alone: add what the
+                # disturbance does over that horizon (constant acceleration)
+                h = state.horizon_s
+                sx += 0.5 * disturbance.d[0] * h * h
+                sy += 0.5 * disturbance.d[1] * h * h
+                svx += disturbance.d[0] * h
+                svy += disturbance.d[1] * h
+            ff_roll, ff_fwd = self.feedforward(disturbance, state.yaw_deg)
+        dx, dy = target.x - sx, target.y - sy
         if self.error_limit_m is not None:
             dist = math.hypot(dx, dy)
             if dist <= self.error_limit_m:
@@ -106,9 +140,9 @@ class PositionController:
             else:
                 dx, dy = dx * self.error_limit_m / dist, dy * self.error_limit_m / dist
         err_right, err_fwd = world_to_body_xy(dx, dy, state.yaw_deg)
-        v_right, v_fwd = world_to_body_xy(state.vx, state.vy, state.yaw_deg)
-        tx = self.pid_x.update(err_right, -v_right, dt_s)
-        ty = self.pid_y.update(err_fwd, -v_fwd, dt_s)
+        v_right, v_fwd = world_to_body_xy(svx, svy, state.yaw_deg)
+        tx = self.pid_x.update(err_right, -v_right, dt_s, ff_roll)
+        ty = self.pid_y.update(err_fwd, -v_fwd, dt_s, ff_fwd)
         tz = self.pid_z.update(target.z - state.z, -state.vz, dt_s)
         tyaw = self.pid_yaw.update(wrap_deg(target.yaw_deg - state.yaw_deg), -state.yaw_rate_deg_s, dt_s)
         move = Move(roll=tx.output, pitch=-ty.output, gaz=tz.output, yaw=tyaw.output,

@@ -32,7 +32,7 @@ on the simulator's truth, relative to where the drone was when HOLD was pressed
 Variants (same scene, seed, start and disturbances):
   dronehold  the configuration given (PID on the delay-compensated PredictedState)
   seed       the seed's configuration: pid = [0.5 0 0.5] on x/y, acting on the
-             latest State (no delay compensation)
+             latest State (no delay compensation, no disturbance observer)
   firmware   no HOLD at all: hover commands (PCMD flag 0), the drone's own
              optical-flow hover, which drifts (flown without the camera
              pipeline, which it does not use; vision figures do not apply)
@@ -119,7 +119,7 @@ class Trace:
 
 def variant_settings(settings: config.Settings, variant: str) -> config.Settings:
     if variant == "seed":
-        return settings.replace(control={"pid": (0.5, 0.0, 0.5), "steer_on": "state"})
+        return settings.replace(control={"pid": (0.5, 0.0, 0.5), "steer_on": "state", "disturbance_observer": False})
     if variant in ("dronehold", "firmware"):
         return settings
     raise DroneholdError(f"bench hold: unknown variant {variant!r} (one of {', '.join(VARIANTS)})")
