@@ -530,7 +530,7 @@ def format_seed_table(summary: dict) -> str:
     seeds = summary["seed_list"]
     lines = [f"scene {summary['scene']}, profile {summary['profile']}, seeds {','.join(map(str, seeds))}: "
              f"median [worst], push {summary['push_m']:.2f} m toward {summary['push_direction_deg']:.0f} deg",
-             f"{'figure':<30}" + "".join(f"{v:>20}" for v in vs)]
+             f"{'figure':<34}" + "".join(f"{v:>20}" for v in vs)]
     for key, label, unit in ROWS:
         if key not in SEED_FIGURES or (key == "occlusion_max_m" and summary["profile"] != "occlusion"):
             continue
@@ -543,7 +543,7 @@ def format_seed_table(summary: dict) -> str:
             else:
                 m, w = _cell(m), _cell(w)
             cells.append(f"{m} [{w}]")
-        lines.append(f"{(label + (' (' + unit + ')' if unit else '')):<30}" + "".join(f"{c:>20}" for c in cells))
+        lines.append(f"{(label + (' (' + unit + ')' if unit else '')):<34}" + "".join(f"{c:>20}" for c in cells))
     lines.append("map initialised on every seed: " + ", ".join(
         f"{v} {_cell(summary['median'][v]['init_ok'])}" for v in vs))
     return "\n".join(lines)
