@@ -115,3 +115,22 @@ def test_seed_summary_takes_median_and_worst_and_never_back_is_worst():
     s2 = summarise_seeds([one(1, 0.01, None), one(2, 0.03, None), one(3, 0.02, 2.0), one(4, 0.02, 1.0)])
     assert s2["median"]["dronehold"]["return_s"] is None                          # most seeds never came back
     assert "never" in format_seed_table(s)
+
+
+@pytest.mark.slow
+def test_hold_in_wind_median_over_three_seeds():
+    """The room in the wind profile (steady 0.4 m/s + 0.25 m/s gusts): the disturbance
+    observer's feed-forward holds the drone; median RMS over 3 seeds within the issue's
+    4 cm (the integral alone gave 5-8 cm). No push here: holding in the gusts is what
+    the observer changes, and three full push flights would not fit the CI budget."""
+    from dronehold.runtime.bench_hold import fly
+
+    rms = []
+    for seed in (1, 2, 3):
+        trace = fly(Settings(), SCENES_DIR / "room.toml", PROFILES["wind"], "dronehold", seed, push_m=0.2,
+                    push_dir_deg=90.0, duration_s=0.0, pre_push_s=7.0)
+        fig = figures(trace, 90.0)
+        assert fig["init_ok"], trace.events
+        rms.append(fig["rms_hold_m"])
+    rms.sort()
+    assert rms[1] <= 0.04, rms
