@@ -92,7 +92,7 @@ def test_figures_from_a_synthetic_trace():
 
 
 def test_seed_summary_takes_median_and_worst_and_never_back_is_worst():
-    from dronehold.runtime.bench_hold import format_seed_table, parse_seeds, summarise_seeds
+    from dronehold.bench.hold import format_seed_table, parse_seeds, summarise_seeds
 
     assert parse_seeds("1-3,7") == [1, 2, 3, 7] and parse_seeds("5") == [5]
     for bad in ("3-1", "a", ","):
@@ -123,7 +123,7 @@ def test_hold_in_wind_median_over_three_seeds():
     observer's feed-forward holds the drone; median RMS over 3 seeds within the issue's
     4 cm (the integral alone gave 5-8 cm). No push here: holding in the gusts is what
     the observer changes, and three full push flights would not fit the CI budget."""
-    from dronehold.runtime.bench_hold import fly
+    from dronehold.bench.hold import fly
 
     rms = []
     for seed in (1, 2, 3):
