@@ -128,7 +128,7 @@ def test_hold_in_wind_median_over_three_seeds():
     rms = []
     for seed in (1, 2, 3):
         trace = fly(Settings(), SCENES_DIR / "room.toml", PROFILES["wind"], "dronehold", seed, push_m=0.2,
-                    push_dir_deg=90.0, duration_s=0.0, pre_push_s=7.0)
+                    push_dir_deg=90.0, duration_s=0.0, pre_push_s=6.0)
         fig = figures(trace, 90.0)
         assert fig["init_ok"], trace.events
         rms.append(fig["rms_hold_m"])
