@@ -1,4 +1,5 @@
-"""Typed, frozen settings loaded from `etc/dronehold.toml`.
+"""Typed, frozen settings loaded from a TOML file (the shipped default is
+`etc/dronehold.toml`, inside the package as `dronehold/data/dronehold.toml`).
 
 Every section is a frozen dataclass below; every field has a default, a type and
 (where it has one) a range, declared with `setting(...)`. `load(path)` reads TOML
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.resources
 import os
 import sys
 import tomllib
@@ -27,8 +29,22 @@ from typing import Any
 from dronehold.errors import ConfigError
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_CONFIG = REPO_ROOT / "etc" / "dronehold.toml"
-SCENES_DIR = REPO_ROOT / "etc" / "scenes"
+# The default configuration and the scenes are package data, so a wheel installed
+# anywhere finds them (in the source tree they are symlinks to etc/, the copy
+# operators start from). A regular install is a folder on disk, so the resource
+# is a real path that scene files can resolve their textures against.
+PACKAGE_DATA = Path(str(importlib.resources.files("dronehold") / "data"))
+DEFAULT_CONFIG = PACKAGE_DATA / "dronehold.toml"
+SCENES_DIR = PACKAGE_DATA / "scenes"
+
+
+def scene_path(scene: str | os.PathLike) -> Path:
+    """A scene file given as a path, or by the name of a shipped scene
+    (`room`, `facade`, `corridor`: what `SCENES_DIR` holds)."""
+    p = Path(scene).expanduser()
+    if not p.exists() and p.parent == Path(".") and (SCENES_DIR / f"{p.stem}.toml").exists():
+        return SCENES_DIR / f"{p.stem}.toml"
+    return p
 
 
 def setting(default: Any, *, min: float | None = None, max: float | None = None,
@@ -118,6 +134,7 @@ class EkfSettings:
     nav_yaw_sigma_deg: float = setting(2.0, min=0.01)
     nav_altitude_sigma_m: float = setting(0.03, min=0.001)
     floor_step_m: float = setting(0.12, min=0.02, max=1.0, doc="ultrasonic jump treated as a floor step, not motion")
+    yaw_step_deg: float = setting(10.0, min=2.0, max=180.0, doc="navdata yaw jump (beyond the predicted turn) between two packets treated as the firmware re-basing its yaw (at take-off), not a turn")
     ultrasonic_min_m: float = setting(0.22, min=0.0, max=1.0, doc="ultrasonic readings below this (its minimum range, on the ground) are not fused")
     vision_xy_sigma_m: float = setting(0.03, min=0.001, doc="visual position noise at good tracking")
     vision_z_sigma_m: float = setting(0.03, min=0.001)
@@ -162,6 +179,7 @@ class TrackerSettings:
     quality_lost: float = setting(0.13, min=0.0, max=1.0)
     lost_frames_before_reloc: int = setting(3, min=1, max=100)
     adaptive_fine_radius: bool = setting(True, doc="shrink the fine search radius to the prior's recent error (full radius again when tracking is not good)")
+    rotation_prior: bool = setting(True, doc="small-blurry-image rotation estimate (PTAM's): the prior after a lost frame, and a second try when the first prior does not track well (fast turns)")
 
 
 @dataclass(frozen=True)
@@ -180,9 +198,9 @@ class MapperSettings:
 
 @dataclass(frozen=True)
 class ControlSettings:
-    """PID position hold. `pid` is the seed's `[control] pid = [P I D]`; the
+    """PID position hold. `pid` is the `[control] pid = [P I D]` of the reference thesis (Škoda 2014); the
     per-axis keys override it for one axis each when non-empty."""
-    pid: tuple[float, ...] = setting((1.5, 0.3, 0.8), length=3, doc="P, I, D for x and y (the seed's key; the seed used [0.5 0 0.5] on the latest state, these suit the predicted state: README, Holding position)")
+    pid: tuple[float, ...] = setting((1.5, 0.3, 0.8), length=3, doc="P, I, D for x and y (the thesis's key; the thesis used [0.5 0 0.5] on the latest state, these suit the predicted state: docs/controller.md)")
     pid_z: tuple[float, ...] = setting((0.6, 0.001, 0.1), length=3)
     pid_yaw: tuple[float, ...] = setting((0.05, 0.0, 0.0), length=3, doc="per degree")
     print_control: bool = setting(False, doc="print the controller's terms every step")
@@ -195,7 +213,7 @@ class ControlSettings:
     goto_tolerance_deg: float = setting(5.0, min=0.1)
     teleop_expiry_s: float = setting(0.3, min=0.05, max=2.0, doc="teleop input stops this long after its last repeat")
     teleop_tilt: float = setting(0.3, min=0.0, max=1.0)
-    steer_on: str = setting("predicted", choices=("predicted", "state"), doc="predicted: steer on the delay-compensated PredictedState; state: on the latest State (the seed's way)")
+    steer_on: str = setting("predicted", choices=("predicted", "state"), doc="predicted: steer on the delay-compensated PredictedState; state: on the latest State (the thesis's way)")
     command_period_s: float = setting(0.02, min=0.005, max=0.1, doc="shortest interval between two scheduled commands")
     command_on_vision: bool = setting(True, doc="also command at once on the first state after a new visual pose (false: only every command_period_s)")
     disturbance_observer: bool = setting(True, doc="HOLD/GOTO cancel the horizontal disturbance (wind, lean, trim) estimated from the EKF's velocity and the commanded tilt: docs/disturbance.md")
@@ -219,7 +237,7 @@ class FailsafeSettings:
 
 @dataclass(frozen=True)
 class ApplicationSettings:
-    """The seed's [application] keys."""
+    """The thesis's [application] keys."""
     replay_file: str = setting("replay123", doc="default recording name")
     print_navdata: bool = setting(False, doc="print every navdata packet received")
     slowdown_times: float = setting(2.0, min=0.01, max=100.0, doc="replay this many times slower than real time")
@@ -238,9 +256,12 @@ class RuntimeSettings:
     restart_backoff_s: float = setting(0.5, min=0.0, max=60.0)
     restart_backoff_max_s: float = setting(10.0, min=0.0, max=600.0)
     telemetry_hz: float = setting(10.0, min=0.5, max=60.0)
+    map_view_hz: float = setting(2.0, min=0.0, max=10.0, doc="map summaries for the TUI's map view at most this often (only when the map changed); 0 = none")
+    map_view_points: int = setting(2000, min=0, max=20000, doc="map points in a map summary at most (a stable subset of a bigger map)")
     remote_stages: tuple[str, ...] = setting((), doc="stages the daemon does not start because they run on another host")
     stage_hung_s: float = setting(5.0, min=0.1, max=600.0, doc="a running stage silent this long is killed and restarted")
     land_timeout_s: float = setting(8.0, min=0.0, max=120.0, doc="on SIGTERM/SIGINT while flying: wait this long for the landing before stopping")
+    checkpoint_dir: str = setting("", doc="restarted stages resume from checkpoints here (the mapper's map); the daemon sets it to runtime_dir/checkpoint; empty = none")
 
 
 @dataclass(frozen=True)
@@ -255,10 +276,12 @@ class RecorderSettings:
 
 @dataclass(frozen=True)
 class SimSettings:
-    """`dronehold sim`'s side channels (not part of the drone protocol; never fed to the pipeline): ground truth out, disturbances in."""
+    """`dronehold sim`'s side channels (not part of the drone protocol; never fed to the pipeline): ground truth out,
+    disturbances in; and its sensor model."""
     truth_endpoint: str = setting("", doc="ZeroMQ PUB for msgpack Truth messages (t on the host monotonic clock), e.g. tcp://127.0.0.1:5600; empty = off")
     truth_hz: float = setting(50.0, min=1.0, max=200.0, doc="Truth messages per second on truth_endpoint / --truth-file")
     disturb_endpoint: str = setting("", doc="ZeroMQ PULL for disturbances while flying (push, occlusion, navdata/video dropout, wind; JSON), loopback only, e.g. tcp://127.0.0.1:5601; empty = off")
+    sensor_model: str = setting("synthetic", choices=("synthetic", "ardrone2"), doc="the simulated sensors' errors: synthetic (hand-set) or ardrone2 (fitted to a real AR.Drone 2 flight, docs/real-drone.md)")
 
 
 @dataclass(frozen=True)
@@ -382,7 +405,7 @@ def _check_cross(s: Settings, where: str) -> None:
 
 
 def load(path: str | os.PathLike | None = None) -> Settings:
-    """Load settings from `path` (default: $DRONEHOLD_CONFIG or etc/dronehold.toml).
+    """Load settings from `path` (default: $DRONEHOLD_CONFIG or the shipped default).
     A missing default file means built-in defaults; a missing named file is an error."""
     explicit = path is not None or "DRONEHOLD_CONFIG" in os.environ
     p = Path(path if path is not None else os.environ.get("DRONEHOLD_CONFIG", DEFAULT_CONFIG))
@@ -435,7 +458,7 @@ def render_toml(settings: Settings) -> str:
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="dronehold config", description="Validate a configuration file and print the effective settings.")
     sub = ap.add_subparsers(dest="action", required=True)
-    chk = sub.add_parser("check", help="validate FILE (default etc/dronehold.toml) and print the effective settings")
+    chk = sub.add_parser("check", help="validate FILE (default: the shipped configuration) and print the effective settings")
     chk.add_argument("file", nargs="?", default=None)
     args = ap.parse_args(argv)
     try:

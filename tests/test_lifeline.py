@@ -11,7 +11,6 @@ from pathlib import Path
 
 import pytest
 
-from dronehold.runtime.lifeline import die_with_parent
 
 ROOT = Path(__file__).resolve().parents[1]
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")

@@ -13,8 +13,16 @@ sockets and no clock of its own.
 - every other input is aggregated: the newest State/PredictedState/VisualPose/
   Navdata/Frame, Events (failsafes on/off), Heartbeats (per-stage CPU, rates,
   drops; the supervisor's heartbeat adds restarts; the link's adds latency),
-  MapUpdate counts. `tick(now)` at telemetry_hz emits one `Telemetry`.
+  MapUpdate counts. `tick(now)` at telemetry_hz emits one `Telemetry`, and
+  a `MapView` when the map summary (dronehold.mapview, for the TUI's map
+  view) is due.
 - "status" answers from the same aggregate (`status(now)`).
+
+Restart as resume (docs/restart.md): the aggregate is the api's whole state and
+refills from the bus, so a restarted api only says so (operators' sockets
+reconnect by themselves). As a source it gives a restarted controller the mode
+and target of the newest Command and the gains of its last heartbeat, and a
+restarted recorder the file its predecessor wrote.
 """
 
 from __future__ import annotations
@@ -26,10 +34,11 @@ from typing import Any
 import numpy as np
 
 from dronehold.config import Settings
+from dronehold.mapview import MapSummarizer
 from dronehold.messages import (REQUEST_ACTIONS, Command, Event, Frame, Heartbeat, MapUpdate, Message,
                                 Navdata, OperatorReply, OperatorRequest, PredictedState, State, Telemetry,
                                 VisualPose)
-from dronehold.stage import Stage
+from dronehold.stage import Resumed, Stage
 
 # ctrl_state major -> name (ardrone2-protocol.md)
 FLIGHT_STATES = {0: "default", 1: "init", 2: "landed", 3: "flying", 4: "hovering", 5: "test",
@@ -124,7 +133,9 @@ class ApiStage(Stage):
         self.trajectory: deque[tuple[float, float]] = deque(maxlen=TRAJECTORY_POINTS)
         self._traj_t = -math.inf
         self.hold_history: list[float] = []
+        self.recording: tuple[str, float] | None = None    # the recorder's newest file and when it said so
         self.map_updates = 0
+        self.map_summary = MapSummarizer(settings.runtime.map_view_points, settings.runtime.map_view_hz)
         self.requests = 0
         self.rejected = 0
         self._last_now = 0.0
@@ -137,6 +148,7 @@ class ApiStage(Stage):
             self.predicted = msg
         elif isinstance(msg, State):
             self.state = msg
+            self.map_summary.set_scale(msg.scale)
             if msg.t - self._traj_t >= 1.0 / self.settings.runtime.telemetry_hz:
                 self._traj_t = msg.t
                 self.trajectory.append((msg.x, msg.y))
@@ -152,6 +164,7 @@ class ApiStage(Stage):
             self.mode = msg.mode
         elif isinstance(msg, MapUpdate):
             self.map_updates += 1
+            self.map_summary.apply(msg)
         elif isinstance(msg, Event):
             self._event(msg)
         elif isinstance(msg, Heartbeat):
@@ -179,6 +192,9 @@ class ApiStage(Stage):
         elif prev is None or hb.pid != prev.pid:
             self.rates[hb.stage] = {"cpu_pct": 0.0, "rate_in_hz": 0.0, "rate_out_hz": 0.0}
         self.heartbeats[hb.stage] = hb
+        path = hb.info.get("path") if hb.stage == "recorder" else None
+        if isinstance(path, str) and path:       # a restarted recorder says none until it resumed
+            self.recording = (path, hb.t)
         hold = self._hold_point(hb.info) if hb.stage == "controller" else None
         if isinstance(hold, list) and len(hold) >= 2 and all(isinstance(v, (int, float)) for v in hold[:2]):
             xy = [float(hold[0]), float(hold[1])]
@@ -305,7 +321,24 @@ class ApiStage(Stage):
 
     def tick(self, now: float) -> list[Message]:
         self._last_now = now
-        return [self.telemetry(now)]
+        view = self.map_summary.summary(now)
+        return [self.telemetry(now)] + ([view] if view is not None else [])
+
+    def snapshot(self, joiner: str) -> dict | None:
+        if joiner == "controller":
+            out: dict = {}
+            if self.command is not None:
+                out.update(mode=self.command.mode, target=list(self.command.target), t=self.command.t)
+            gains = self._controller_info().get("gains")
+            if isinstance(gains, dict):
+                out["gains"] = gains
+            return out
+        if joiner == "recorder":
+            return {"path": self.recording[0], "t": self.recording[1]} if self.recording else {}
+        return None
+
+    def resume(self, snapshots: dict, now: float) -> Resumed:
+        return Resumed("status and telemetry rebuilt from the bus; clients reconnect by themselves")
 
     def info(self) -> dict:
         return {"requests": self.requests, "rejected": self.rejected, "clients_events": len(self.events)}

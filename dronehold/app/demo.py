@@ -27,6 +27,7 @@ Also used by the end-to-end tests (`tests/test_daemon_flight.py`) and
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import signal
@@ -36,7 +37,7 @@ import sys
 import time
 from collections import deque
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import zmq
 
@@ -125,7 +126,7 @@ class Truth:
 
 def truth_hold_figures(samples: list[messages.Truth]) -> dict:
     """True hold figures from the Truth samples of a hold, relative to the true position
-    when it began (the seed's plumb bob; frame-free: no EKF-to-simulator alignment):
+    when it began (the plumb bob of the reference thesis, Škoda 2014; frame-free: no EKF-to-simulator alignment):
     horizontal RMS and largest distance, and the 3D drift from start to end."""
     if len(samples) < 2:
         return {}
@@ -244,6 +245,24 @@ class DemoStack:
                 self.sim.kill()
                 self.sim.wait(5)
 
+    @contextlib.contextmanager
+    def connected(self, name: str, wait_s: float = 90.0) -> Iterator[tuple[Client, "Truth"]]:
+        """Start sim and daemon, connect an operator client and the truth stream, wait for
+        the stages; on leaving close both and stop the stack (the daemon lands first)."""
+        client = truth = None
+        try:
+            self.start()
+            client = Client(settings=self.settings, name=name)
+            truth = Truth(self.truth_endpoint)
+            self.wait_ready(client, wait_s)
+            yield client, truth
+        finally:
+            if client is not None:
+                client.close()
+            if truth is not None:
+                truth.close()
+            self.stop()
+
     def __enter__(self) -> "DemoStack":
         return self
 
@@ -294,21 +313,22 @@ def status_line(tel: Telemetry, truth: dict | None = None) -> str:
 
 
 INIT_ATTEMPTS = 3        # map initialisations tried before holding on navdata alone
-INIT_STEP_M = 0.15       # sideways move between the two init keyframes (the seed: ~10 cm)
+INIT_STEP_M = 0.15       # sideways move between the two init keyframes (the thesis: ~10 cm)
 INIT_MOVE_S = 6.0        # longest wait for that move
 INIT_WAIT_S = 5.0        # wait this long for the map to track after the second keyframe
 
 
 def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] = print,
-                truth: Truth | None = None, during_hold: Callable[[Telemetry], None] | None = None,
+                truth: Truth | None = None, during_hold: Callable[[Telemetry], bool | None] | None = None,
                 status_every_s: float = 1.0) -> dict:
     """Take off, initialise the map, HOLD for hold_s, land. Returns figures:
     the hold point, the largest and final distance from it (EKF), and the
     true ones over the hold when `truth` is given (`truth_hold_figures`). `during_hold` is
     called with every Telemetry of the hold (tools/long_hold.py samples truth,
-    CPU and latency there); a status line is said every `status_every_s`."""
+    CPU and latency there, and kills stages); when it returns True the hold ends
+    before hold_s. A status line is said every `status_every_s`."""
     def event(ev: Event) -> None:
-        if ev.kind in ("failsafe", "error") or ev.name in ("map_ready", "map_initialised", "request_refused"):
+        if ev.kind in ("failsafe", "error", "resume") or ev.name in ("map_ready", "map_initialised", "request_refused"):
             say(f"  event {ev.source}/{ev.name}: {ev.text}")
 
     out: dict = {}
@@ -317,7 +337,7 @@ def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] 
     if wait_for(client, lambda t: t.flight_state in FLYING, 20.0, event) is None:
         raise DroneholdError("the drone did not take off within 20 s")
     time.sleep(2.0)                           # let the climb settle
-    # the seed's initialisation: first keyframe, fly ~15 cm sideways, second keyframe;
+    # the thesis's initialisation: first keyframe, fly ~15 cm sideways, second keyframe;
     # retried from where the drone is (alternating right and left) if the mapper refuses.
     # HOLD only once the map tracks: a hold point set on navdata dead reckoning drifts,
     # and the drone would fly to that drifted point when vision arrives.
@@ -336,7 +356,7 @@ def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] 
         wait_for(client, lambda t: bool(t.state) and math.dist((t.state["x"], t.state["y"]), (target_x, target_y)) < 0.03,
                  INIT_MOVE_S, event)
         if wait_for(client, lambda t: t.map_points > 0, 0.5, event) is None:
-            client.call("keyframe", timeout_s=2.0)       # the second init keyframe (the seed's key K)
+            client.call("keyframe", timeout_s=2.0)       # the second init keyframe (the thesis's key K)
         tel = wait_for(client, lambda t: t.map_points > 0 and t.quality == "good", INIT_WAIT_S, event)
         if tel is not None:
             break
@@ -360,8 +380,8 @@ def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] 
         if tel is None:
             continue
         last = tel
-        if during_hold is not None:
-            during_hold(tel)
+        if during_hold is not None and during_hold(tel):
+            break
         if tel.state:
             worst = max(worst, math.dist(hold[:2], (tel.state["x"], tel.state["y"])))
         if time.monotonic() >= next_say:
@@ -387,8 +407,8 @@ def fly_mission(client: Client, hold_s: float = 8.0, say: Callable[[str], None] 
 
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="dronehold demo", description="Start the simulated drone, the daemon and the TUI together.")
-    ap.add_argument("--config", default=None, help="configuration file (default etc/dronehold.toml)")
-    ap.add_argument("--scene", default=None, help="scene file for the simulator (default etc/scenes/room.toml)")
+    ap.add_argument("--config", default=None, help="configuration file (default: the shipped configuration)")
+    ap.add_argument("--scene", default=None, help="scene file, or a shipped scene's name: room (default), facade, corridor")
     ap.add_argument("--seed", type=int, default=1, help="simulator seed")
     ap.add_argument("--seconds", type=float, default=0.0, help="stop by itself after this many seconds (landing first)")
     ap.add_argument("--headless", action="store_true", help="no TUI: print a status line every second")

@@ -14,6 +14,10 @@ filter) through `EkfStage` and prints:
   delayed visual pose (its re-propagation), per navdata through the stage.
 
 Figures are measured each run; nothing here asserts on timing.
+
+`--real [DIR]`: instead, the EKF on a real AR.Drone 2 flight with motion capture
+(`dronehold.bench.ekf_real`; DIR defaults to ../shared/data/ardrone2_flight beside
+the repository).
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import numpy as np  # noqa: E402
 
 from dronehold.config import Settings  # noqa: E402
 from dronehold.bench import ekf_scenario as sc  # noqa: E402
+from dronehold.bench.ekf_real import DEFAULT_FLIGHT, print_result as print_real, run as run_real  # noqa: E402
 from dronehold.ekf import sensors  # noqa: E402
 from dronehold.ekf.delay import DelayedFusion, NavEntry, NoiseModel, VisionEntry  # noqa: E402
 from dronehold.ekf.filter import Ekf  # noqa: E402
@@ -106,7 +111,8 @@ def _timing() -> dict:
             fn(i)
         return (time.perf_counter() - t0) / n * 1e6
 
-    ekf = Ekf(FlightModel())
+    e = Settings().ekf
+    ekf = Ekf(FlightModel.from_settings(e))
     u = (0.1, -0.1, 0.05, 0.2)
     predict = per_call(lambda i: ekf.predict(0.005, u, True), 2000)
     nav = sensors.navdata_measurement(ekf.x, 0.1, 0.1, 1.0, 1.0, 0.0, 1.0, 0.4, 1.0, 2.0, 0.03)
@@ -114,7 +120,7 @@ def _timing() -> dict:
     vis = sensors.visual_measurement(ekf.x, np.zeros(3), 0.0, np.eye(3) * 0.03 ** 2, 3.0)
     update_vis = per_call(lambda i: ekf.update(vis), 2000)
 
-    fusion = DelayedFusion(FlightModel(), NoiseModel())
+    fusion = DelayedFusion(FlightModel.from_settings(e), NoiseModel.from_settings(e), e.predict_dt_s, e.history_s)
     t = 0.0
     for k in range(400):
         t = k * 0.005
@@ -206,10 +212,19 @@ def main(argv: list[str]) -> int:
     p.add_argument("--duration", type=float, default=20.0, help="length of the accuracy flight, s")
     p.add_argument("--navdata-hz", type=float, default=200.0, choices=(200.0, 100.0, 50.0, 40.0, 25.0, 20.0))
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--real", nargs="?", const=str(DEFAULT_FLIGHT), default=None, metavar="DIR",
+                   help="the EKF on a real flight with motion capture (default: %(const)s)")
     try:
         args = p.parse_args(argv)
     except SystemExit as exc:
         return int(exc.code or 0)
+    if args.real is not None:
+        res = run_real(args.real)
+        if args.json:
+            print(json.dumps(res, indent=2))
+        else:
+            print_real(res)
+        return 0
     if args.duration < 3.0:
         print("dronehold bench ekf: --duration must be at least 3 s", file=sys.stderr)
         return 2

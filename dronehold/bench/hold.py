@@ -1,15 +1,15 @@
-"""`dronehold bench hold`: the seed's experiment (chapter 7) in lockstep, against
+"""`dronehold bench hold`: the experiment of the reference thesis (Škoda 2014, chapter 7) in lockstep, against
 the simulator's ground truth, with two baselines flown from the same start.
 
-One flight: take off, initialise the map the seed's way (first keyframe, fly
+One flight: take off, initialise the map the thesis's way (first keyframe, fly
 ~10 cm to the right with GOTO, second keyframe; the tracker's auto-init may take
 it first; up to 3 such steps while there is no map), fly back to add keyframes,
 hover, press HOLD (X), hold, push the
 drone (`SimDrone.push`, 0.2 m to the right by default), keep holding. Measured
 on the simulator's truth, relative to where the drone was when HOLD was pressed
-(the seed's plumb bob):
+(the thesis's plumb bob):
 
-  dev_20s_m          horizontal deviation 20 s after the push (the seed's figure)
+  dev_20s_m          horizontal deviation 20 s after the push (the thesis's figure)
   rms_hold_m/max_hold_m   while holding before the push (wind/occlusion included)
   peak_push_m        largest excursion after the push
   return_s           push -> back within 5 cm
@@ -31,7 +31,7 @@ on the simulator's truth, relative to where the drone was when HOLD was pressed
 
 Variants (same scene, seed, start and disturbances):
   dronehold  the configuration given (PID on the delay-compensated PredictedState)
-  seed       the seed's configuration: pid = [0.5 0 0.5] on x/y, acting on the
+  seed       the thesis's configuration: pid = [0.5 0 0.5] on x/y, acting on the
              latest State (no delay compensation, no disturbance observer)
   firmware   no HOLD at all: hover commands (PCMD flag 0), the drone's own
              optical-flow hover, which drifts (flown without the camera
@@ -70,7 +70,7 @@ PRE_PUSH_HOLD_S = 10.0          # hold this long before the push
 OCCLUSION_AT_S = 4.0            # occlusion profile: covered from hold + 4 s ...
 OCCLUSION_S = 2.0               # ... for 2 s
 TAKEOFF_TIMEOUT_S = 10.0
-INIT_STEP_M = 0.10              # the seed's initial translation, to the right
+INIT_STEP_M = 0.10              # the thesis's initial translation, to the right
 INIT_STEPS = 3                  # ... repeated while there is no map (a far scene needs more than 10 cm)
 INIT_ATTEMPTS = 3
 NAVDATA_STAGES = ("dronehold.ekf.stage:EkfStage", "dronehold.controller.stage:ControllerStage",
@@ -173,7 +173,7 @@ def _run_until(rt, t: float, cond=None, step_s: float = 0.1) -> bool:
 def _goto(rt, watch: _Watch, x: float, y: float, z: float, yaw_deg: float, tolerance_m: float = 0.02,
           timeout_s: float = 5.0) -> bool:
     """GOTO and wait until the estimate is within tolerance_m (tighter than the
-    controller's goto_tolerance_m: the seed's 10 cm step needs to be a real 10 cm)."""
+    controller's goto_tolerance_m: the thesis's 10 cm step needs to be a real 10 cm)."""
     rt.request("goto", x=x, y=y, z=z, yaw_deg=yaw_deg)
 
     def there() -> bool:
@@ -216,7 +216,7 @@ def fly(settings: config.Settings, scene_file: Path, profile: Profile, variant: 
     if not _run_until(rt, rt.now + TAKEOFF_TIMEOUT_S, lambda: ctl.flying):
         raise DroneholdError(f"bench hold ({variant}): the drone did not take off within {TAKEOFF_TIMEOUT_S} s")
     _run_until(rt, rt.now + 2.0)
-    # the seed's map initialisation: keyframe, ~10 cm sideways, keyframe. The tracker
+    # the thesis's map initialisation: keyframe, ~10 cm sideways, keyframe. The tracker
     # holds a requested second keyframe until the view has parallax enough for the
     # mapper; while there is no map, another 10 cm step (a far scene needs more, and
     # before the map the estimate drifts with the wind). Retried from where the drone
@@ -550,57 +550,34 @@ def format_seed_table(summary: dict) -> str:
 
 
 def plot(traces: list[Trace], path: Path, push_dir_deg: float) -> None:
-    """Top-down path (left) and deviation over time (right), one colour per variant."""
-    import cv2
+    """Top-down path (left) and deviation over time (right), one colour per variant,
+    drawn by the flight report's panels (dronehold.recorder.plot)."""
     import numpy as np
 
-    colours = {"dronehold": (40, 160, 40), "seed": (200, 120, 0), "firmware": (40, 40, 220)}
-    W, H = 1200, 560
-    img = np.full((H, W, 3), 255, np.uint8)
-    # left: top-down, metres around the hold point, +-0.5 m
-    cx, cy, scale = 280, 290, 450.0 / 1.0
-    for r in (0.05, 0.1, 0.2, 0.4):
-        cv2.circle(img, (cx, cy), int(r * scale), (220, 220, 220), 1)
-    cv2.putText(img, "top-down (0.05/0.1/0.2/0.4 m rings), x right, y up", (20, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    from dronehold.recorder.plot import Line, deviation_panel, figure, save, top_down_panel
+
+    colours = {"dronehold": "tab:green", "seed": "tab:orange", "firmware": "tab:red"}
+    fig, axes = figure((13.0, 5.6), 1, 2)
+    paths, deviations = [], []
     for tr in traces:
-        rx, ry = tr.ref_xy
-        pts = np.array([[cx + (x - rx) * scale, cy - (y - ry) * scale] for x, y in tr.xy], np.int32)
-        if len(pts) > 1:
-            cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, colours.get(tr.variant, (0, 0, 0)), 1, cv2.LINE_AA)
-    cv2.rectangle(img, (cx - 4, cy - 4), (cx + 4, cy + 4), (0, 150, 0), 2)
-    # right: deviation over time
-    x0, y0, w, h = 600, 60, 560, 440
-    cv2.rectangle(img, (x0, y0), (x0 + w, y0 + h), (0, 0, 0), 1)
-    dmax = max([0.1] + [max(math.hypot(x - tr.ref_xy[0], y - tr.ref_xy[1]) for x, y in tr.xy) for tr in traces if tr.xy])
-    # time axis relative to each flight's push, so the variants line up
-    t_min = min(tr.t[0] - tr.t_push for tr in traces if tr.t)
-    t_max = max(tr.t[-1] - tr.t_push for tr in traces if tr.t)
-    span = max(1e-6, t_max - t_min)
-    cv2.putText(img, f"deviation from hold point (m, top = {dmax:.2f}) vs time, push at the red line", (x0, 40),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
-    for tr in traces:
-        pts = np.array([[x0 + (ti - tr.t_push - t_min) / span * w,
-                         y0 + h - math.hypot(x - tr.ref_xy[0], y - tr.ref_xy[1]) / dmax * h]
-                        for ti, (x, y) in zip(tr.t, tr.xy)], np.int32)
-        if len(pts) > 1:
-            cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, colours.get(tr.variant, (0, 0, 0)), 1, cv2.LINE_AA)
-    xp = int(x0 + (0.0 - t_min) / span * w)
-    cv2.line(img, (xp, y0), (xp, y0 + h), (0, 0, 255), 1)
-    x20 = int(x0 + (20.0 - t_min) / span * w)
-    cv2.line(img, (x20, y0), (x20, y0 + h), (150, 150, 150), 1)
-    cv2.putText(img, "+20 s", (x20 - 20, y0 - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (100, 100, 100), 1)
-    y_band = int(y0 + h - RETURN_BAND_M / dmax * h)
-    cv2.line(img, (x0, y_band), (x0 + w, y_band), (180, 180, 180), 1)
-    for i, tr in enumerate(traces):
-        cv2.putText(img, tr.variant, (x0 + 10 + 130 * i, y0 + h + 30), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
-                    colours.get(tr.variant, (0, 0, 0)), 2)
-    if not cv2.imwrite(str(path), img):
-        raise DroneholdError(f"bench hold: cannot write {path}")
+        if not tr.xy:
+            continue
+        xy = np.asarray(tr.xy, float) - np.asarray(tr.ref_xy, float)
+        style = {"color": colours.get(tr.variant, "black"), "lw": 1.0}
+        paths.append(Line(tr.variant, xy[:, 0], xy[:, 1], style))
+        # time relative to each flight's push, so the variants line up
+        deviations.append(Line(tr.variant, np.asarray(tr.t) - tr.t_push, np.hypot(xy[:, 0], xy[:, 1]), style))
+    top_down_panel(axes[0, 0], paths, [(0.0, 0.0, "hold point")],
+                   title=f"top-down around the hold point, true path (push toward {push_dir_deg:.0f} deg)")
+    holds = [(tr.t_hold - tr.t_push, tr.t[-1] - tr.t_push) for tr in traces if tr.t][:1]
+    deviation_panel(axes[0, 1], deviations, holds, title="true deviation from the hold point (HOLD shaded)",
+                    vlines=[(0.0, "push"), (20.0, "+20 s")], band_m=RETURN_BAND_M)
+    save(fig, path)
 
 
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="dronehold bench hold", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--scene", default=str(config.SCENES_DIR / "room.toml"), help="scene file (default etc/scenes/room.toml)")
+    ap.add_argument("--scene", default="room", help="scene file, or a shipped scene's name: room (default), facade, corridor")
     ap.add_argument("--profile", default="calm", choices=tuple(PROFILES), help="disturbance profile")
     ap.add_argument("--push", type=float, default=0.2, metavar="M", help="push distance, m (default 0.2)")
     ap.add_argument("--push-direction", type=float, default=90.0, metavar="DEG", help="world heading of the push (90 = +x, right)")
@@ -608,7 +585,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--seeds", default=None, metavar="LIST",
                     help="fly every seed ('1-5' or '1,3,7') and report the median and worst of each figure")
-    ap.add_argument("--config", default=None, help="settings file (default etc/dronehold.toml)")
+    ap.add_argument("--config", default=None, help="settings file (default: the shipped configuration)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset of " + ",".join(VARIANTS))
     ap.add_argument("--all", action="store_true", help="every shipped scene x every profile")
     ap.add_argument("--json", action="store_true", help="print JSON instead of tables")
@@ -621,7 +598,7 @@ def main(argv: list[str]) -> int:
     if args.all:
         runs = [(p, prof) for p in sorted(config.SCENES_DIR.glob("*.toml")) for prof in PROFILES]
     else:
-        runs = [(Path(args.scene), args.profile)]
+        runs = [(config.scene_path(args.scene), args.profile)]
     seeds = parse_seeds(args.seeds) if args.seeds is not None else None
     if seeds is not None and args.plot:
         raise DroneholdError("bench hold: --plot draws one flight: use it with --seed, not --seeds")

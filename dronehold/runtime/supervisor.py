@@ -8,8 +8,12 @@ Called by `dronehold daemon` (and `dronehold demo`, tests). It
   remote, needs only the two bus addresses; a restarted stage reconnects to
   the same place with no rewiring; the daemon sees all traffic in one spot.
   The price is one extra hop (≈ 0.1 ms here);
-- starts one process per stage with multiprocessing's "spawn" context (no
-  zmq context crosses a fork), watches their Heartbeats on the bus and their
+- starts one process per stage with multiprocessing's "forkserver" context:
+  the fork server is a fresh interpreter that only imports the stage modules
+  (STAGE_MODULES: numpy, OpenCV, SciPy, PyAV) and then forks a child per start,
+  so no zmq context crosses a fork and a restart does not pay those imports
+  again (seconds on a loaded 2-core computer; the restarted stage's gap is the
+  flight's), watches their Heartbeats on the bus and their
   exit codes, and restarts a crashed stage — or kills and restarts one that
   went silent for `stage_hung_s` — after `restart_backoff_s`, doubling per
   restart up to `restart_backoff_max_s` (reset after a stable minute);
@@ -18,17 +22,23 @@ Called by `dronehold daemon` (and `dronehold demo`, tests). It
 - on SIGTERM/SIGINT: if navdata says the drone is flying, publishes a land
   request (to the controller and the link) and waits up to `land_timeout_s`
   for ctrl_state "landed"; then stops every stage (SIGTERM, then SIGKILL);
+- starts a restarted stage with `StageSpec.restart` = its restart count, so it
+  resumes instead of starting empty (docs/restart.md), and gives the stages a
+  checkpoint folder (`[runtime] checkpoint_dir`, default runtime_dir/checkpoint)
+  that it empties at start: checkpoints serve restarts within one daemon run;
 - talks to systemd (READY=1 once every stage has sent a heartbeat,
   WATCHDOG=1 at half WatchdogSec, STATUS=one line).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import fcntl
 import logging
 import multiprocessing as mp
 import os
+import shutil
 import signal
 import socket
 import threading
@@ -40,7 +50,7 @@ import zmq
 
 from dronehold.config import Settings
 from dronehold.errors import ConfigError, DroneholdError, MessageError
-from dronehold.messages import Event, Heartbeat, Navdata, OperatorRequest
+from dronehold.messages import Heartbeat, Navdata, OperatorRequest, event
 from dronehold.transport import bus as busmod
 from dronehold.transport import endpoints as paths
 from dronehold.transport.curve import secure_server, stop_authenticator
@@ -50,6 +60,10 @@ from dronehold.runtime.process import StageSpec, run_stage
 
 log = logging.getLogger(__name__)
 
+# imported once by the fork server (see the module docstring); a module missing here only costs time
+STAGE_MODULES = ("dronehold.runtime.process", "dronehold.api.server", "dronehold.link.io", "dronehold.tracker.stage",
+                 "dronehold.mapper.stage", "dronehold.ekf.stage", "dronehold.controller.stage", "dronehold.api.stage",
+                 "dronehold.recorder.stage")
 STARTUP_GRACE_S = 30.0      # first heartbeat may take this long (imports: opencv, scipy, PyAV on 2 cores)
 STABLE_S = 60.0             # a stage up this long gets its backoff reset
 FLYING_MAJORS = (3, 4, 6, 7, 9)   # flying, hovering, taking off, go-to-fix, looping
@@ -144,12 +158,15 @@ def check_security(settings: Settings, eps: dict[str, str]) -> None:
 
 class Supervisor:
     def __init__(self, settings: Settings, specs: list[StageSpec], notifier: Notifier | None = None) -> None:
+        if not settings.runtime.checkpoint_dir:
+            settings = settings.replace(runtime={"checkpoint_dir": str(paths.runtime_dir(settings) / "checkpoint")})
         self.settings = settings
         self.endpoints = paths.endpoints(settings)
         check_security(settings, self.endpoints)
         self.children = {s.name: Child(s, settings.runtime.restart_backoff_s) for s in specs}
         self.notifier = notifier or Notifier()
-        self.mp = mp.get_context("spawn")
+        self.mp = mp.get_context("forkserver")
+        self.mp.set_forkserver_preload(list(STAGE_MODULES))
         self.ctx: zmq.Context | None = None
         self.proxy: _Proxy | None = None
         self.stop_requested = False
@@ -176,6 +193,8 @@ class Supervisor:
         os.ftruncate(fd, 0)
         os.write(fd, str(os.getpid()).encode())
         self._lock_fd = fd
+        # a previous run's checkpoints describe another flight: a first start is fresh
+        shutil.rmtree(self.settings.runtime.checkpoint_dir, ignore_errors=True)
 
     def start(self) -> None:
         self._lock()
@@ -205,8 +224,9 @@ class Supervisor:
         self.notifier.status(f"starting {len(self.children)} stages")
 
     def _spawn(self, child: Child) -> None:
+        spec = dataclasses.replace(child.spec, restart=child.restarts)
         child.process = self.mp.Process(target=run_stage, name=f"dronehold-{child.spec.name}",
-                                        args=(child.spec, self.settings, self.endpoints, os.getpid()), daemon=False)
+                                        args=(spec, self.settings, self.endpoints, os.getpid()), daemon=False)
         child.process.start()
         child.state = "starting"
         child.started_at = time.monotonic()
@@ -247,8 +267,8 @@ class Supervisor:
         """Event(kind="stage"): the controller hovers at once when a stage it
         needs goes down, without waiting for the heartbeat timeout."""
         self._hb_seq += 1
-        ev = Event(t=time.monotonic(), seq=self._hb_seq, source="supervisor", kind="stage", name=name, active=up,
-                   text=f"{name} {text}", severity="info" if up else "warning")
+        ev = event("supervisor", time.monotonic(), name, f"{name} {text}", kind="stage", active=up,
+                   severity="info" if up else "warning").replace(seq=self._hb_seq)
         try:
             self.pub.send(busmod.pack(ev), zmq.NOBLOCK)
         except zmq.ZMQError:

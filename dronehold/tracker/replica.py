@@ -24,7 +24,7 @@ import numpy as np
 
 from dronehold.errors import MessageError
 from dronehold.frames import WorldFromMap
-from dronehold.geometry import invert
+from dronehold.geometry import invert, pose_from16
 from dronehold.messages import MapUpdate
 from dronehold.vision.patch import patch_plane_steps
 from dronehold.vision.pyramid import Pyramid, build_pyramid
@@ -50,22 +50,10 @@ class KeyframeRecord:
         return self.T_map_from_cam[:3, 2]
 
 
-def _pose16(v, what: str) -> np.ndarray:
-    if not isinstance(v, (list, tuple)) or len(v) != 16:
-        raise MessageError(f"map_update: {what} needs 16 numbers (row-major 4x4)")
-    try:
-        T = np.asarray(v, float).reshape(4, 4)
-    except (TypeError, ValueError):
-        raise MessageError(f"map_update: {what} holds non-numbers") from None
-    if not np.all(np.isfinite(T)) or abs(np.linalg.det(T[:3, :3]) - 1.0) > 1e-2:
-        raise MessageError(f"map_update: {what} is not a rigid transform")
-    return T
-
-
 class MapReplica:
     """Keyframes and points of one map (map_id), as the tracker sees them."""
 
-    def __init__(self, camera, levels: int = 4, fast_thresholds=(10, 15, 15, 10), thumbnail_fn=None,
+    def __init__(self, camera, levels: int, fast_thresholds: tuple[int, ...], thumbnail_fn=None,
                  near_keyframes: int = 4) -> None:
         self.camera = camera
         self.levels = levels
@@ -92,7 +80,9 @@ class MapReplica:
         self.dX_dv = np.zeros((cap, 3))
         self.alive = np.zeros(cap, bool)
         self.slot_of: dict[int, int] = {}
-        self.generation = 0                 # bumps whenever point slots change meaning (tracker caches key on it)
+        # bumps whenever point slots change meaning (tracker caches key on it): a whole map
+        # sent again for the same map id is such a change too
+        self.generation = getattr(self, "generation", -1) + 1
         self._cand_key: tuple | None = None
         self._cand: np.ndarray = np.zeros(0, np.int64)
 
@@ -132,7 +122,7 @@ class MapReplica:
                 kid, w, h, img = int(rec["id"]), int(rec["width"]), int(rec["height"]), rec["image"]
             except (KeyError, TypeError, ValueError):
                 raise MessageError("map_update: a keyframe record needs id, T_map_from_cam, width, height, image") from None
-            T = _pose16(rec.get("T_map_from_cam"), f"keyframe {kid} T_map_from_cam")
+            T = pose_from16(rec.get("T_map_from_cam"), f"map_update: keyframe {kid} T_map_from_cam")
             if not isinstance(img, (bytes, bytearray)) or w <= 0 or h <= 0 or len(img) != w * h:
                 raise MessageError(f"map_update: keyframe {kid} image is not {w}x{h} gray bytes")
             new_kfs.append((kid, T, np.frombuffer(bytes(img), np.uint8).reshape(h, w)))
@@ -140,7 +130,7 @@ class MapReplica:
         for rec in update.keyframe_poses:
             if not isinstance(rec, dict) or "id" not in rec:
                 raise MessageError("map_update: keyframe_poses entries need id and T_map_from_cam")
-            poses.append((int(rec["id"]), _pose16(rec.get("T_map_from_cam"), f"keyframe {rec['id']} pose")))
+            poses.append((int(rec["id"]), pose_from16(rec.get("T_map_from_cam"), f"map_update: keyframe {rec['id']} pose")))
         xyz = np.asarray(update.point_xyz, float).reshape(-1, 3)
         uv = np.asarray(update.point_uv, float).reshape(-1, 2)
         lv = np.asarray(update.point_level, np.int64)

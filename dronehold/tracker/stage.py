@@ -11,7 +11,7 @@ Outputs: one `VisualPose` per frame, `Keyframe`s for the mapper, and info
 Initialisation (no map yet): "init_map" sends the current frame as
 `Keyframe(reason="init")` and starts following corners with KLT optical flow.
 The second init keyframe goes out on the next "init_map"/"keyframe" request
-(the seed's flow: move ~10 cm right, press again) or, with [mapper] auto_init,
+(the flow of the reference thesis, Škoda 2014: move ~10 cm right, press again) or, with [mapper] auto_init,
 when the tracked corners moved AUTO_INIT_PARALLAX_PX on median. Either way the second
 keyframe waits (a request up to INIT_ARMED_S, the pixel rule without limit) until the corners' triangulation angle
 (`twoview.views_parallax_deg`, every INIT_ANGLE_PERIOD_S) reaches INIT_REQUEST_MIN_DEG,
@@ -24,15 +24,21 @@ waits for the mapper's `MapUpdate(reset=True)`; the mapper's "init_failed"
 event (or INIT_TIMEOUT_S without a map) returns it to waiting.
 
 Keyframe insertion (map exists): "keyframe" sends `Keyframe(reason="user")`;
-with [mapper] auto_keyframes, a good-quality frame whose camera is farther than
-keyframe_distance_ratio x scene depth from every keyframe (sent ones included),
-at least keyframe_min_interval_s after the last, sends `Keyframe(reason="auto")`.
+with [mapper] auto_keyframes, a good-quality frame at least keyframe_min_interval_s
+after the last keyframe sends `Keyframe(reason="auto")` when its camera is farther than
+keyframe_distance_ratio x scene depth from every keyframe (sent ones included), or
+`Keyframe(reason="coverage")` when it sees fewer than KEYFRAME_COVERAGE_FRACTION of the
+map points the last keyframe's view saw (a turning camera leaves the map behind).
 The stage never waits for the mapper.
+
+Restart as resume (docs/restart.md): a restarted tracker gets the whole map
+from the mapper (`resume_from`; the map as one reset MapUpdate in the
+snapshot) and relocalises against it with the EKF's prior from the first frame;
+map updates are deltas, so without it the replica would stay empty.
 """
 
 from __future__ import annotations
 
-import bisect
 import math
 from collections import deque
 
@@ -43,10 +49,12 @@ from dronehold.camera import Camera, camera_from_settings_or_file
 from dronehold.config import Settings
 from dronehold.errors import DroneholdError, MessageError
 from dronehold.frames import camera_pose_of
-from dronehold.geometry import T_world_from_cam, invert, wrap_deg
+from dronehold.geometry import T_world_from_cam, invert, pose16, wrap_deg
 from dronehold.vision.twoview import TwoViewParams, views_parallax_deg
-from dronehold.messages import Event, Frame, Keyframe, MapUpdate, Message, OperatorRequest, State, VisualPose
-from dronehold.stage import Stage
+from dronehold.messages import (SCHEMA_VERSION, Event, Frame, Keyframe, MapUpdate, Message, OperatorRequest, State,
+                                VisualPose, event, from_dict)
+from dronehold.stage import Resumed, Stage
+from dronehold.state_history import StateHistory
 from dronehold.tracker.replica import MapReplica
 from dronehold.tracker.tracker import TrackResult, Tracker
 from dronehold.vision.pyramid import as_gray_image, build_pyramid
@@ -61,11 +69,11 @@ INIT_ANGLE_PERIOD_S = 0.25      # the angle costs a 5-point RANSAC and two-view 
 INIT_MIN_TRACKS = 30            # fewer KLT tracks than this: the init keyframe is no longer followed
 INIT_TIMEOUT_S = 10.0           # waiting longer than this for the mapper's first map: start over
 PENDING_KEYFRAME_S = 3.0        # a sent keyframe counts as "in the map" for the distance rule this long
+# a good frame that sees fewer map points than this fraction of what the last keyframe's view saw
+# sends a keyframe (reason "coverage"), however close it is to the keyframes
+KEYFRAME_COVERAGE_FRACTION = 0.7
+COVERAGE_MIN_INTERVAL_S = 0.1
 MAX_POINTS_2D = 400             # matched points sent per VisualPose (for the operator's overlay)
-
-
-def _pose16(T: np.ndarray) -> list[float]:
-    return [float(v) for v in np.asarray(T, float).reshape(16)]
 
 
 class TrackerStage(Stage):
@@ -73,6 +81,7 @@ class TrackerStage(Stage):
     inputs = (Frame, MapUpdate, State, OperatorRequest, Event)
     latest_only = (Frame,)
     tick_hz = 0.0
+    resume_from = ("mapper",)
 
     def __init__(self, settings: Settings, camera: Camera | None = None) -> None:
         super().__init__(settings)
@@ -80,8 +89,7 @@ class TrackerStage(Stage):
         ts = settings.tracker
         self.replica = MapReplica(self.camera, ts.levels, ts.fast_thresholds)
         self.tracker = Tracker(self.camera, self.replica, ts)
-        self.states: deque[State] = deque()
-        self.seq = 0
+        self.states = StateHistory(STATE_HISTORY_S)
         # initialisation: "idle" (no init running), "following" (first init keyframe sent,
         # KLT running), "waiting" (second sent, waiting for the map)
         self.init_phase = "idle"
@@ -100,25 +108,19 @@ class TrackerStage(Stage):
         self.user_keyframe_requested = False
         self.pending_keyframes: list[tuple[float, np.ndarray]] = []   # (sent t, camera centre)
         self.last_keyframe_t = -math.inf
+        self.keyframe_view_points: int | None = None   # map points in view when the last keyframe went (coverage rule)
         self.last_quality = "lost"
         self.counts = {"frames": 0, "good": 0, "bad": 0, "lost": 0, "keyframes_sent": 0, "init_keyframes": 0,
                        "ekf_priors": 0, "relocalised": 0, "map_updates": 0, "init_failures": 0}
         self._ms: deque[float] = deque(maxlen=100)
 
     # ------------------------------------------------------------------ helpers
-    def _next_seq(self) -> int:
-        self.seq += 1
-        return self.seq
-
-    def _event(self, t: float, name: str, text: str, kind: str = "info", severity: str = "info") -> Event:
-        return Event(t=t, seq=self._next_seq(), source=self.name, kind=kind, name=name, text=text, severity=severity)
-
     def _keyframe(self, frame: Frame, reason: str, res: TrackResult | None) -> Keyframe:
         T = res.T_map_from_cam if res is not None else None
         self.counts["keyframes_sent" if reason != "init" else "init_keyframes"] += 1
-        return Keyframe(t=frame.t, seq=self._next_seq(), frame_number=frame.frame_number, reason=reason,
+        return Keyframe(t=frame.t, frame_number=frame.frame_number, reason=reason,
                         width=frame.width, height=frame.height, image=frame.image,
-                        T_map_from_cam=_pose16(T) if T is not None else [],
+                        T_map_from_cam=pose16(T) if T is not None else [],
                         quality=res.quality if res is not None else "lost")
 
     # ------------------------------------------------------------------ handle
@@ -126,19 +128,18 @@ class TrackerStage(Stage):
         if isinstance(msg, Frame):
             return self._frame(msg)
         if isinstance(msg, State):
-            if self.states and msg.t < self.states[-1].t:
-                self.states.clear()            # time went back (EKF or replay restarted): keep the history ordered
-            self.states.append(msg)
-            while self.states and self.states[0].t < msg.t - STATE_HISTORY_S:
-                self.states.popleft()
+            self.states.add(msg)
             return []
         if isinstance(msg, MapUpdate):
+            same_map = msg.map_id == self.replica.map_id and bool(self.replica.keyframes)
             self.replica.apply(msg)       # MessageError on a malformed update (nothing changed)
             self.counts["map_updates"] += 1
             if msg.reset:
-                self.tracker.reset()
+                if not same_map:          # the same map sent whole (a restarted mapper): same frame, tracking goes on
+                    self.tracker.reset()
                 self.init_phase = "idle"
                 self.pending_keyframes.clear()
+                self.keyframe_view_points = None
             return []
         if isinstance(msg, OperatorRequest):
             return self._request(msg)
@@ -146,7 +147,7 @@ class TrackerStage(Stage):
             if msg.source == "mapper" and msg.kind == "error" and msg.name == "init_failed" and self.init_phase != "idle":
                 self.init_phase = "idle"
                 self.counts["init_failures"] += 1
-                return [self._event(msg.t, "init_restart", "map initialisation failed; waiting for init_map again")]
+                return [event(self.name, msg.t, "init_restart", "map initialisation failed; waiting for init_map again")]
             return []
         raise MessageError(f"tracker: unexpected message {type(msg).__name__}")
 
@@ -187,8 +188,8 @@ class TrackerStage(Stage):
             out += self._follow_init(frame, image)
         elif self.init_phase == "waiting" and frame.t - self.init_t > INIT_TIMEOUT_S:
             self.init_phase = "idle"
-            out.append(self._event(frame.t, "init_timeout", "no map from the mapper; waiting for init_map again",
-                                   severity="warning"))
+            out.append(event(self.name, frame.t, "init_timeout", "no map from the mapper; waiting for init_map again",
+                             severity="warning"))
 
         if self.replica.n_points == 0:
             pyr = build_pyramid(image, self.settings.tracker.levels, self.settings.tracker.fast_thresholds)
@@ -205,8 +206,8 @@ class TrackerStage(Stage):
             self.counts["relocalised"] += 1
         out.append(self._visual_pose(frame, res, res.corners_per_level))
         if res.quality != self.last_quality and (res.quality == "lost" or self.last_quality == "lost"):
-            out.append(self._event(frame.t, "tracking_lost" if res.quality == "lost" else "tracking_recovered",
-                                   f"visual tracking {res.quality} ({res.n_found}/{res.n_searched} points)"))
+            out.append(event(self.name, frame.t, "tracking_lost" if res.quality == "lost" else "tracking_recovered",
+                             f"visual tracking {res.quality} ({res.n_found}/{res.n_searched} points)"))
         self.last_quality = res.quality
         out += self._keyframe_rules(frame, res)
         return out
@@ -215,9 +216,9 @@ class TrackerStage(Stage):
         ok = res is not None and res.quality != "lost" and res.T_map_from_cam is not None
         pts = res.points_2d[:MAX_POINTS_2D] if res is not None else np.zeros((0, 2))
         return VisualPose(
-            t=frame.t, seq=self._next_seq(), frame_number=frame.frame_number, t_arrival=frame.t_arrival,
+            t=frame.t, frame_number=frame.frame_number, t_arrival=frame.t_arrival,
             quality=res.quality if res is not None else "lost",
-            T_map_from_cam=_pose16(res.T_map_from_cam) if ok else [],
+            T_map_from_cam=pose16(res.T_map_from_cam) if ok else [],
             covariance=[float(v) for v in res.covariance.reshape(36)] if ok else [],
             n_found=res.n_found if res is not None else 0, n_searched=res.n_searched if res is not None else 0,
             map_id=self.replica.map_id, map_points=self.replica.n_points, keyframes=len(self.replica.keyframes),
@@ -228,16 +229,10 @@ class TrackerStage(Stage):
     def _ekf_prior(self, t: float) -> np.ndarray | None:
         """The EKF's camera pose at time t in the map frame (T_cam_from_map), or None."""
         anchor = self.replica.world_from_map
-        if anchor is None or not self.states:
+        pair = self.states.around(t) if anchor is not None else None
+        if pair is None:
             return None
-        states = self.states               # time-ordered (appended as they come, old ones dropped)
-        after = bisect.bisect_left(states, t, key=lambda s: s.t)     # first state at or after t
-        if after == len(states):
-            a = b = states[-1]
-        elif after == 0:
-            a = b = states[0]
-        else:
-            a, b = states[after - 1], states[after]
+        a, b = pair
         if min(abs(a.t - t), abs(b.t - t)) > STATE_MATCH_S:
             return None
         if a is b:
@@ -262,11 +257,8 @@ class TrackerStage(Stage):
     def _ekf_camera_rotation(self, t: float) -> np.ndarray | None:
         """R_world_from_cam by the EKF's attitude nearest t (no map needed: attitude comes from
         the IMU), or None. The init gate's two-view prior, like the mapper's."""
-        if not self.states:
-            return None
-        i = bisect.bisect_left(self.states, t, key=lambda s: s.t)
-        near = min((self.states[j] for j in (i - 1, i) if 0 <= j < len(self.states)), key=lambda s: abs(s.t - t))
-        if abs(near.t - t) > STATE_MATCH_S:
+        near = self.states.nearest(t, STATE_MATCH_S)
+        if near is None:
             return None
         return camera_pose_of(near, self.settings.camera.offset_m)[:3, :3]
 
@@ -319,8 +311,8 @@ class TrackerStage(Stage):
         elif n_tracks < INIT_MIN_TRACKS and not self.init_second_requested:
             # the first view is gone (covered, turned away): the operator has to press init again
             self.init_phase = "idle"
-            out.append(self._event(frame.t, "init_lost", f"lost the first init keyframe's corners ({n_tracks} left); "
-                                   "press init again", severity="warning"))
+            out.append(event(self.name, frame.t, "init_lost", f"lost the first init keyframe's corners ({n_tracks} left); "
+                             "press init again", severity="warning"))
         return out
 
     # ------------------------------------------------------------------ keyframes
@@ -331,13 +323,22 @@ class TrackerStage(Stage):
         if self.user_keyframe_requested:
             self.user_keyframe_requested = False
             if res.quality == "lost" or res.T_map_from_cam is None:
-                return [self._event(frame.t, "keyframe_refused", "keyframe refused: tracking is lost", severity="warning")]
+                return [event(self.name, frame.t, "keyframe_refused", "keyframe refused: tracking is lost", severity="warning")]
             return [self._send_keyframe(frame, "user", res)]
-        if not ms.auto_keyframes or res.quality != "good" or res.T_map_from_cam is None:
-            return []
-        if frame.t - self.last_keyframe_t < ms.keyframe_min_interval_s:
+        if not ms.auto_keyframes or res.quality == "lost" or res.T_map_from_cam is None:
             return []
         if len(self.replica.keyframes) + len(self.pending_keyframes) >= ms.max_keyframes:
+            return []
+        if self.keyframe_view_points is None:
+            self.keyframe_view_points = res.n_in_view
+        since = frame.t - self.last_keyframe_t
+        if res.n_in_view < KEYFRAME_COVERAGE_FRACTION * self.keyframe_view_points and since >= COVERAGE_MIN_INTERVAL_S:
+            # the view is turning off the map: a keyframe while it still overlaps the last one
+            # is what lets the map follow (the distance rule never fires for a camera that
+            # mostly rotates, and a fast turn leaves the map within keyframe_min_interval_s);
+            # a "bad" frame too: on real footage a turn rarely has "good" ones
+            return [self._send_keyframe(frame, "coverage", res)]
+        if res.quality != "good" or since < ms.keyframe_min_interval_s:
             return []
         centre = res.T_map_from_cam[:3, 3]
         centres = [kf.centre for kf in self.replica.keyframes.values()] + [c for _, c in self.pending_keyframes]
@@ -348,8 +349,22 @@ class TrackerStage(Stage):
 
     def _send_keyframe(self, frame: Frame, reason: str, res: TrackResult) -> Keyframe:
         self.last_keyframe_t = frame.t
+        self.keyframe_view_points = res.n_in_view
         self.pending_keyframes.append((frame.t, res.T_map_from_cam[:3, 3].copy()))
         return self._keyframe(frame, reason, res)
+
+    # ------------------------------------------------------------------ resume
+    def resume(self, snapshots: dict, now: float) -> Resumed:
+        whole = snapshots.get("mapper", {}).get("map")
+        if not whole:
+            return Resumed("the mapper gave no map: the replica starts empty", fresh=True)
+        update = from_dict({**whole, "type": MapUpdate.TYPE, "v": SCHEMA_VERSION})     # MessageError: a bad snapshot
+        if not isinstance(update, MapUpdate) or not update.reset:
+            raise MessageError("the mapper's snapshot is not a whole map")
+        self.replica.apply(update)
+        r = self.replica
+        return Resumed(f"map {r.map_id} from the mapper ({len(r.keyframes)} keyframes, {r.n_points} points, "
+                       f"version {r.version}); relocalising against it")
 
     # ------------------------------------------------------------------ info
     def info(self) -> dict:
