@@ -20,7 +20,7 @@ DELAY = 0.1
 
 
 def _fly(obs: DisturbanceObserver, force, seconds: float, command=lambda t, obs: (0.0, 0.0), kind="move",
-         yaw_deg: float = 0.0, dt: float = 0.005, t0: float = 0.0):
+         yaw_deg: float = 0.0, dt: float = 0.005, t0: float = 0.0, vision: str = "good"):
     """An airframe that flies the flight model (c1, c2, c3, the command delay) plus a world
     force (constant, or force(t)); kind may be kind(t); returns its velocity at the end."""
     v, tilt, t, queue = [0.0, 0.0], [0.0, 0.0], t0, []
@@ -43,7 +43,7 @@ def _fly(obs: DisturbanceObserver, force, seconds: float, command=lambda t, obs:
         for i in (0, 1):
             v[i] += dt * (c1 * (c2 * F[i] - v[i]) + f[i])
         obs.update(State(t=t, vx=v[0], vy=v[1], yaw_deg=yaw_deg, roll_deg=math.degrees(phi),
-                         pitch_deg=math.degrees(theta), flying=True))
+                         pitch_deg=math.degrees(theta), flying=True, vision=vision))
     return v
 
 
@@ -110,3 +110,14 @@ def test_pid_does_not_wind_up_while_saturated():
     for _ in range(100):
         terms = pid.update(0.1, 0.0, 0.01, feedforward=0.45)  # the feed-forward fills the range
     assert terms.output == 0.5 and terms.i < 0.06
+
+
+def test_observer_holds_while_the_velocity_is_the_flows_alone():
+    # vision lost: the EKF's velocity is the optical flow's, which over a plain floor reads ~0
+    # (no lock); learning from it would invent a force against every command
+    obs = DisturbanceObserver(C, TILT, DELAY, 2.0)
+    _fly(obs, (0.2, 0.0), 6.0)
+    learned = list(obs.d)
+    assert learned[0] == pytest.approx(0.2, abs=0.03)
+    _fly(obs, (-0.6, 0.3), 2.0, t0=6.0, vision="lost")
+    assert obs.d == learned

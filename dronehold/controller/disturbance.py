@@ -19,8 +19,10 @@ attitude-sensor bias — lands in the estimate, and the feed-forward of the esti
 cancels exactly what it measured (the model gain cancels between the two). The
 command acts `[delays] control_s` after it was made and the attitude follows it with
 the model's c3 lag. While the firmware flies its own hover (PCMD flag 0, failsafes,
-take-off) its tilt is unknown: the observer holds its estimate and re-starts from
-the measured attitude when our commands act again.
+take-off) its tilt is unknown, and while vision is lost the EKF's velocity is
+the optical flow's alone (over a plain floor a flow without lock reads ~0): in both
+cases the observer holds its estimate and re-starts from the measured attitude when
+our commands act again on a velocity it can trust.
 
 Why not a state in the EKF: the design card's 10-state EKF is shared by the
 delay compensator, the snapshots and the recorder; the estimate needs only the
@@ -93,8 +95,10 @@ class DisturbanceObserver:
             return
         self._t = t
         acting = self._acting(t)
-        if dt is None or dt > MAX_GAP_S or acting is None or not acting[0]:
-            # no usable model input: follow the EKF and hold the estimate
+        if dt is None or dt > MAX_GAP_S or acting is None or not acting[0] or state.vision == "lost":
+            # no usable model input, or a velocity the EKF has from the optical flow alone (a
+            # flow that cannot lock reads ~0 and would teach a fake force against every
+            # command): follow the EKF and hold the estimate
             self._v_hat = list(v)
             self._tilt = [math.radians(state.roll_deg), math.radians(state.pitch_deg)]
             self.tracking = False
