@@ -60,6 +60,7 @@ from pathlib import Path
 from typing import Any
 
 from dronehold import config
+from dronehold.progress import Progress
 from dronehold.errors import DroneholdError
 from dronehold.messages import Command, PredictedState, State, VisualPose
 
@@ -603,13 +604,18 @@ def main(argv: list[str]) -> int:
     if seeds is not None and args.plot:
         raise DroneholdError("bench hold: --plot draws one flight: use it with --seed, not --seeds")
     results = []
+    flights = len(runs) * len(seeds or [args.seed])
+    bar = Progress("bench hold")
+    done = 0
     for scene_file, prof in runs:
         per_seed = []
         for seed in seeds or [args.seed]:
+            bar.update(done / flights, f"{scene_file.stem} {prof} seed {seed} ({done + 1}/{flights})")
             wall0 = time.perf_counter()
             result, traces = run_experiment(settings, scene_file, prof, push_m=args.push, push_dir_deg=args.push_direction,
                                             duration_s=args.duration, seed=seed, variants=variants)
             result["wall_s"] = time.perf_counter() - wall0
+            done += 1
             per_seed.append(result)
             if args.plot and not args.all:
                 plot(traces, Path(args.plot), args.push_direction)
@@ -626,6 +632,8 @@ def main(argv: list[str]) -> int:
             print(format_seed_table(summary))
             print()
             sys.stdout.flush()
+    bar.update(1.0, f"{flights} flights")
+    bar.close()
     if args.json:
         print(json.dumps(results if args.all else results[0], indent=2))
     return 0
