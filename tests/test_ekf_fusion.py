@@ -22,6 +22,18 @@ def _errors(run):
     return t, np.linalg.norm(p - run.flight.truth.position_at(t), axis=1)
 
 
+def _errors_at_own_scale(run):
+    """Position errors against where the truth lies at the scale the filter applied: a
+    visual position is anchor + scale * map position, so a scale off by k puts it
+    k * (distance from the map's origin) off the truth, which is the scale estimator's
+    error and not the fusion's."""
+    t = np.array([s.t for s in run.states])
+    p = np.array([[s.x, s.y, s.z] for s in run.states])
+    k = np.array([s.scale for s in run.states]) / run.flight.scenario.true_scale - 1.0
+    truth = run.flight.truth.position_at(t)
+    return t, np.linalg.norm(p - (truth + k[:, None] * (truth - run.flight.anchor.t)), axis=1)
+
+
 @pytest.fixture(scope="module")
 def clean():
     return sc.run_stage(sc.generate(sc.Scenario(duration_s=11, seed=2)))
@@ -54,13 +66,15 @@ def test_one_state_and_prediction_per_navdata(clean):
 
 def test_vision_blackout_coasts_and_recovers():
     # the pilot lets go (hover) and a steady wind pushes the drone during a 2 s blackout;
-    # "back" is measured against the same flight without the blackout, whose own error
-    # after a 2-3 m drift is mostly metric-scale error far from the map's anchor
+    # "back" is measured against the same flight without the blackout. 4 m from the map's
+    # origin each flight's error is mostly its scale estimate's (0.5 % = 2 cm), and the
+    # twins' estimates differ (the blackout flight misses 2 s of height nodes and a
+    # horizontal pair), so both are measured at their own applied scale
     common = dict(duration_s=12, seed=3, navdata_hz=100, hover_windows=[(7.5, 10.0)], wind_mean_m_s2=(0.4, -0.3))
     run = sc.run_stage(sc.generate(sc.Scenario(blackouts=[(8.0, 10.0)], **common)))
     twin = sc.run_stage(sc.generate(sc.Scenario(**common)))
-    t, err = _errors(run)
-    t_twin, err_twin = _errors(twin)
+    t, err = _errors_at_own_scale(run)
+    t_twin, err_twin = _errors_at_own_scale(twin)
     excess = err - np.interp(t, t_twin, err_twin)
     drift = float(np.linalg.norm(run.flight.truth.position_at(10.0) - run.flight.truth.position_at(8.0)))
     before = float(np.sqrt(np.mean(err[(t > 5) & (t < 8)] ** 2)))
@@ -71,7 +85,10 @@ def test_vision_blackout_coasts_and_recovers():
           f"(navdata-only {nav_only:.3f} m RMSE); within 2 cm of the no-blackout flight {back} s after vision returns")
     assert drift > 1.0
     assert {x.vision for x in run.states if 8.7 < x.t < 10.0} == {"lost"}
+    # no scale update without vision: the scale in use stays what it was when vision went
+    assert len({x.scale for x in run.states if 8.3 < x.t < 10.0}) == 1
     assert at_end < 0.25
+    print(f"excess after 11 s {excess[t >= 11.0].max():.3f} m")
     assert back is not None and back < 1.0
     assert excess[t >= 11.0].max() < 0.03
     jumps = np.abs(np.diff(np.array([[x.x, x.y, x.z] for x in run.states]), axis=0)).max()

@@ -153,6 +153,23 @@ def test_small_vertical_bobbing_alone_fixes_the_scale():
     assert abs(e.scale - true) < 3 * e.sigma
 
 
+def test_vertical_channel_is_unbiased_when_vision_is_much_noisier_than_the_sonar():
+    """30 Hz visual heights with 3 cm noise, sonar heights with 5 mm, a 4 cm bob: the
+    Deming ratio is measured from the nodes' own scatter, so the slope is not
+    attenuated (with the configured 1 : 1 ratio it came out 4.6 % low)."""
+    true, found = 0.7, []
+    for seed in range(40):
+        rng = np.random.default_rng(100 + seed)
+        est = estimator(prior_sigma=10.0)                 # the data alone, no pull to 1.0
+        for i in range(900):                              # 30 s
+            t = i / 30.0
+            mu = 0.04 * np.sin(2 * np.pi * t / 4.0) / true
+            est.add(t, np.array([0.0, 0.0, mu + 0.03 * rng.normal()]),
+                    np.array([0.0, 0.0, 1.0 + true * mu + 0.005 * rng.normal()]))
+        found.append(est.estimate.scale)
+    assert np.mean(found) == pytest.approx(true, rel=0.02)
+
+
 def test_horizontal_pairs_never_claim_better_than_the_flow_scale_error():
     est = estimator(flow_scale_sigma=0.05, prior_sigma=10.0)
     rng = np.random.default_rng(10)

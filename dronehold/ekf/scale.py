@@ -97,9 +97,13 @@ def confidence_of(scale: float, sigma: float) -> float:
 
 
 def vertical_fit(v: np.ndarray, m: np.ndarray, sigma_v: float, sigma_m: float,
-                 node_period_s: float, correlation_s: float) -> tuple[float, float, int] | None:
+                 node_period_s: float, correlation_s: float,
+                 floor: tuple[float, float] | None = None) -> tuple[float, float, int] | None:
     """(lambda, sigma, outliers) of sonar heights m against visual heights v (Deming
-    line with offset), or None without information."""
+    line with offset, noise ratio sigma_v : sigma_m), or None without information.
+    The residual noise is never taken below that of the node noises `floor`
+    (visual, sonar; default sigma_v, sigma_m)."""
+    floor_v, floor_m = floor or (sigma_v, sigma_m)
     keep = np.ones(len(v), bool)
     for _ in range(2):                       # fit, drop > 4 s residuals, fit again
         if int(keep.sum()) < MIN_VERTICAL_NODES:
@@ -113,7 +117,7 @@ def vertical_fit(v: np.ndarray, m: np.ndarray, sigma_v: float, sigma_m: float,
         n = int(keep.sum())
         res_all = (m - m[keep].mean()) - lam * (v - v[keep].mean())
         s2 = float(np.sum(res_all[keep] ** 2)) / (n - 2)
-        s = math.sqrt(max(s2, sigma_m ** 2 + (lam * sigma_v) ** 2))
+        s = math.sqrt(max(s2, floor_m ** 2 + (lam * floor_v) ** 2))
         new_keep = np.abs(res_all) <= 4.0 * s
         if np.array_equal(new_keep, keep):
             break
@@ -124,6 +128,18 @@ def vertical_fit(v: np.ndarray, m: np.ndarray, sigma_v: float, sigma_m: float,
     n_eff = max(1.0, n * min(1.0, node_period_s / correlation_s))
     var = s * s / sxx * (n / n_eff)
     return lam, math.sqrt(var), int(len(v) - keep.sum())
+
+
+def node_noise_var(t: np.ndarray, z: np.ndarray) -> float:
+    """Variance of the mean of one node's samples z (taken at times t) from their
+    scatter about a straight line in time: the motion within a node (0.2 s) is close
+    to linear, what remains is the sensor's noise."""
+    n = len(z)
+    if n < 3:
+        return 0.0
+    A = np.stack([t - t.mean(), np.ones(n)], axis=1)
+    res = z - A @ np.linalg.lstsq(A, z, rcond=None)[0]
+    return float(res @ res) / (n - 2) / n
 
 
 class ScaleEstimator:
@@ -146,7 +162,7 @@ class ScaleEstimator:
         self._group: list[tuple[float, np.ndarray, np.ndarray]] = []
         self._last_t = -math.inf
         self._pairs: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=max_pairs)
-        self._nodes: deque[tuple[float, float, float]] = deque()   # t, visual z, sonar z
+        self._nodes: deque[tuple[float, float, float, float, float]] = deque()   # t, visual z, sonar z, their noise variances
         self._start: tuple[float, np.ndarray, np.ndarray] | None = None   # t, visual, metric at pair start
         self._horizontal: tuple[float, float, int, int] | None = None      # lambda, sigma, used, rejected
         self._vertical: tuple[float, float, int] | None = None             # lambda, sigma, outliers
@@ -204,10 +220,11 @@ class ScaleEstimator:
         self._group.append((t, v, m))
         if len(self._group) < self.average:
             return False
-        tn = float(np.mean([g[0] for g in self._group]))
-        vn, mn = np.mean([g[1] for g in self._group], axis=0), np.mean([g[2] for g in self._group], axis=0)
+        tg = np.array([g[0] for g in self._group])
+        vg, mg = np.array([g[1] for g in self._group]), np.array([g[2] for g in self._group])
         self._group = []
-        self._add_node(tn, float(vn[2]), float(mn[2]))
+        tn, vn, mn = float(tg.mean()), vg.mean(axis=0), mg.mean(axis=0)
+        self._add_node(tn, float(vn[2]), float(mn[2]), node_noise_var(tg, vg[:, 2]), node_noise_var(tg, mg[:, 2]))
         if horizontal:
             self._add_horizontal(tn, vn, mn)
         else:
@@ -215,8 +232,8 @@ class ScaleEstimator:
         return self._combine()
 
     # ------------------------------------------------------------------ vertical
-    def _add_node(self, t: float, v_z: float, m_z: float) -> None:
-        self._nodes.append((t, v_z, m_z))
+    def _add_node(self, t: float, v_z: float, m_z: float, var_v: float, var_m: float) -> None:
+        self._nodes.append((t, v_z, m_z, var_v, var_m))
         while self._nodes and t - self._nodes[0][0] > self.vertical_window_s:
             self._nodes.popleft()
         if len(self._nodes) < MIN_VERTICAL_NODES:
@@ -224,8 +241,13 @@ class ScaleEstimator:
             return
         arr = np.array(self._nodes)
         period = (arr[-1, 0] - arr[0, 0]) / max(1, len(arr) - 1)
-        self._vertical = vertical_fit(arr[:, 1], arr[:, 2], self.sigma_visual_z, self.sigma_sonar_m,
-                                      period, self.correlation_s)
+        # Deming's noise ratio as this flight's heights show it: the vision's height is several
+        # times noisier than the sonar's, and a wrong ratio biases the slope (by up to the
+        # attenuation of an ordinary fit: 4.6 % low for a 3 cm visual noise on a 4 cm bob)
+        sigma_v = math.sqrt(float(np.mean(arr[:, 3]))) or self.sigma_visual_z
+        sigma_m = math.sqrt(float(np.mean(arr[:, 4]))) or self.sigma_sonar_m
+        self._vertical = vertical_fit(arr[:, 1], arr[:, 2], max(sigma_v, 1e-4), max(sigma_m, 1e-4), period,
+                                      self.correlation_s, floor=(self.sigma_visual_z, self.sigma_sonar_m))
 
     # ---------------------------------------------------------------- horizontal
     def _add_horizontal(self, t: float, v: np.ndarray, m: np.ndarray) -> None:
