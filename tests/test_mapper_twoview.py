@@ -118,3 +118,38 @@ def test_blank_images_have_too_few_corners():
     with pytest.raises(InitError) as exc:
         initialise_two_view(CAM, img, img, 0.1)
     assert exc.value.reason == "few_corners"
+
+
+def _axis_scales(res, uv1, X1):
+    """Per-axis least-squares slope of the initial map's points against the true ones
+    (camera 1 frame: x lateral, y vertical, z depth), about their centroids."""
+    index = {tuple(np.round(p, 6)): i for i, p in enumerate(uv1)}
+    true = X1[[index[tuple(np.round(p, 6))] for p in res.uv1]]
+    a, r = true - true.mean(axis=0), res.points_xyz - res.points_xyz.mean(axis=0)
+    return np.sum(a * r, axis=0) / np.sum(a * a, axis=0)
+
+
+def test_initial_map_shape_at_the_shipped_parallax():
+    """What a small-parallax init does to the map's shape (docs/scale.md): a 10 cm
+    sideways move over 2.5-6 m (median 1.2 deg, what the tracker's auto-init accepts)
+    leaves the depth axis free to stretch against the lateral ones (bas-relief
+    ambiguity), but the two image-plane axes (lateral, vertical) keep their ratio:
+    the init cannot make the vertical scale 10-20 % off the horizontal one."""
+    rng = np.random.default_rng(21)
+    ratios = []
+    for seed in range(20):
+        T21 = np.eye(4)
+        T21[:3, :3] = so3_exp(np.radians(rng.normal(0.0, 0.5, 3)))
+        T21[:3, 3] = -T21[:3, :3] @ np.array([0.1, 0.0, 0.0])
+        uv1, uv2, X1 = _synthetic_matches(T21, seed=100 + seed)
+        prior = so3_exp(np.radians(rng.normal(0.0, 0.2, 3))) @ T21[:3, :3]     # the EKF's attitude, 0.2 deg
+        res = initialise_two_view(CAM, None, None, 0.1, matches=(uv1, uv2), R21_prior=prior)
+        s = _axis_scales(res, uv1, X1)
+        ratios.append((s[1] / s[0], s[2] / s[0], res.median_parallax_deg))
+    vertical, depth, parallax = (np.array(c) for c in zip(*ratios))
+    lo, hi = np.percentile(depth, [10, 90])
+    print(f"median parallax {np.median(parallax):.2f} deg; vertical/lateral 10-90 % "
+          f"{np.percentile(vertical, 10):.3f}-{np.percentile(vertical, 90):.3f}, depth/lateral {lo:.3f}-{hi:.3f}")
+    assert 1.0 < np.median(parallax) < 1.5
+    assert np.all(np.abs(vertical - 1.0) < 0.03)
+    assert 0.85 < lo < 1.0 < hi < 1.15          # depth does stretch, by several %
