@@ -44,10 +44,24 @@ def ardrone_data() -> Path:
 @pytest.fixture(scope="session")
 def recorded_flight(tmp_path_factory):
     """A simulated flight (take off, the map initialisation of the reference thesis, 3 s HOLD) recorded
-    in lockstep, once per session: the replay and the views tests share it (read only)."""
+    in lockstep, once per run: the replay and the views tests share it (read only). Under xdist the
+    workers share one copy (the first to get the lock records it)."""
+    import fcntl
+    import json
+
     from dronehold.bench.recorder import record_flight
-    path = tmp_path_factory.mktemp("flight") / "flight.mcap"
-    rec = record_flight(config.Settings(), path, hold_s=3.0)
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER") is not None:
+        root = root.parent                       # the run's folder, above each worker's own
+    folder = root / "recorded-flight"
+    folder.mkdir(exist_ok=True)
+    path, info = folder / "flight.mcap", folder / "flight.json"
+    with open(folder / "lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not info.exists():
+            rec = record_flight(config.Settings(), path, hold_s=3.0)
+            info.write_text(json.dumps(rec))
+        rec = json.loads(info.read_text())
     return path, rec
 
 
@@ -65,3 +79,33 @@ def room_renderer():
 
     return Renderer(Scene.load(REPO / "etc" / "scenes" / "room.toml"), Camera.from_settings(config.Settings().camera))
 
+
+
+# ------------------------------------------------------------------ two workers, one real-time lane
+# The README's command runs the suite on two pytest-xdist workers. Tests marked `realtime` fly the process
+# runtime against real sockets (fixed AR.Drone ports, a sim and a daemon that need most of a core to keep
+# their 30 fps): they all run in one group, one after another, at normal priority, while the other worker
+# runs the deterministic lockstep tests niced, so the real-time lane keeps the CPU it needs and its
+# figures stay those of a quiet machine. Without xdist nothing changes.
+
+_LOCKSTEP_NICE = 10
+
+
+@pytest.hookimpl(tryfirst=True)      # before xdist reads the group marks into the node ids
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.get_closest_marker("realtime") is not None:
+            item.add_marker(pytest.mark.xdist_group("realtime"))
+
+
+@pytest.fixture(autouse=True)
+def _cpu_priority(request):
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        yield
+        return
+    want = 0 if request.node.get_closest_marker("realtime") is not None else _LOCKSTEP_NICE
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, want)
+    except PermissionError:          # lowering the nice value again needs root: stay niced, still correct
+        pass
+    yield

@@ -22,6 +22,8 @@ from dronehold.messages import OperatorReply
 from dronehold.app.daemon import spec_for
 from dronehold.runtime.supervisor import Supervisor
 
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
+
 
 def free_port() -> int:
     with socket.socket() as s:

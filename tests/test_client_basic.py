@@ -14,6 +14,8 @@ from dronehold.client import AsyncClient, Client, format_status
 from dronehold.errors import ConfigError, DroneholdError
 from dronehold.messages import OperatorReply, OperatorRequest, Telemetry
 
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
+
 
 class TinyRouter:
     """Answers each request with its id echoed; 'slow' requests are answered

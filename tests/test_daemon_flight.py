@@ -29,7 +29,7 @@ from dronehold.client import Client
 from dronehold.messages import Event, Telemetry
 from dronehold.app.demo import FLYING, DemoStack, Truth, wait_for
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 
 @pytest.fixture(scope="module")

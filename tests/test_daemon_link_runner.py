@@ -18,6 +18,9 @@ from dronehold.app.daemon import spec_for
 from dronehold.runtime.process import LatencyMeter, LinkRunner
 from dronehold.runtime.supervisor import Supervisor
 from dronehold.stage import LinkStage
+import pytest
+
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
 
 
 class FakeIO:

@@ -12,6 +12,9 @@ from dronehold import config
 from dronehold.runtime.notify import Notifier
 from dronehold.app.daemon import spec_for
 from dronehold.runtime.supervisor import Supervisor
+import pytest
+
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
 
 
 def test_without_notify_socket_nothing_is_sent():

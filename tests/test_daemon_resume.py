@@ -23,7 +23,7 @@ import pytest
 from dronehold import config
 from dronehold.app.demo import DemoStack, fly_mission
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 TOOL = Path(__file__).resolve().parents[1] / "tools" / "long_hold.py"
 KILLED = ["tracker", "mapper", "ekf", "controller", "link"]

@@ -22,6 +22,8 @@ from dronehold.runtime.process import StageSpec
 from dronehold.runtime.supervisor import Supervisor
 from dronehold.stage import Stage
 
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
+
 
 class PingStage(Stage):
     """Answers operator requests with an Event; some actions crash, hang or refuse."""

@@ -13,6 +13,8 @@ import pytest
 
 from dronehold.messages import Telemetry
 
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
+
 TOOL = Path(__file__).resolve().parents[1] / "tools" / "long_hold.py"
 
 

@@ -22,6 +22,8 @@ from dronehold.messages import Command, Navdata, PredictedState, VisualPose
 from dronehold.runtime.lockstep import Lockstep
 from dronehold.sim.core import SimDrone
 
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
+
 HORIZON_S = 0.1
 
 

@@ -15,6 +15,8 @@ from dronehold.messages import Event, Frame, LinkBytes, Navdata, OperatorRequest
 from dronehold.protocol import at, navdata as nd, pave
 from fake_firmware import FakeFirmware
 
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
+
 S = nd.StateBits
 
 

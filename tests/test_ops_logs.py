@@ -1,6 +1,9 @@
 import os
 import subprocess
 import sys
+import pytest
+
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
 
 CHILD = "from dronehold import logs; import logging; logs.setup('ekf'); logging.getLogger('x').warning('gated %d', 3)"
 

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
+
 UNITS = Path(__file__).resolve().parent.parent / "systemd"
 
 

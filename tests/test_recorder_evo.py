@@ -13,6 +13,8 @@ from dronehold import config, messages as m
 from dronehold.recorder.logtool import export
 from dronehold.recorder.mcapfile import RecordingWriter
 
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
+
 
 def _evo_ape() -> str:
     exe = shutil.which("evo_ape")

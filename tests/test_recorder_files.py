@@ -12,6 +12,8 @@ from dronehold.recorder import logtool
 from dronehold.recorder.mcapfile import RecordingError, RecordingWriter, read_messages, read_metadata, rotate
 from dronehold.recorder.stage import RecorderStage
 
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
+
 
 def _state(t):
     return m.State(t=t, x=0.1 * t, y=0.0, z=1.0, yaw_deg=10.0)

@@ -93,6 +93,7 @@ def test_simulated_flight_recorded_and_replayed_twice_is_deterministic(recorded_
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_process_runtime_replay_at_real_time_gives_the_same_poses(recorded_flight, tmp_path):
     """The daemon (one process per stage) replays the recording at real time; its
     recorder captures the poses computed now, which match the lockstep replay's

@@ -18,6 +18,8 @@ from dronehold.sim.core import SimDrone
 from dronehold.sim.scene import Scene
 from dronehold.sim.server import SimServer
 
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
+
 FLY_JS = textwrap.dedent("""
     const arDrone = require('ar-drone');
     const [atPort, navPort] = process.argv.slice(2).map(Number);

@@ -28,6 +28,8 @@ from dronehold.sim.core import SimDrone
 from dronehold.sim.scene import Scene
 from dronehold.sim.server import SimServer
 
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
+
 REPO = Path(__file__).resolve().parents[1]
 SLOW_RENDER_S = 0.06
 

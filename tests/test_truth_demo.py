@@ -18,7 +18,7 @@ from dronehold.recorder.logtool import summarise
 from dronehold.recorder.mcapfile import read_messages
 from dronehold.app.demo import FLYING, DemoStack, wait_for
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 
 def _tum(path) -> list[list[float]]:

@@ -12,6 +12,8 @@ import zmq
 from dronehold import messages as m
 from dronehold.app.demo import Truth, truth_hold_figures
 
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
+
 
 def _tr(t: float, x: float, y: float, z: float = 1.0, seq: int = 0) -> m.Truth:
     return m.Truth(t=t, seq=seq, position_m=[x, y, z], velocity_m_s=[0.0, 0.0, 0.0], sim_t=t - 100.0)

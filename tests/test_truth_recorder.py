@@ -20,6 +20,8 @@ from dronehold.app.daemon import STAGES, stage_specs
 from dronehold.runtime.process import StageRunner
 from dronehold.stage import load_class
 
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
+
 
 def _proxy(ctx, xsub, xpub) -> None:
     ctl = ctx.socket(zmq.PAIR)

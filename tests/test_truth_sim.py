@@ -17,6 +17,8 @@ from dronehold.sim.core import SimDrone
 from dronehold.sim.scene import Scene
 from dronehold.sim.server import SimServer
 
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
+
 
 def _scene():
     s = Scene(light=0.6)

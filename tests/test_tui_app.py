@@ -17,6 +17,8 @@ from dronehold.tui.help import HelpScreen
 from dronehold.tui.start import StartChoice, StartScreen
 from dronehold.tui.trajectory import ARROWS, TrajectoryView
 
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
+
 S = config.Settings()
 
 

@@ -6,6 +6,9 @@ from __future__ import annotations
 import asyncio
 
 from dronehold.bench import tui as bench
+import pytest
+
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
 
 
 def test_bench_prints_frame_rate(capsys):

@@ -20,7 +20,7 @@ from dronehold.messages import OperatorReply, OperatorRequest
 from dronehold.tui.app import OperatorApp, screen_text
 from dronehold.tui.fake import sample_telemetry
 
-pytestmark = pytest.mark.filterwarnings("error::ResourceWarning")
+pytestmark = [pytest.mark.filterwarnings("error::ResourceWarning"), pytest.mark.realtime]
 
 
 class StandInDaemon:

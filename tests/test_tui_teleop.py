@@ -19,6 +19,8 @@ from dronehold.errors import DroneholdError
 from dronehold.messages import OperatorReply, Telemetry
 from dronehold.tui.teleop import ESCAPE_WAIT_S, TeleopSession, raw_terminal, run
 
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
+
 S = config.Settings()
 ZERO = {"roll": 0.0, "pitch": 0.0, "gaz": 0.0, "yaw": 0.0}
 

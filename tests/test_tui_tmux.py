@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
+
 SCRIPT = Path(__file__).resolve().parent.parent / "tools" / "tui_tmux_check.sh"
 
 
