@@ -173,3 +173,24 @@ def test_shutdown_stops_every_process(tmp_path):
     again = Supervisor(settings, [spec_for("api")])    # the lock was released
     again.start()
     again.shutdown()
+
+
+def test_stages_on_a_curve_tcp_bus_reach_the_supervisor(tmp_path):
+    """A tcp bus with CURVE (stages on two hosts): the supervisor's own bus sockets are
+    CURVE clients too, so it hears every stage's heartbeat (without the keys the proxy
+    dropped it, and the supervisor killed each stage 30 s after starting it)."""
+    from dronehold.transport.curve import generate
+    from net_helpers import consecutive_free_ports
+
+    keys = tmp_path / "keys"
+    generate(keys)
+    port = consecutive_free_ports("127.0.0.1", 3)
+    settings = config.Settings().replace(runtime={"runtime_dir": str(tmp_path / "run"), "heartbeat_s": 0.1,
+                                                  "bus_endpoint": f"tcp://127.0.0.1:{port}",
+                                                  "curve_keys_dir": str(keys)})
+    sup = Supervisor(settings, [StageSpec("pinger", "test_daemon_supervisor:PingStage")])
+    sup.start()
+    try:
+        assert sup.wait_running(20), sup.stage_table()
+    finally:
+        sup.shutdown()

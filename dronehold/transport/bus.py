@@ -51,6 +51,17 @@ def unpack(frame: bytes) -> Message:
     return msg
 
 
+def bus_socket(ctx: zmq.Context, kind: int, endpoint: str, curve_dir: str) -> zmq.Socket:
+    """A socket that connects to the bus: a CURVE client when the bus is tcp and
+    keys are configured (the proxy is then a CURVE server and drops anyone else)."""
+    sock = ctx.socket(kind)
+    sock.setsockopt(zmq.LINGER, 0)
+    if curve_dir and endpoint.startswith("tcp://"):
+        from dronehold.transport.curve import apply_client   # only tcp buses need keys
+        apply_client(sock, curve_dir)
+    return sock
+
+
 class BusSockets:
     """PUB + SUBs of one stage process. `inputs` are the message classes to
     receive; those in `latest_only` get their own CONFLATE SUB."""
@@ -90,12 +101,7 @@ class BusSockets:
         return sub
 
     def _socket(self, ctx: zmq.Context, kind: int) -> zmq.Socket:
-        sock = ctx.socket(kind)
-        sock.setsockopt(zmq.LINGER, 0)
-        if self._curve_dir:
-            from dronehold.transport.curve import apply_client   # only tcp buses need keys
-            apply_client(sock, self._curve_dir)
-        return sock
+        return bus_socket(ctx, kind, self._bus_pub, self._curve_dir)
 
     def publish(self, msg: Message) -> bool:
         """Send one message; False when it could not be queued (counts as a drop)."""
