@@ -8,15 +8,14 @@ vision_coast_s timer would."""
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from dronehold.config import Settings
 from dronehold.messages import Command, Event, PredictedState
+from lockstep_flight import calm_flight, run_until, take_off_and_map
 
-REPO = Path(__file__).resolve().parent.parent
 OCCLUDE_AFTER_HOLD_S = 0.2
 OCCLUSION_S = 2.0
 
@@ -39,47 +38,14 @@ class _Tap:
             self.events.append(msg)
 
 
-def _run_until(rt, t: float, cond=None) -> bool:
-    while rt.now < t - 1e-9:
-        rt.run_until(min(t, rt.now + 0.02))
-        if cond is not None and cond():
-            return True
-    return cond() if cond is not None else True
-
-
 @pytest.mark.slow
 def test_corridor_occlusion_right_after_hold_hovers_on_the_covariance():
-    from dronehold.runtime.lockstep import Lockstep
-    from dronehold.sim.core import SimDrone
-    from dronehold.sim.scene import Scene
-
     settings = Settings()
-    scene = Scene.load(REPO / "etc" / "scenes" / "corridor.toml")
-    scene.disturbances = []
-    drone = SimDrone(scene, settings, 1, video=True)
-    rt = Lockstep(settings, drone, None)
+    rt, drone = calm_flight(settings, "corridor")
     tap = _Tap()
     rt.subscribe(tap)
-    ctl = rt.stage("controller").core
     fusion = rt.stage("ekf").fusion
-
-    def tracking() -> bool:
-        return tap.predicted is not None and tap.predicted.vision == "good"
-
-    rt.run_until(0.5)
-    rt.request("takeoff")
-    assert _run_until(rt, rt.now + 10.0, lambda: ctl.flying)
-    _run_until(rt, rt.now + 2.0)
-    for attempt in range(3):                  # the init of the reference thesis (Škoda 2014): keyframe, ~10 cm sideways, keyframe
-        p = tap.predicted
-        rt.request("init_map")
-        rt.request("goto", x=p.x + (0.1 if attempt % 2 == 0 else -0.1), y=p.y, z=p.z, yaw_deg=p.yaw_deg)
-        if _run_until(rt, rt.now + 5.0, tracking):
-            break
-        rt.request("keyframe")
-        if _run_until(rt, rt.now + 4.0, tracking):
-            break
-    assert tracking(), "the map never started tracking"
+    take_off_and_map(rt, lambda: tap.predicted)
     assert not fusion.flow_verified and not fusion.flow_unlocked     # the check has had no say yet
     assert rt.request("hold", on=True).ok
     t_hold = rt.now
@@ -87,7 +53,7 @@ def test_corridor_occlusion_right_after_hold_hovers_on_the_covariance():
     drone.occlude(t_occ, t_occ + OCCLUSION_S)
     truth0 = rt.truth().position_m
     n_cmd = len(tap.commands)
-    _run_until(rt, t_occ + 1.5)
+    run_until(rt, t_occ + 1.5)
 
     on = [e for e in tap.events if e.kind == "failsafe" and e.name == "position_uncertain" and e.active]
     assert on, "no position_uncertain failsafe"

@@ -20,6 +20,7 @@ from dronehold.bench.synthetic_map import hover_pose
 from dronehold.messages import Command, Event, Heartbeat, Navdata, PredictedState, Snapshot, State
 from dronehold.protocol import navdata as nd
 
+from lockstep_flight import calm_flight, run_until, take_off_and_map
 from mapper_helpers import keyframe_message
 
 REPO = Path(__file__).resolve().parent.parent
@@ -41,50 +42,18 @@ class _Tap:
             self.events.append(msg)
 
 
-def _run_until(rt, t: float, cond=None) -> bool:
-    while rt.now < t - 1e-9:
-        rt.run_until(min(t, rt.now + 0.02))
-        if cond is not None and cond():
-            return True
-    return cond() if cond is not None else True
-
-
 @pytest.fixture(scope="module")
 def held_flight(tmp_path_factory):
     """A room flight with a map, in HOLD: (runtime, drone, tap, hold target, true position at HOLD)."""
-    from dronehold.runtime.lockstep import Lockstep
-    from dronehold.sim.core import SimDrone
-    from dronehold.sim.scene import Scene
-
     settings = Settings().replace(runtime={"checkpoint_dir": str(tmp_path_factory.mktemp("checkpoint"))})
-    scene = Scene.load(REPO / "etc" / "scenes" / "room.toml")
-    scene.disturbances = []
-    drone = SimDrone(scene, settings, 1, video=True)
-    rt = Lockstep(settings, drone, None)
+    rt, drone = calm_flight(settings, "room")
     tap = _Tap()
     rt.subscribe(tap)
     ctl = rt.stage("controller").core
-
-    def tracking() -> bool:
-        return tap.predicted is not None and tap.predicted.vision == "good"
-
-    rt.run_until(0.5)
-    rt.request("takeoff")
-    assert _run_until(rt, rt.now + 10.0, lambda: ctl.flying)
-    _run_until(rt, rt.now + 2.0)
-    for attempt in range(3):                  # the reference thesis's init: keyframe, ~10 cm sideways, keyframe
-        p = tap.predicted
-        rt.request("init_map")
-        rt.request("goto", x=p.x + (0.1 if attempt % 2 == 0 else -0.1), y=p.y, z=p.z, yaw_deg=p.yaw_deg)
-        if _run_until(rt, rt.now + 5.0, tracking):
-            break
-        rt.request("keyframe")
-        if _run_until(rt, rt.now + 4.0, tracking):
-            break
-    assert tracking(), "the map never started tracking"
-    _run_until(rt, rt.now + 2.0)
+    take_off_and_map(rt, lambda: tap.predicted)
+    run_until(rt, rt.now + 2.0)
     assert rt.request("hold", on=True).ok
-    _run_until(rt, rt.now + 3.0)             # settled on the hold point: the deviations below are the restarts'
+    run_until(rt, rt.now + 3.0)             # settled on the hold point: the deviations below are the restarts'
 
     target = list(ctl.mode.target().as_list())
     yield rt, drone, tap, target, list(rt.truth().position_m)
@@ -103,15 +72,15 @@ def test_every_pipeline_stage_resumes_mid_hold(held_flight):
         assert new is rt.stage(name)
         (said,) = [e for e in tap.events[n_events:] if e.kind == "resume"]
         assert said.name == "resumed", said.text
-        _run_until(rt, rt.now + 0.05)
+        run_until(rt, rt.now + 0.05)
         after = tap.predicted
         # the estimate goes on where it was: no jump, no new map, no re-anchoring
         # (50 ms of flight at the hold's few cm/s is well inside the bound)
         assert math.dist((before.x, before.y, before.z), (after.x, after.y, after.z)) <= ANCHOR_JUMP_M, name
-        assert _run_until(rt, rt.now + 1.0, lambda: tap.predicted.vision == "good"), f"{name}: vision not back"
+        assert run_until(rt, rt.now + 1.0, lambda: tap.predicted.vision == "good"), f"{name}: vision not back"
         t_end = rt.now + BETWEEN_S
         while rt.now < t_end:
-            _run_until(rt, rt.now + 0.1)
+            run_until(rt, rt.now + 0.1)
             worst = max(worst, math.dist(p0[:2], rt.truth().position_m[:2]))
         ctl = rt.stage("controller").core
         assert ctl.mode.name == "HOLD" and ctl.mode.target().as_list() == pytest.approx(target), name
