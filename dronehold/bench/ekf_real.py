@@ -16,10 +16,17 @@ are compared by their displacement from the first airborne packet, so the few
 centimetres any estimate collects on the ground do not count. Velocity error: the
 horizontal world velocity against the mocap's (central difference over 50 ms),
 over the airborne part, only where the rigid body was tracked.
+
+Each comparison is made twice: against the mocap rigid body's pivot as recorded, and
+against the drone's centre (its yaw axis). The pivot of this flight's marker set is
+not on the yaw axis: while the drone yaws at w it moves sideways at w * MOCAP_PIVOT_AHEAD_M,
+the centre does not (fitted in tools/real_flow_analysis.py on the first turn, checked on
+the second; docs/real-drone.md section 2). The EKF estimates the centre.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tempfile
 from dataclasses import dataclass
@@ -27,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dronehold.bench.realism import windowed_rate
 from dronehold.config import REPO_ROOT, Settings
 from dronehold.ekf.stage import EkfStage
 from dronehold.link.core import LinkCore
@@ -36,6 +44,8 @@ from dronehold.recorder.mcapfile import read_messages
 
 DEFAULT_FLIGHT = REPO_ROOT.parent / "shared" / "data" / "ardrone2_flight"
 DRIFT_AFTER_S = (5.0, 10.0, 15.0, 20.0)
+# the shipped flight's mocap pivot, ahead of the drone's yaw axis along its nose (m)
+MOCAP_PIVOT_AHEAD_M = 0.08
 
 
 @dataclass
@@ -66,6 +76,26 @@ def replay_navdata(path: str | Path, settings: Settings) -> tuple[list[Navdata],
                 navs.append(out)
                 states += [s for s in ekf.handle(out) if type(s) is State]
     return navs, states, truth
+
+
+def centre_truth(truth: list[Truth], pivot_ahead_m: float) -> list[Truth]:
+    """The truth moved from the mocap pivot to the drone's centre, pivot_ahead_m behind it
+    along the body's forward axis (sin yaw, cos yaw); its velocity loses the pivot's turn
+    about the centre, w * pivot_ahead_m along the body's right axis (cos yaw, -sin yaw)."""
+    if not truth or pivot_ahead_m == 0.0:
+        return list(truth)
+    t = np.array([g.t for g in truth])
+    yaw = np.unwrap(np.array([g.yaw for g in truth]))
+    w = windowed_rate(t, yaw)
+    out = []
+    for g, psi, rate in zip(truth, yaw, w):
+        fwd, right = np.array([math.sin(psi), math.cos(psi)]), np.array([math.cos(psi), -math.sin(psi)])
+        p = np.array(g.position_m, float)
+        v = np.array(g.velocity_m_s, float)
+        p[:2] -= pivot_ahead_m * fwd
+        v[:2] -= pivot_ahead_m * rate * right
+        out.append(dataclasses.replace(g, position_m=p.tolist(), velocity_m_s=v.tolist()))
+    return out
 
 
 def odometry_track(flight: fi.RealFlight) -> Track:
@@ -115,14 +145,18 @@ def evaluate(flight: fi.RealFlight, tracks: list[Track], truth: list[Truth], t_o
 
 
 def run(directory: str | Path = DEFAULT_FLIGHT, settings: Settings | None = None,
-        t_from: float = 0.0, t_to: float = math.inf) -> dict:
+        t_from: float = 0.0, t_to: float = math.inf, pivot_ahead_m: float = MOCAP_PIVOT_AHEAD_M) -> dict:
+    """The figures against the mocap pivot (top level) and against the drone's centre
+    (`result["centre"]`, the pivot moved back by pivot_ahead_m: the shipped flight's by default)."""
     settings = settings or Settings()
     flight = fi.read_flight(directory)
+    # the mocap's rotation onto the navdata world is the lab's, not the slice's: fitted on the whole flight
+    alignment = fi.MocapAlignment.fit(flight)
     if t_from > 0.0 or math.isfinite(t_to):
         flight = flight.slice(t_from, t_to)
     with tempfile.TemporaryDirectory() as tmp:
         rec = Path(tmp) / "flight.mcap"
-        summary = fi.write_recording(flight, rec, settings)
+        summary = fi.write_recording(flight, rec, settings, alignment)
         navs, states, truth = replay_navdata(rec, settings)
     if not states:
         raise fi.FlightDataError(f"{directory}: no EKF state came out of the replay")
@@ -136,11 +170,15 @@ def run(directory: str | Path = DEFAULT_FLIGHT, settings: Settings | None = None
                np.array([n.altitude_m for n in navs]))
     # States and Navdata are at capture time (PC arrival - delays.navdata_s); the mocap's
     # stamps are its arrival, a few ms after capture: both are compared as they are
-    result = evaluate(flight, [ekf, dr, odometry_track(flight)], truth)
+    tracks = [ekf, dr, odometry_track(flight)]
+    result = evaluate(flight, tracks, truth)
     result["recording"] = {k: v for k, v in summary.items() if k != "file"}
-    e, d = result["tracks"]["EKF (navdata only)"], result["tracks"]["dead reckoning"]
-    if e.get("drift_after_10s_m") and d.get("drift_after_10s_m"):
-        result["dead_reckoning_over_ekf_after_10s"] = d["drift_after_10s_m"] / max(e["drift_after_10s_m"], 1e-9)
+    result["centre"] = evaluate(flight, tracks, centre_truth(truth, pivot_ahead_m))
+    result["centre"]["pivot_ahead_m"] = pivot_ahead_m
+    for r in (result, result["centre"]):
+        e, d = r["tracks"]["EKF (navdata only)"], r["tracks"]["dead reckoning"]
+        if e.get("drift_after_10s_m") and d.get("drift_after_10s_m"):
+            r["dead_reckoning_over_ekf_after_10s"] = d["drift_after_10s_m"] / max(e["drift_after_10s_m"], 1e-9)
     return result
 
 
@@ -148,7 +186,15 @@ def print_result(r: dict) -> None:
     rec = r["recording"]
     print(f"EKF on a real AR.Drone 2 flight ({rec['navdata_packets']} navdata packets over {rec['duration_s']:.1f} s, "
           f"airborne {r['t_airborne_s']:.1f}-{r['t_landed_s']:.1f} s), against OptiTrack "
-          f"({r['compared_samples']} tracked samples; mocap rotated {rec['mocap_rotation_deg']:+.1f} deg)\n")
+          f"({r['compared_samples']} tracked samples; mocap rotated {rec['mocap_rotation_deg']:+.1f} deg)")
+    print("\nagainst the mocap pivot (as recorded):")
+    _print_table(r)
+    c = r["centre"]
+    print(f"\nagainst the drone's centre (the mocap pivot moved {c['pivot_ahead_m']:.3f} m back along the nose):")
+    _print_table(c)
+
+
+def _print_table(r: dict) -> None:
     cols = [f"after {s:g} s" for s in DRIFT_AFTER_S]
     print(f"  {'horizontal drift since take-off, m':<34}" + "".join(f"{c:>11}" for c in cols)
           + f"{'RMSE':>8}{'max':>8}   velocity RMSE / median, m/s   height RMSE (mean), m")
@@ -160,4 +206,4 @@ def print_result(r: dict) -> None:
         z = f"{t['height_rmse_m']:.3f} ({t['height_mean_error_m']:+.3f})" if "height_rmse_m" in t else "-"
         print(f"  {name:<34}{cells}{t['drift_rmse_m']:>8.3f}{t['drift_max_m']:>8.3f}{vel:<30}{z}")
     if "dead_reckoning_over_ekf_after_10s" in r:
-        print(f"\n  dead reckoning / EKF drift after 10 s airborne: {r['dead_reckoning_over_ekf_after_10s']:.2f}x")
+        print(f"  dead reckoning / EKF drift after 10 s airborne: {r['dead_reckoning_over_ekf_after_10s']:.2f}x")

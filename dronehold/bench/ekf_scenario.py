@@ -62,6 +62,7 @@ class Scenario:
     nav_velocity_sigma: float = 0.05
     nav_velocity_bias: tuple[float, float] = (0.03, -0.02)
     nav_flow_locked: bool = True        # False: textureless floor, the flow reads bias + noise whatever the motion
+    nav_flow_lever_m: float = -0.09     # the flow measures this far ahead of the yaw axis (the real AR.Drone 2's, docs/real-drone.md)
     nav_attitude_sigma: float = 0.2
     nav_attitude_bias: tuple[float, float] = (0.3, -0.2)
     nav_yaw_drift_deg_s: float = 0.3
@@ -141,6 +142,7 @@ def generate(s: Scenario) -> Flight:
     R_ = np.zeros(n)
     Pi = np.zeros(n)
     Y = np.zeros(n)
+    W = np.zeros(n)         # yaw rate, deg/s
     cmd_times: list[float] = []
     cmd_values: list[tuple[float, float, float, float]] = []
     deliveries: list[tuple[float, Message]] = []
@@ -172,7 +174,7 @@ def generate(s: Scenario) -> Flight:
         # the command acting now was sent control_delay_s ago
         k = np.searchsorted(cmd_times, t - s.control_delay_s, side="right") - 1
         u = cmd_values[k] if k >= 0 else (0.0, 0.0, 0.0, 0.0)
-        T[i], P[i], V[i], R_[i], Pi[i], Y[i] = t, pos, vel, roll, pitch, yaw
+        T[i], P[i], V[i], R_[i], Pi[i], Y[i], W[i] = t, pos, vel, roll, pitch, yaw, yaw_rate
         # true dynamics
         roll += dt * s.tilt_rate * (s.tilt_per_unit_deg * u[0] - roll)
         pitch += dt * s.tilt_rate * (s.tilt_per_unit_deg * u[1] - pitch)
@@ -202,7 +204,7 @@ def generate(s: Scenario) -> Flight:
         seq += 1
         psi = Y[i] * DEG
         v_body = np.array([V[i, 0] * math.sin(psi) + V[i, 1] * math.cos(psi),
-                           V[i, 0] * math.cos(psi) - V[i, 1] * math.sin(psi)])
+                           V[i, 0] * math.cos(psi) - V[i, 1] * math.sin(psi) + s.nav_flow_lever_m * W[i] * DEG])
         v_body = (v_body if s.nav_flow_locked else 0.0) + bias_v + s.nav_velocity_sigma * rng.standard_normal(2)
         arrival = t + s.nav_delay_s + 0.003 * rng.random()
         nav = Navdata(t=arrival - s.nav_delay_s, t_arrival=arrival, seq=seq, drone_seq=seq, state=1,

@@ -75,6 +75,8 @@ class NoiseModel:
     nav_velocity_unlocked_m_s: float         # velocity noise while the optical flow has no lock
     flow_unverified_drift_m_s: float         # coasting on an unverified flow: drift it may hide
     yaw_step_deg: float                      # a navdata yaw jump this much beyond the predicted turn is a re-base
+    flow_lever_m: float = 0.0                # the flow's measuring point ahead of the yaw axis (sensors.body_velocity)
+    nav_velocity_per_yaw_rate: float = 0.0   # velocity noise added per rad/s of yaw rate (the flow's error grows in turns)
 
     @classmethod
     def from_settings(cls, e: EkfSettings) -> "NoiseModel":
@@ -85,7 +87,8 @@ class NoiseModel:
                    vision_gate_sigma=e.vision_gate_sigma, reanchor_after=e.vision_reanchor_after,
                    reanchor_spread_m=e.vision_reanchor_spread_m, command_timeout_s=e.command_timeout_s,
                    nav_velocity_unlocked_m_s=e.nav_velocity_unlocked_sigma_m_s,
-                   flow_unverified_drift_m_s=e.flow_unverified_drift_m_s, yaw_step_deg=e.yaw_step_deg)
+                   flow_unverified_drift_m_s=e.flow_unverified_drift_m_s, yaw_step_deg=e.yaw_step_deg,
+                   flow_lever_m=e.flow_lever_arm_m, nav_velocity_per_yaw_rate=e.nav_velocity_sigma_per_yaw_rate)
 
 
 @dataclass
@@ -403,15 +406,15 @@ class DelayedFusion:
                 # the flow misses most of the motion (textureless floor, darkness): it would
                 # out-vote the camera at 200 Hz; keep it only as a weak hint
                 sigma_v = max(sigma_v, n.nav_velocity_unlocked_m_s)
-            psi = math.radians(x[YAW])
-            vx_pred = x[DX] * math.sin(psi) + x[DY] * math.cos(psi)
-            vy_pred = x[DX] * math.cos(psi) - x[DY] * math.sin(psi)
+            if n.nav_velocity_per_yaw_rate > 0.0:
+                sigma_v = math.hypot(sigma_v, n.nav_velocity_per_yaw_rate * math.radians(abs(float(x[DYAW]))))
+            vx_pred, vy_pred = sensors.body_velocity(x, n.flow_lever_m)
             use_v = max(abs(e.vx_m_s - vx_pred), abs(e.vy_m_s - vy_pred)) <= n.nav_velocity_gate_m_s
             if not use_v:
                 self.counters.velocity_gated += 1
             m = sensors.navdata_measurement(x, e.vx_m_s, e.vy_m_s, e.roll_deg, e.pitch_deg, yaw_obs, z_obs,
                                             sigma_v, n.nav_attitude_deg, n.nav_yaw_deg, n.nav_altitude_m,
-                                            use_velocity=use_v)
+                                            use_velocity=use_v, flow_lever_m=n.flow_lever_m)
             self.ekf.update(m)
             self._coast_variance(e.t)
         x = self.ekf.x

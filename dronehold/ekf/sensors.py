@@ -9,12 +9,16 @@ state before they get here, so every residual is small.
 Navdata (body frame: vx forward, vy right; yaw psi clockwise, heading (sin psi, cos psi)):
 
     vx_body = dx sin(psi) + dy cos(psi)
-    vy_body = dx cos(psi) - dy sin(psi)
+    vy_body = dx cos(psi) - dy sin(psi) + r * dpsi       (dpsi in rad/s)
     roll = phi,  pitch = theta
     yaw:      z_yaw = yaw_nav + yaw_offset            h = psi
     altitude: z_z   = alt + altitude_offset           h = z
 
-Both are fused as increments: the offsets move with every visual correction
+r (`[ekf] flow_lever_arm_m`) is where along the body axis the optical flow's velocity
+is measured, ahead of the yaw axis (negative: behind): while the drone yaws, that point
+moves sideways at r * dpsi, the centre does not (docs/real-drone.md, section 2).
+
+Yaw and altitude are fused as increments: the offsets move with every visual correction
 (so navdata yaw drift and the floor height under the drone never fight the
 map), and an altitude jump the state does not explain is a floor step: it is
 not fused, the altitude offset is re-based instead (dronehold.ekf.delay).
@@ -32,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dronehold.ekf.model import DEG, DX, DY, N_STATE, PITCH, ROLL, X, Y, YAW, Z
+from dronehold.ekf.model import DEG, DX, DY, DYAW, N_STATE, PITCH, ROLL, X, Y, YAW, Z
 from dronehold.geometry import wrap_deg
 
 
@@ -50,10 +54,19 @@ def unwrap_near(angle_deg: float, reference_deg: float) -> float:
     return reference_deg + wrap_deg(angle_deg - reference_deg)
 
 
+def body_velocity(x: np.ndarray, flow_lever_m: float = 0.0) -> tuple[float, float]:
+    """The navdata body velocity (forward, right) the state predicts: the centre's velocity
+    plus the sideways motion of the flow's measuring point while the drone yaws."""
+    psi = float(x[YAW]) * DEG
+    s, c = math.sin(psi), math.cos(psi)
+    dx, dy = float(x[DX]), float(x[DY])
+    return dx * s + dy * c, dx * c - dy * s + flow_lever_m * float(x[DYAW]) * DEG
+
+
 def navdata_measurement(x: np.ndarray, vx_body: float, vy_body: float, roll_deg: float, pitch_deg: float,
                         yaw_obs_deg: float | None, z_obs_m: float | None,
                         sigma_v: float, sigma_att: float, sigma_yaw: float, sigma_alt: float,
-                        use_velocity: bool = True) -> Measurement:
+                        use_velocity: bool = True, flow_lever_m: float = 0.0) -> Measurement:
     """Rows: [vx_body, vy_body] (if use_velocity), roll, pitch, [yaw], [z]."""
     dx, dy, psi_deg = float(x[DX]), float(x[DY]), float(x[YAW])
     psi = psi_deg * DEG
@@ -67,8 +80,10 @@ def navdata_measurement(x: np.ndarray, vx_body: float, vy_body: float, roll_deg:
     if use_velocity:
         H[0, DX], H[0, DY], H[0, YAW] = s, c, (dx * c - dy * s) * DEG
         H[1, DX], H[1, DY], H[1, YAW] = c, -s, (-dx * s - dy * c) * DEG
+        # no H[1, DYAW]: the lever term is a correction by the yaw rate the navdata yaw gives, not a
+        # measurement of it (a noisy flow would otherwise drive the yaw rate)
         z[0], z[1] = vx_body, vy_body
-        hx[0], hx[1] = dx * s + dy * c, dx * c - dy * s
+        hx[0], hx[1] = body_velocity(x, flow_lever_m)
         var[0] = var[1] = sigma_v * sigma_v
         r = 2
     yaw_row = -1

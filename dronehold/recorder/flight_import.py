@@ -301,9 +301,11 @@ def navdata_datagrams(flight: RealFlight) -> list[tuple[float, bytes]]:
     return out
 
 
-def write_recording(flight: RealFlight, out: str | Path, settings: config.Settings) -> dict:
-    """The flight as an MCAP recording: navdata datagrams + Truth; returns a summary."""
-    alignment = MocapAlignment.fit(flight)
+def write_recording(flight: RealFlight, out: str | Path, settings: config.Settings,
+                    alignment: MocapAlignment | None = None) -> dict:
+    """The flight as an MCAP recording: navdata datagrams + Truth; returns a summary. The mocap
+    alignment is fitted on `flight` unless given (a slice: fit it on the whole flight)."""
+    alignment = alignment or MocapAlignment.fit(flight)
     truth = truth_messages(flight, alignment)
     packets = navdata_datagrams(flight)
     writer = RecordingWriter(out, settings, extra_metadata={

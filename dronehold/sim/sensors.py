@@ -49,6 +49,7 @@ class SensorModel:
     flow_bias_m_s: float = 0.02             # max |bias| per axis: the firmware hover drifts by it
     flow_scale_mean: float = 1.0            # the flow's mean scale (measured / true)
     flow_scale_error: float = 0.05          # max |scale - mean| per axis
+    flow_lever_arm_m: float = 0.0           # the flow measures this far ahead of the yaw axis: yawing adds w * it to vy
     ultrasonic_noise_m: float = 0.004
     ultrasonic_bias_m: float = 0.0
     ultrasonic_period_s: float = 0.0        # a new reading this often, held between (0: every sample)
@@ -59,7 +60,7 @@ class SensorModel:
 SENSOR_MODELS: dict[str, SensorModel] = {
     "synthetic": SensorModel(),
     "ardrone2": SensorModel(attitude_noise_deg=0.045, flow_noise_m_s=0.015, flow_noise_tau_s=0.25,
-                            flow_noise_per_yaw_rate=0.11, flow_bias_m_s=0.01, flow_scale_mean=0.82,
+                            flow_noise_per_yaw_rate=0.11, flow_bias_m_s=0.01, flow_scale_mean=0.82, flow_lever_arm_m=-0.09,
                             ultrasonic_noise_m=0.014, ultrasonic_bias_m=-0.023, ultrasonic_period_s=1.0 / 57.0),
 }
 
@@ -136,7 +137,8 @@ class Sensors:
             target = np.zeros(2)
             noise = 0.002
         elif flow_ok:
-            target = v_true * self.flow_scale + self.flow_bias
+            # the flow's measuring point is flow_lever_arm_m ahead of the yaw axis: it swings sideways in a turn
+            target = v_true * self.flow_scale + self.flow_bias + np.array([0.0, m.flow_lever_arm_m * body.yaw_rate])
             noise = m.flow_noise_m_s / max(quality, 0.3) + m.flow_noise_per_yaw_rate * abs(body.yaw_rate)
         else:
             # no lock: the firmware falls back on integrating its accelerometers, which drifts
