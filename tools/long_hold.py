@@ -58,39 +58,11 @@ from dronehold.client import Client  # noqa: E402
 from dronehold.errors import DroneholdError  # noqa: E402
 from dronehold.messages import Telemetry  # noqa: E402
 from dronehold.app.demo import DemoStack, Truth, fly_mission  # noqa: E402
+from dronehold.bench.proccpu import proc_cpu_s, tree_cpu_s  # noqa: E402
 
-CLK_TCK = os.sysconf("SC_CLK_TCK")
 LATENCY_KEYS = ("frame_to_command", "frame_to_at", "navdata_to_at")
 REANCHORING = ("map_changed", "vision_reanchor", "self_anchor", "anchor_rejected")   # EKF events a resume must not cause
 BOUNDED_GROWTH_M = 0.5      # last minute's max drift above the first minute's by more: diverging
-
-
-def proc_cpu_s(pid: int) -> float | None:
-    """utime + stime of one process (all its threads), seconds; None if it is gone."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except (OSError, IndexError):
-        return None
-    return (int(fields[11]) + int(fields[12])) / CLK_TCK     # fields 14, 15 of stat(5)
-
-
-def descendants(root: int) -> list[int]:
-    """root and every process below it (from the ppid field of /proc/*/stat)."""
-    children: dict[int, list[int]] = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
-        except (OSError, IndexError, ValueError):
-            continue
-        children.setdefault(ppid, []).append(int(d.name))
-    out, todo = [], [root]
-    while todo:
-        pid = todo.pop()
-        out.append(pid)
-        todo += children.get(pid, [])
-    return out
 
 
 class CpuSampler:
@@ -104,7 +76,7 @@ class CpuSampler:
         self.cpu1: dict[int, float] = {}
 
     def _snapshot(self) -> dict[int, float]:
-        snap = {pid: c for pid in descendants(self.daemon_pid) if (c := proc_cpu_s(pid)) is not None}
+        snap = tree_cpu_s(self.daemon_pid)
         sim = proc_cpu_s(self.sim_pid)
         if sim is not None:
             snap[-1] = sim           # the simulator, outside the daemon

@@ -20,6 +20,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "tui": ("dronehold.bench.tui", "TUI frames drawn per second under a 10 Hz telemetry feed"),
     "link": ("dronehold.bench.link", "link cost per navdata packet and per video frame at real rates"),
     "chaos": ("dronehold.bench.chaos", "faults at random during a process-runtime HOLD (kills, hangs, dropouts, garbage, floods); soak"),
+    "daemon": ("dronehold.bench.daemon", "process-runtime CPU per stage (from /proc) and msgs/s: landed idle, HOLD, HOLD + TUI"),
     "fuzz": ("dronehold.bench.fuzz", "mutated navdata, PaVE, AT, config dump, messages, API requests: crashes, hangs, rejections"),
 }
 
