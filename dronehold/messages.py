@@ -56,7 +56,7 @@ class Message:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d = {name: getattr(self, name) for name in _field_names(type(self))}
         d["type"] = self.TYPE
         d["v"] = SCHEMA_VERSION
         return d
@@ -384,32 +384,45 @@ class Truth(Message):
 
 # ----------------------------------------------------------------------------- codec
 
-_WIRE_NUMBERS = {float: (int, float), int: (int,)}   # what msgpack gives for a float / int field
+_WIRE_NUMBERS = {float: frozenset((int, float)), int: frozenset((int,))}   # what msgpack gives for a float / int field
 
 
 def _valid(tp: Any, value: Any) -> bool:
+    return _checker(tp)(value)
+
+
+def _checker(tp: Any) -> typing.Callable[[Any], bool]:
+    """A field type -> the function that says whether a decoded value fits it
+    (built once per field: decoding is the bus's per-message cost)."""
     origin = typing.get_origin(tp)
     if origin is list:
         (item,) = typing.get_args(tp) or (Any,)
-        if not isinstance(value, list):
-            return False
-        # fast path for number lists (covariances, point arrays): exact wire types, no per-item recursion
         exact = _WIRE_NUMBERS.get(item)
-        if exact is not None and all(type(v) in exact for v in value):
-            return True
-        return all(_valid(item, v) for v in value)
+        check_item = _checker(item)
+
+        def check_list(value: Any) -> bool:
+            if not isinstance(value, list):
+                return False
+            # fast path for number lists (covariances, point arrays): exact wire types, no per-item recursion
+            if exact is not None and exact.issuperset(map(type, value)):
+                return True
+            return all(check_item(v) for v in value)
+        return check_list
     if origin is dict or tp is dict:
-        return isinstance(value, dict) and all(isinstance(k, str) for k in value)
+        return lambda value: isinstance(value, dict) and all(isinstance(k, str) for k in value)
     if tp is Any:
-        return True
+        return lambda value: True
     if tp is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
+        return lambda value: type(value) is float or (isinstance(value, (int, float)) and not isinstance(value, bool))
     if tp is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    return isinstance(value, tp)
+        return lambda value: isinstance(value, int) and not isinstance(value, bool)
+    return lambda value: isinstance(value, tp)
 
 
 _HINTS: dict[type, dict[str, Any]] = {}
+# class -> {field: (check, is_float)}: from_dict's per-field work, resolved once per class
+_FIELD_CHECKS: dict[type, dict[str, tuple[typing.Callable[[Any], bool], bool]]] = {}
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
 
 
 def _hints(cls: type) -> dict[str, Any]:
@@ -418,10 +431,30 @@ def _hints(cls: type) -> dict[str, Any]:
     return _HINTS[cls]
 
 
-def encode(msg: Message) -> bytes:
-    """One message -> msgpack bytes (a single ZeroMQ frame)."""
+def _field_checks(cls: type) -> dict[str, tuple[typing.Callable[[Any], bool], bool]]:
+    checks = _FIELD_CHECKS.get(cls)
+    if checks is None:
+        hints = _hints(cls)
+        checks = {f.name: (_checker(hints[f.name]), hints[f.name] is float) for f in dataclasses.fields(cls)}
+        _FIELD_CHECKS[cls] = checks
+    return checks
+
+
+def _field_names(cls: type) -> tuple[str, ...]:
+    names = _FIELD_NAMES.get(cls)
+    if names is None:
+        names = _FIELD_NAMES[cls] = tuple(f.name for f in dataclasses.fields(cls))
+    return names
+
+
+def encode(msg: Message, seq: int | None = None) -> bytes:
+    """One message -> msgpack bytes (a single ZeroMQ frame); `seq` replaces the
+    message's own (the process runtime stamps it without copying the message)."""
+    d = msg.to_dict()
+    if seq is not None:
+        d["seq"] = seq
     try:
-        return msgpack.packb(msg.to_dict(), use_bin_type=True)
+        return msgpack.packb(d, use_bin_type=True)
     except (TypeError, ValueError, OverflowError) as exc:
         raise MessageError(f"cannot encode {msg.TYPE}: {exc} (convert numpy values with .tolist()/float())") from None
 
@@ -435,18 +468,19 @@ def from_dict(d: Any) -> Message:
     cls = _REGISTRY.get(name) if isinstance(name, str) else None
     if cls is None:
         raise MessageError(f"unknown message type {name!r}")
-    hints = _hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
+    checks = _field_checks(cls)
     kwargs = {}
     for key, value in d.items():
         if key in ("v", "type"):
             continue
-        if key not in names:
+        entry = checks.get(key)
+        if entry is None:
             raise MessageError(f"{name}: unknown field {key!r}")
-        tp = hints[key]
-        if not _valid(tp, value):
+        check, is_float = entry
+        if not check(value):
+            tp = _hints(cls)[key]
             raise MessageError(f"{name}.{key}: expected {getattr(tp, '__name__', tp)}, got {type(value).__name__}")
-        if tp is float:
+        if is_float:
             value = float(value)
         kwargs[key] = value
     return cls(**kwargs)
@@ -459,6 +493,23 @@ def decode(data: bytes) -> Message:
     except Exception as exc:  # msgpack raises many types (ExtraData, FormatError, ValueError, ...)
         raise MessageError(f"not a msgpack message: {type(exc).__name__}: {exc}") from None
     return from_dict(d)
+
+
+def header(data: bytes) -> tuple[str, float, int]:
+    """An encoded message's (type, t, seq) without building it (a pass-through stage
+    stores the bytes as they came): a msgpack map of this schema version and a known
+    type with a number t and an int seq; MessageError otherwise. Its other fields
+    are not checked."""
+    try:
+        d = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception as exc:  # as in decode
+        raise MessageError(f"not a msgpack message: {type(exc).__name__}: {exc}") from None
+    if not isinstance(d, dict) or d.get("v") != SCHEMA_VERSION or d.get("type") not in _REGISTRY:
+        raise MessageError("not a message of this schema version and a known type")
+    t, seq = d.get("t", 0.0), d.get("seq", 0)
+    if not (_valid(float, t) and _valid(int, seq)):
+        raise MessageError(f"{d['type']}: t must be a number and seq an int")
+    return d["type"], float(t), seq
 
 
 def message_types() -> dict[str, type[Message]]:

@@ -14,9 +14,12 @@ A stage never lets a bad message kill it: the runtime catches `DroneholdError`
 from `handle`, counts it (Heartbeat.dropped) and goes on.
 
 The protocol is declared here and the runtimes call it directly (no probing):
-`name`, `inputs`, `latest_only`, `tick_hz`, `side_inputs` (PUB endpoints outside
-the bus, process runtime only), `handle`, `tick`, `info`, `close`, and the
-restart-as-resume pair (docs/restart.md):
+`name`, `inputs`, `latest_only`, `deferred` (inputs that never wake the stage in
+the process runtime), `tick_hz`, `side_inputs` (PUB endpoints outside the bus,
+process runtime only), `handle`, `tick`, `info`, `close`, the
+pass-through pair (`passthrough`, `handle_encoded`: a stage that only stores
+its inputs gets the bus's msgpack bytes undecoded in the process runtime), and
+the restart-as-resume pair (docs/restart.md):
 
 - `resume_from`: the stages whose `Snapshot` a restarted instance waits for;
 - `snapshot(joiner)`: what this stage gives a restarted `joiner` (a msgpack-able
@@ -58,6 +61,10 @@ class Stage:
     inputs: ClassVar[tuple[type[Message], ...]] = ()
     # inputs of which only the newest matters (the process runtime CONFLATEs them)
     latest_only: ClassVar[tuple[type[Message], ...]] = ()
+    # inputs that need not wake the stage (the process runtime reads what queued of
+    # them when the stage runs anyway: before the inputs of a wake-up, before a tick;
+    # of a latest-only one the newest). Lockstep delivers them as any input.
+    deferred: ClassVar[tuple[type[Message], ...]] = ()
     tick_hz: float = 0.0
     # stages whose Snapshot a restarted instance of this one waits for (resume)
     resume_from: ClassVar[tuple[str, ...]] = ()
@@ -69,6 +76,14 @@ class Stage:
 
     def handle(self, msg: Message) -> list[Message]:
         return []
+
+    # a stage that only stores or forwards its bus inputs: the process runtime hands
+    # them to handle_encoded undecoded (the payload is `messages.encode(msg)`, checked
+    # for its version, type, t and seq only); lockstep calls handle as for any stage
+    passthrough: ClassVar[bool] = False
+
+    def handle_encoded(self, type_name: str, t: float, seq: int, payload: bytes) -> list[Message]:
+        raise NotImplementedError(f"{self.name} is not a pass-through stage")
 
     def tick(self, now: float) -> list[Message]:
         return []

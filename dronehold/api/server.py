@@ -58,11 +58,11 @@ class ApiRunner(StageRunner):
         self._anon = 0
         self.requests = self.bad_requests = self.telemetry_sent = 0
 
-    def drain(self, sock: zmq.Socket) -> None:
+    def drain(self, sock: zmq.Socket, batch: int = MAX_BATCH) -> None:
         if sock is self.router:
             self._requests()
         else:
-            super().drain(sock)
+            super().drain(sock, batch)
 
     def _reply_error(self, ident: bytes, error: str, request_id: str = "") -> None:
         self.bad_requests += 1

@@ -73,6 +73,7 @@ TRACKER_INIT_ABANDONED = ("init_lost", "init_timeout")
 class MapperStage(Stage):
     name = "mapper"
     inputs = (Keyframe, State, OperatorRequest, Event)
+    deferred = (State,)     # the history is read before a keyframe or a tick, not at 200 Hz
     tick_hz = 20.0
 
     def __init__(self, settings: Settings, camera: Camera | None = None) -> None:

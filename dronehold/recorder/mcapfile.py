@@ -87,10 +87,13 @@ class RecordingWriter:
         return cid
 
     def write(self, msg: messages.Message) -> None:
-        data = messages.encode(msg)
-        log_ns = max(0, int(round(msg.t * 1e9)))
-        self._writer.add_message(self._channel(msg.TYPE), log_time=log_ns, data=data,
-                                 publish_time=log_ns, sequence=msg.seq & 0xFFFFFFFF)
+        self.write_encoded(msg.TYPE, msg.t, msg.seq, messages.encode(msg))
+
+    def write_encoded(self, type_name: str, t: float, seq: int, data: bytes) -> None:
+        """One message already encoded (`messages.encode`: the bus payload as it came)."""
+        log_ns = max(0, int(round(t * 1e9)))
+        self._writer.add_message(self._channel(type_name), log_time=log_ns, data=data,
+                                 publish_time=log_ns, sequence=seq & 0xFFFFFFFF)
         self.count += 1
         self.bytes_in += len(data)
 

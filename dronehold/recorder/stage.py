@@ -63,6 +63,10 @@ class RecorderStage(Stage):
     name = "recorder"
     inputs = (m.LinkBytes, m.OperatorRequest, m.Command, m.State, m.PredictedState, m.VisualPose,
               m.Event, m.Truth, m.MapView)
+    # the process runtime hands the bus's bytes to handle_encoded (written as they came:
+    # no decode, no re-encode) and reads them at the flush tick, not as they come
+    deferred = inputs
+    passthrough = True
     tick_hz = 1.0 / FLUSH_PERIOD_S
     resume_from = ("api",)
 
@@ -139,18 +143,24 @@ class RecorderStage(Stage):
             self.writer = None
 
     def handle(self, msg: m.Message) -> list[m.Message]:
+        return self._store(msg.TYPE, msg.t, lambda w: w.write(msg))
+
+    def handle_encoded(self, type_name: str, t: float, seq: int, payload: bytes) -> list[m.Message]:
+        return self._store(type_name, t, lambda w: w.write_encoded(type_name, t, seq, payload))
+
+    def _store(self, type_name: str, t: float, write) -> list[m.Message]:
         self._running = True
         if self.writer is not None:
             try:
-                self.writer.write(msg)
+                write(self.writer)
             except OSError as exc:
                 self._fail(f"write failed: {exc.strerror or exc}")
             except DroneholdError as exc:
-                self._fail(f"cannot encode {msg.TYPE}: {exc}")
+                self._fail(f"cannot encode {type_name}: {exc}")
             else:
                 if self._last_flush_t is None:
-                    self._last_flush_t = msg.t
-                if isinstance(msg, m.Truth):
+                    self._last_flush_t = t
+                if type_name == m.Truth.TYPE:
                     self.truth_count += 1
         out, self._pending = self._pending, []
         return out

@@ -79,6 +79,7 @@ log = logging.getLogger(__name__)
 # types only one stage publishes: a seq gap on them is a loss on the bus
 SINGLE_PUBLISHER = (Navdata, Command, State, PredictedState, VisualPose, Keyframe, MapUpdate, LinkBytes)
 MAX_BATCH = 500          # messages drained from one socket before ticks/heartbeats get a turn
+DEFERRED_MAX_S = 0.25    # deferred inputs are read at least this often (a quiet stage's queue stays short)
 
 
 @dataclass(frozen=True)
@@ -121,12 +122,15 @@ class StageRunner:
         self.parent_pid = os.getppid()
         self.inputs = tuple(inputs if inputs is not None else stage.inputs)
         latest = tuple(latest_only if latest_only is not None else stage.latest_only)
+        deferred = tuple(c for c in stage.deferred if c in self.inputs)
         # every runner hears StageJoined: it may own what a restarted stage needs
         self.bus = busmod.BusSockets(self.ctx, endpoints["bus_sub"], endpoints["bus_pub"], (*self.inputs, StageJoined),
-                                     latest, curve_dir=settings.runtime.curve_keys_dir)
+                                     latest, curve_dir=settings.runtime.curve_keys_dir, deferred=deferred)
         self.poller = zmq.Poller()
         for s in self.bus.subs:
             self.poller.register(s, zmq.POLLIN)
+        self._deferred_socks = list(self.bus.deferred_subs)   # read in take_deferred, never polled
+        self._passthrough = bool(stage.passthrough)
         self._side: dict[zmq.Socket, tuple] = {}      # side-input SUB -> the message classes it may carry
         for endpoint, types in dict(stage.side_inputs).items():
             self._add_side_input(endpoint, tuple(types))
@@ -142,6 +146,7 @@ class StageRunner:
         now = time.monotonic()
         self.next_tick = now + self.tick_period_s if self.tick_period_s else float("inf")
         self.next_heartbeat = now      # first heartbeat at once: the supervisor waits for it
+        self.next_deferred = now + DEFERRED_MAX_S if self._deferred_socks else float("inf")
         # joining (a restart): the snapshot SUB, what came, until when, next StageJoined
         self._join_sub: zmq.Socket | None = None
         self._snapshots: dict[str, dict] = {}
@@ -219,7 +224,7 @@ class StageRunner:
         n = self._out_seq.get(msg.TYPE, 0) + 1
         self._out_seq[msg.TYPE] = n
         try:
-            ok = self.bus.publish(msg.replace(seq=n))
+            ok = self.bus.publish(msg, seq=n)
         except MessageError as exc:      # a stage produced an unencodable message: a bug, but keep flying
             self._error(f"output {msg.TYPE} not sent: {exc}")
             return
@@ -236,7 +241,10 @@ class StageRunner:
         sub.setsockopt(zmq.SUBSCRIBE, b"")
         sub.connect(endpoint)       # a publisher that is not up yet is reached when it binds
         self._side[sub] = types
-        self.poller.register(sub, zmq.POLLIN)
+        if all(t in self.stage.deferred for t in types):
+            self._deferred_socks.append(sub)
+        else:
+            self.poller.register(sub, zmq.POLLIN)
         log.info("%s: side input %s (%s)", self.name, endpoint, ", ".join(t.TYPE for t in types))
 
     def receive_side(self, frame: bytes, types: tuple) -> Message | None:
@@ -268,12 +276,36 @@ class StageRunner:
             self._error(f"malformed bus message dropped: {exc}")
             return None
         self.msgs_in += 1
-        if msg.TYPE in self._gap_types:
-            last = self._last_seq.get(msg.TYPE)
-            if last is not None and msg.seq > last + 1:
-                self.gaps += msg.seq - last - 1
-            self._last_seq[msg.TYPE] = msg.seq
+        self._count_gap(msg.TYPE, msg.seq)
         return msg
+
+    def _count_gap(self, type_name: str, seq: int) -> None:
+        if type_name in self._gap_types:
+            last = self._last_seq.get(type_name)
+            if last is not None and seq > last + 1:
+                self.gaps += seq - last - 1
+            self._last_seq[type_name] = seq
+
+    def receive_encoded(self, frame: bytes) -> tuple[str, float, int, bytes] | None:
+        """A pass-through stage's bus frame: (type, t, seq, payload), not decoded (see `receive`)."""
+        try:
+            type_name, t, seq, payload = busmod.unpack_header(frame)
+        except MessageError as exc:
+            self.malformed += 1
+            self._error(f"malformed bus message dropped: {exc}")
+            return None
+        self.msgs_in += 1
+        self._count_gap(type_name, seq)
+        return type_name, t, seq, payload
+
+    def deliver_encoded(self, type_name: str, t: float, seq: int, payload: bytes) -> None:
+        try:
+            out = self.stage.handle_encoded(type_name, t, seq, payload)
+        except DroneholdError as exc:
+            self.handle_errors += 1
+            self._error(f"handle_encoded({type_name}) refused: {exc}")
+            return
+        self.publish(out or [])
 
     def deliver(self, msg: Message) -> None:
         try:
@@ -288,18 +320,33 @@ class StageRunner:
             return
         self.publish(out or [])
 
-    def drain(self, sock: zmq.Socket) -> None:
+    def drain(self, sock: zmq.Socket, batch: int = MAX_BATCH) -> None:
         side = self._side.get(sock)
-        for _ in range(MAX_BATCH):
+        for _ in range(batch):
             try:
                 frame = sock.recv(zmq.NOBLOCK)
             except zmq.Again:
                 return
+            if side is None and self._passthrough and not frame.startswith(self._joined_prefix):
+                got = self.receive_encoded(frame)
+                if got is not None:
+                    self.deliver_encoded(*got)
+                continue
             msg = self.receive(frame) if side is None else self.receive_side(frame, side)
             if isinstance(msg, StageJoined):
                 self.answer_join(msg)
             elif msg is not None:
                 self.deliver(msg)
+
+    _joined_prefix = busmod.topic(StageJoined)      # decoded even by a pass-through stage: it is answered
+
+    def take_deferred(self) -> None:
+        """What queued on the deferred inputs' sockets, all of it (a CONFLATE one holds the newest)."""
+        if not self._deferred_socks:
+            return
+        self.next_deferred = time.monotonic() + DEFERRED_MAX_S
+        for sock in self._deferred_socks:
+            self.drain(sock, busmod.BUS_HWM)
 
     # --------------------------------------------------------------- periodic
     @property
@@ -333,14 +380,17 @@ class StageRunner:
             self._join_step(now)
         if now >= self.next_tick and not self.joining:
             self.next_tick = max(self.next_tick + self.tick_period_s, now)   # no burst after a stall
+            self.take_deferred()
             self.publish(self.stage.tick(now) or [])
+        if now >= self.next_deferred and not self.joining:
+            self.take_deferred()
         if now >= self.next_heartbeat:
             self.next_heartbeat = now + self.settings.runtime.heartbeat_s
             self.heartbeat(now)
             if os.getppid() != self.parent_pid:
                 log.warning("%s: parent process gone, stopping", self.name)
                 self.stop.requested = True
-        due = min(self.next_tick, self.next_heartbeat, self._next_join if self.joining else float("inf"))
+        due = min(self.next_tick, self.next_heartbeat, self._next_join if self.joining else self.next_deferred)
         return max(0.0, due - time.monotonic())
 
     def step(self, timeout_s: float) -> None:
@@ -349,7 +399,10 @@ class StageRunner:
             if self._join_sub.poll(int(timeout_s * 1000) + 1 if timeout_s > 0 else 0):
                 self._take_snapshots()
             return
-        for sock, _ in self.poller.poll(int(timeout_s * 1000) + 1 if timeout_s > 0 else 0):
+        ready = self.poller.poll(int(timeout_s * 1000) + 1 if timeout_s > 0 else 0)
+        if ready:
+            self.take_deferred()       # what the woken inputs may need (a frame's prior States) comes first
+        for sock, _ in ready:
             self.drain(sock)
 
     def run(self) -> None:

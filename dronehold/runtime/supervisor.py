@@ -172,6 +172,7 @@ class Supervisor:
         self.stop_requested = False
         self.force_stop = False
         self.navdata: Navdata | None = None
+        self.nav_sub: zmq.Socket | None = None
         self.ready_sent = False
         self.started = 0.0
         self._lock_fd: int | None = None
@@ -256,12 +257,18 @@ class Supervisor:
                 if child.restarts:
                     self._stage_event(child.spec.name, True, f"running again (restart {child.restarts})")
                 log.info("%s is up (first heartbeat %.1f s after start)", child.spec.name, now - child.started_at)
-        try:
-            msg = busmod.unpack(self.nav_sub.recv(zmq.NOBLOCK))
-            if isinstance(msg, Navdata):
-                self.navdata = msg
-        except (zmq.Again, MessageError):
-            pass
+
+    def _newest_navdata(self) -> Navdata | None:
+        """The newest navdata, read when asked: its CONFLATE SUB is not polled (200 Hz of
+        wake-ups and decodes for the few questions a second flying/landed/status ask)."""
+        if self.nav_sub is not None and self.ctx is not None:
+            try:
+                msg = busmod.unpack(self.nav_sub.recv(zmq.NOBLOCK))
+                if isinstance(msg, Navdata):
+                    self.navdata = msg
+            except (zmq.ZMQError, MessageError):      # nothing new (Again), or a bad frame
+                pass
+        return self.navdata
 
     def _stage_event(self, name: str, up: bool, text: str) -> None:
         """Event(kind="stage"): the controller hovers at once when a stage it
@@ -314,13 +321,13 @@ class Supervisor:
         p.join(2.0)
 
     def flying(self) -> bool:
-        nd = self.navdata
+        nd = self._newest_navdata()
         if nd is None or time.monotonic() - (nd.t_arrival or nd.t) > 2.0:
             return False
         return (nd.ctrl_state >> 16) in FLYING_MAJORS or bool(nd.state & 1)
 
     def landed(self) -> bool:
-        nd = self.navdata
+        nd = self._newest_navdata()
         return nd is None or (nd.ctrl_state >> 16) == LANDED_MAJOR
 
     def stage_table(self) -> dict:
@@ -338,7 +345,7 @@ class Supervisor:
         text = f"{running}/{len(self.children)} stages running, {restarts} restarts"
         if down:
             text += f"; waiting for {', '.join(down)}"
-        if self.navdata is not None:
+        if self._newest_navdata() is not None:
             text += f"; drone {'flying' if self.flying() else 'on the ground'}, battery {self.navdata.battery_pct}%"
         return text
 
@@ -365,7 +372,7 @@ class Supervisor:
 
     def poll(self, timeout_s: float = 0.05) -> None:
         """One round of supervision: heartbeats in, children checked, heartbeat out."""
-        zmq.select([self.hb_sub, self.nav_sub], [], [], timeout_s)
+        zmq.select([self.hb_sub], [], [], timeout_s)
         self._receive()
         self._check_children()
         self._periodic()

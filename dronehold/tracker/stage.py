@@ -80,6 +80,7 @@ class TrackerStage(Stage):
     name = "tracker"
     inputs = (Frame, MapUpdate, State, OperatorRequest, Event)
     latest_only = (Frame,)
+    deferred = (State,)     # the history is read before each frame: 200 States/s need not wake the tracker
     tick_hz = 0.0
     resume_from = ("mapper",)
 
