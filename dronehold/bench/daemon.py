@@ -57,11 +57,14 @@ STARVED_FRACTION = 0.9    # delivered fps below this fraction of the target: the
 DEFAULT_FPS = 30
 
 
-def _status(client: Client) -> dict:
-    try:
-        return client.call("status", timeout_s=3.0)
-    except DroneholdError:
-        return {}
+def _status(client: Client, tries: int = 5) -> dict:
+    """The daemon's status; on a loaded machine a call may time out: asked again."""
+    for _ in range(tries):
+        try:
+            return client.call("status", timeout_s=3.0)
+        except DroneholdError:
+            continue
+    raise DroneholdError(f"the daemon did not answer status {tries} times")
 
 
 def _sample(stack: DemoStack, client: Client, extra_pid: int | None) -> dict:
@@ -71,6 +74,7 @@ def _sample(stack: DemoStack, client: Client, extra_pid: int | None) -> dict:
             "extra": (proc_cpu_s(extra_pid) or 0.0) if extra_pid else 0.0,
             "pids": {int(v.get("pid", 0)): name for name, v in stages.items()},
             "msgs_in": {name: int(v.get("msgs_in", 0)) for name, v in stages.items()},
+            "restarts": {name: int(v.get("restarts", 0)) for name, v in stages.items()},
             "frames": int(stages.get("link", {}).get("info", {}).get("video_frames", 0)), "mode": st.get("mode", "")}
 
 
@@ -86,9 +90,18 @@ def measure(stack: DemoStack, client: Client, seconds: float, extra_pid: int | N
         name = "supervisor" if pid == stack.daemon.pid else names.get(pid, "other")
         entry = stages.setdefault(name, {"cpu_pct": 0.0})
         entry["cpu_pct"] += 100.0 * (c - a["cpu"].get(pid, 0.0)) / wall
+    for pid, name in names.items():
+        if name in stages:
+            stages[name]["pid"] = pid
+        else:                     # a stage process /proc did not show in both samples
+            stages[name] = {"cpu_pct": float("nan"), "pid": pid}
     for name, n in b["msgs_in"].items():
-        stages.setdefault(name, {"cpu_pct": 0.0})["msgs_in_hz"] = max(0, n - a["msgs_in"].get(name, 0)) / wall
-    out = {"total_pct": sum(s["cpu_pct"] for s in stages.values()),
+        entry = stages.setdefault(name, {"cpu_pct": float("nan")})
+        entry["msgs_in_hz"] = max(0, n - a["msgs_in"].get(name, 0)) / wall
+        restarted = b["restarts"].get(name, 0) - a["restarts"].get(name, 0)
+        if restarted:
+            entry["restarted"] = restarted      # its figures are partial
+    out = {"total_pct": sum(s["cpu_pct"] for s in stages.values() if s["cpu_pct"] == s["cpu_pct"]),
            "stages": dict(sorted(stages.items(), key=lambda kv: -kv[1]["cpu_pct"])),
            "sim_pct": 100.0 * (b["sim"] - a["sim"]) / wall, "sim_fps": max(0, b["frames"] - a["frames"]) / wall,
            "load_avg": list(os.getloadavg()), "seconds": wall, "mode": b["mode"]}
