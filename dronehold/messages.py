@@ -56,7 +56,8 @@ class Message:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        d = {name: getattr(self, name) for name in _field_names(type(self))}
+        # a frozen dataclass's __dict__ holds exactly its fields, in their order (copied in C)
+        d = dict(self.__dict__)
         d["type"] = self.TYPE
         d["v"] = SCHEMA_VERSION
         return d
@@ -420,9 +421,10 @@ def _checker(tp: Any) -> typing.Callable[[Any], bool]:
 
 
 _HINTS: dict[type, dict[str, Any]] = {}
-# class -> {field: (check, is_float)}: from_dict's per-field work, resolved once per class
-_FIELD_CHECKS: dict[type, dict[str, tuple[typing.Callable[[Any], bool], bool]]] = {}
-_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
+# class -> {field: (types accepted without a call, check, is_float)}: from_dict's per-field work,
+# resolved once per class
+_FIELD_CHECKS: dict[type, dict[str, tuple[frozenset, typing.Callable[[Any], bool], bool]]] = {}
+_EXACT = {float: frozenset((float, int)), int: frozenset((int,)), str: frozenset((str,)), bool: frozenset((bool,))}
 
 
 def _hints(cls: type) -> dict[str, Any]:
@@ -431,20 +433,14 @@ def _hints(cls: type) -> dict[str, Any]:
     return _HINTS[cls]
 
 
-def _field_checks(cls: type) -> dict[str, tuple[typing.Callable[[Any], bool], bool]]:
+def _field_checks(cls: type) -> dict[str, tuple[frozenset, typing.Callable[[Any], bool], bool]]:
     checks = _FIELD_CHECKS.get(cls)
     if checks is None:
         hints = _hints(cls)
-        checks = {f.name: (_checker(hints[f.name]), hints[f.name] is float) for f in dataclasses.fields(cls)}
+        checks = {f.name: (_EXACT.get(hints[f.name], frozenset()), _checker(hints[f.name]), hints[f.name] is float)
+                  for f in dataclasses.fields(cls)}
         _FIELD_CHECKS[cls] = checks
     return checks
-
-
-def _field_names(cls: type) -> tuple[str, ...]:
-    names = _FIELD_NAMES.get(cls)
-    if names is None:
-        names = _FIELD_NAMES[cls] = tuple(f.name for f in dataclasses.fields(cls))
-    return names
 
 
 def encode(msg: Message, seq: int | None = None) -> bytes:
@@ -476,8 +472,8 @@ def from_dict(d: Any) -> Message:
         entry = checks.get(key)
         if entry is None:
             raise MessageError(f"{name}: unknown field {key!r}")
-        check, is_float = entry
-        if not check(value):
+        exact, check, is_float = entry
+        if type(value) not in exact and not check(value):
             tp = _hints(cls)[key]
             raise MessageError(f"{name}.{key}: expected {getattr(tp, '__name__', tp)}, got {type(value).__name__}")
         if is_float:

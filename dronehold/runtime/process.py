@@ -559,5 +559,14 @@ def run_stage(spec: StageSpec, settings: Settings, endpoints: dict[str, str], pa
         log.error("%s: cannot open its sockets: %s", spec.name, exc)
         raise SystemExit(3) from None
     log.info("%s: running (pid %d)", spec.name, os.getpid())
-    runner.run()
+    profile_dir = os.environ.get("DRONEHOLD_PROFILE_DIR", "")
+    if profile_dir:            # where a stage's CPU goes (docs/runtime.md, "CPU budget"): cProfile of its loop
+        import cProfile
+        prof = cProfile.Profile(time.thread_time)    # CPU of the loop, not wall time (a loaded machine)
+        try:
+            prof.runcall(runner.run)
+        finally:
+            prof.dump_stats(os.path.join(profile_dir, f"{spec.name}.prof"))
+    else:
+        runner.run()
     log.info("%s: stopped", spec.name)
