@@ -18,8 +18,8 @@ server and multiprocessing's helpers), in % of one core, their sum
 (`total_pct`), the messages per second each stage received (its heartbeat's
 msgs_in), the simulator's CPU and the video frames per second the link
 decoded (`sim_fps`: what the simulator delivered; below 90 % of its target
-the run was starved and says so), the TUI's own CPU in hold_tui, and the load
-average. `--sim-cpu N` pins the simulator to core N and this benchmark, the
+the run was starved and says so), the TUI's own CPU in hold_tui, the link's
+latency figures (frame/navdata arrival -> AT datagram) and the load average. `--sim-cpu N` pins the simulator to core N and this benchmark, the
 daemon and the TUI to the other cores (sched_setaffinity; the simulator
 through `taskset`), so the daemon's figure is its own and not the cost of
 sharing cores with a 30 fps renderer.
@@ -55,6 +55,7 @@ PHASES = ("idle", "hold", "hold_tui")
 SETTLE_S = 3.0            # after a phase change, before measuring (take-off transients, TUI start-up)
 STARVED_FRACTION = 0.9    # delivered fps below this fraction of the target: the simulator was starved
 DEFAULT_FPS = 30
+LATENCY_KEYS = ("frame_to_at_p50", "frame_to_at_p99", "navdata_to_at_p50", "navdata_to_at_p99")   # the link's meter
 
 
 def _status(client: Client, tries: int = 5) -> dict:
@@ -75,7 +76,8 @@ def _sample(stack: DemoStack, client: Client, extra_pid: int | None) -> dict:
             "pids": {int(v.get("pid", 0)): name for name, v in stages.items()},
             "msgs_in": {name: int(v.get("msgs_in", 0)) for name, v in stages.items()},
             "restarts": {name: int(v.get("restarts", 0)) for name, v in stages.items()},
-            "frames": int(stages.get("link", {}).get("info", {}).get("video_frames", 0)), "mode": st.get("mode", "")}
+            "frames": int(stages.get("link", {}).get("info", {}).get("video_frames", 0)), "mode": st.get("mode", ""),
+            "latency_ms": {k: v for k, v in st.get("latency_ms", {}).items() if k in LATENCY_KEYS}}
 
 
 def measure(stack: DemoStack, client: Client, seconds: float, extra_pid: int | None = None) -> dict:
@@ -104,7 +106,7 @@ def measure(stack: DemoStack, client: Client, seconds: float, extra_pid: int | N
     out = {"total_pct": sum(s["cpu_pct"] for s in stages.values() if s["cpu_pct"] == s["cpu_pct"]),
            "stages": dict(sorted(stages.items(), key=lambda kv: -kv[1]["cpu_pct"])),
            "sim_pct": 100.0 * (b["sim"] - a["sim"]) / wall, "sim_fps": max(0, b["frames"] - a["frames"]) / wall,
-           "load_avg": list(os.getloadavg()), "seconds": wall, "mode": b["mode"]}
+           "load_avg": list(os.getloadavg()), "seconds": wall, "mode": b["mode"], "latency_ms": b["latency_ms"]}
     if extra_pid:
         out["tui_pct"] = 100.0 * (b["extra"] - a["extra"]) / wall
     return out
@@ -232,6 +234,9 @@ def print_table(result: dict, fps: int, sim_cpu: int | None) -> None:
     print(f"{'sim fps':<12}" + "".join(f"{result[p]['sim_fps']:8.1f}" + " " * 14 for p in PHASES))
     print(f"{'load (1 min)':<12}" + "".join(f"{result[p]['load_avg'][0]:8.2f}" + " " * 14 for p in PHASES))
     print(f"TUI process itself (not in the total): {result['hold_tui'].get('tui_pct', 0.0):.1f} %")
+    lat = result["hold"]["latency_ms"]
+    if lat:
+        print("latency in HOLD (ms, the link's newest samples): " + ", ".join(f"{k} {v:.1f}" for k, v in lat.items()))
     bad = starved(result, fps)
     if bad:
         print(f"STARVED: the simulator delivered below {STARVED_FRACTION:.0%} of {fps} fps in {', '.join(bad)}: "
