@@ -6,6 +6,7 @@ bus bytes it passes through unchanged, every message, in order."""
 
 from __future__ import annotations
 
+import pytest
 import zmq
 
 from dronehold import config
@@ -18,6 +19,8 @@ from dronehold.runtime.supervisor import _Proxy
 from dronehold.stage import Stage
 from dronehold.transport import bus
 from dronehold.transport import endpoints as paths
+
+pytestmark = pytest.mark.realtime   # real sockets: one at a time (tests/conftest.py)
 
 WAIT_MS = 5000      # a generous bound for a socket to have work; the tests wait on work, never on time
 
