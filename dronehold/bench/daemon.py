@@ -1,6 +1,7 @@
 """`dronehold bench daemon`: what the process runtime costs a companion computer.
 
     dronehold bench daemon [--seconds N] [--json] [--sim-cpu N] [--seed N] [--scene FILE] [--fps N]
+    dronehold bench daemon --codec [--json]
 
 Starts `dronehold sim` and `dronehold daemon` as `dronehold demo` does
 (`DemoStack`: ephemeral ports, a private runtime directory) and measures three
@@ -27,6 +28,8 @@ sharing cores with a 30 fps renderer.
 JSON (`--json`): {"idle": {"total_pct": …, "stages": {name: {"cpu_pct": …,
 "msgs_in_hz": …}}, "sim_pct": …, "sim_fps": …, "load_avg": …, "seconds": …},
 "hold": {…}, "hold_tui": {… "tui_pct": …}, "sim_fps": the lowest phase's}.
+`--codec` prints only what encoding and decoding one bus frame costs (thread
+CPU, so load-independent) for the messages the bus carries most.
 Figures only: the machine's load is printed beside them (read them with it).
 """
 
@@ -42,6 +45,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import timeit
 from typing import Any
 
 from dronehold import config
@@ -49,7 +53,8 @@ from dronehold.app.demo import DemoStack, fly_mission
 from dronehold.bench.proccpu import proc_cpu_s, tree_cpu_s
 from dronehold.client import Client
 from dronehold.errors import DroneholdError
-from dronehold.messages import Telemetry
+from dronehold.messages import Heartbeat, LinkBytes, Navdata, State, Telemetry
+from dronehold.transport import bus
 
 PHASES = ("idle", "hold", "hold_tui")
 SETTLE_S = 3.0            # after a phase change, before measuring (take-off transients, TUI start-up)
@@ -109,6 +114,23 @@ def measure(stack: DemoStack, client: Client, seconds: float, extra_pid: int | N
            "load_avg": list(os.getloadavg()), "seconds": wall, "mode": b["mode"], "latency_ms": b["latency_ms"]}
     if extra_pid:
         out["tui_pct"] = 100.0 * (b["extra"] - a["extra"]) / wall
+    return out
+
+
+# ------------------------------------------------------------------ the codec
+
+def codec_costs(n: int = 2000, repeat: int = 5) -> dict[str, dict[str, float]]:
+    """Thread CPU µs to encode one bus frame (`bus.pack`) and to decode it (`bus.unpack`), best of
+    `repeat` rounds of n, for the messages the bus carries most (the per-message cost every stage pays)."""
+    samples = {"state": State(t=1.0, seq=5, x=1.0, covariance=[0.1] * 100),
+               "navdata": Navdata(t=1.0, seq=3), "link_bytes": LinkBytes(t=1.0, seq=3, data=b"x" * 500),
+               "heartbeat": Heartbeat(t=1.0, stage="ekf", pid=1, info={"latency_ms": 1.0, "bus_gaps": 0})}
+    out = {}
+    for name, msg in samples.items():
+        frame = bus.pack(msg)
+        enc = min(timeit.Timer(lambda: bus.pack(msg), timer=time.thread_time).repeat(repeat, n)) / n * 1e6
+        dec = min(timeit.Timer(lambda: bus.unpack(frame), timer=time.thread_time).repeat(repeat, n)) / n * 1e6
+        out[name] = {"bytes": len(frame), "encode_us": enc, "decode_us": dec}
     return out
 
 
@@ -254,7 +276,17 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--scene", default=None, help="scene file or shipped scene name (default room)")
     ap.add_argument("--fps", type=int, default=DEFAULT_FPS, help=f"simulator frame rate (default {DEFAULT_FPS})")
+    ap.add_argument("--codec", action="store_true",
+                    help="only the bus codec's CPU per message (load-independent), no flight")
     args = ap.parse_args(argv)
+    if args.codec:
+        costs = codec_costs()
+        if args.json:
+            print(json.dumps(costs, indent=2))
+        else:
+            for name, c in costs.items():
+                print(f"{name:<11} {c['bytes']:5d} B  encode {c['encode_us']:5.1f} µs  decode {c['decode_us']:5.1f} µs")
+        return 0
     if args.seconds <= 0:
         ap.error("--seconds must be > 0")
     say = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
