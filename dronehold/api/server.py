@@ -54,6 +54,7 @@ class ApiRunner(StageRunner):
         self.emergency.setsockopt(zmq.IMMEDIATE, 1)    # no link process: nothing queued (the bus copy still goes)
         self.emergency.connect(endpoints["emergency"])
         self.poller.register(self.router, zmq.POLLIN)
+        self._urgent.add(self.router)    # an operator's request (an emergency) never waits for the deferred inputs
         self._ident: bytes | None = None
         self._anon = 0
         self.requests = self.bad_requests = self.telemetry_sent = 0

@@ -112,8 +112,8 @@ class ApiStage(Stage):
     # process runtime (saves the api process ~400 decodes a second)
     latest_only = (Frame, PredictedState, State, Navdata, VisualPose, Command)
     # all but Events (forwarded to the operators at once) are read at the 10 Hz
-    # telemetry tick, before a request, or every DEFERRED_MAX_S, not as they come:
-    # the api process wakes ~15 times a second instead of hundreds
+    # telemetry tick (or every DEFERRED_MAX_S), not as they come: the api process
+    # wakes ~15 times a second instead of hundreds; requests never wait for them
     deferred = (State, PredictedState, VisualPose, Navdata, Heartbeat, MapUpdate, Frame, Command)
     LOCAL_ACTIONS = ("status", "ping")
 

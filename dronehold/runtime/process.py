@@ -130,6 +130,7 @@ class StageRunner:
         for s in self.bus.subs:
             self.poller.register(s, zmq.POLLIN)
         self._deferred_socks = list(self.bus.deferred_subs)   # read in take_deferred, never polled
+        self._urgent: set[zmq.Socket] = set()      # drained before the deferred inputs (the api's requests)
         self._passthrough = bool(stage.passthrough)
         self._side: dict[zmq.Socket, tuple] = {}      # side-input SUB -> the message classes it may carry
         for endpoint, types in dict(stage.side_inputs).items():
@@ -399,10 +400,14 @@ class StageRunner:
             if self._join_sub.poll(int(timeout_s * 1000) + 1 if timeout_s > 0 else 0):
                 self._take_snapshots()
             return
-        ready = self.poller.poll(int(timeout_s * 1000) + 1 if timeout_s > 0 else 0)
-        if ready:
+        ready = [sock for sock, _ in self.poller.poll(int(timeout_s * 1000) + 1 if timeout_s > 0 else 0)]
+        for sock in ready:
+            if sock in self._urgent:
+                self.drain(sock)
+        rest = [sock for sock in ready if sock not in self._urgent]
+        if rest:
             self.take_deferred()       # what the woken inputs may need (a frame's prior States) comes first
-        for sock, _ in ready:
+        for sock in rest:
             self.drain(sock)
 
     def run(self) -> None:
