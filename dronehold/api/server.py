@@ -54,15 +54,16 @@ class ApiRunner(StageRunner):
         self.emergency.setsockopt(zmq.IMMEDIATE, 1)    # no link process: nothing queued (the bus copy still goes)
         self.emergency.connect(endpoints["emergency"])
         self.poller.register(self.router, zmq.POLLIN)
+        self._urgent.add(self.router)    # an operator's request (an emergency) never waits for the deferred inputs
         self._ident: bytes | None = None
         self._anon = 0
         self.requests = self.bad_requests = self.telemetry_sent = 0
 
-    def drain(self, sock: zmq.Socket) -> None:
+    def drain(self, sock: zmq.Socket, batch: int = MAX_BATCH) -> None:
         if sock is self.router:
             self._requests()
         else:
-            super().drain(sock)
+            super().drain(sock, batch)
 
     def _reply_error(self, ident: bytes, error: str, request_id: str = "") -> None:
         self.bad_requests += 1
