@@ -131,7 +131,7 @@ class EkfSettings:
     nav_velocity_sigma_m_s: float = setting(0.4, min=0.001, doc="navdata body velocity noise while vision is good")
     nav_velocity_lost_sigma_m_s: float = setting(0.05, min=0.001, doc="navdata body velocity noise while vision is lost")
     nav_velocity_sigma_per_yaw_rate: float = setting(0.0, min=0.0, max=1.0, doc="navdata velocity noise added per rad/s of yaw rate (m/s per rad/s): the optical flow is worse in turns")
-    flow_lever_arm_m: float = setting(-0.09, min=-0.5, max=0.5, doc="where the AR.Drone 2's optical flow measures, ahead of the yaw axis (m, negative: behind): a yaw rate w (rad/s, clockwise) adds w * this to its rightward velocity (docs/real-drone.md)")
+    flow_lever_arm_m: float = setting(0.0, min=-0.5, max=0.5, doc="where the AR.Drone 2's optical flow measures, ahead of the yaw axis (m, negative: behind): a yaw rate w (rad/s, clockwise) adds w * this to its rightward velocity; one real flight measured -0.09, off until a second confirms it (docs/real-drone.md)")
     nav_attitude_sigma_deg: float = setting(1.0, min=0.01)
     nav_yaw_sigma_deg: float = setting(2.0, min=0.01)
     nav_altitude_sigma_m: float = setting(0.03, min=0.001)

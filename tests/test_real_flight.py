@@ -81,11 +81,10 @@ def test_navdata_only_ekf_against_mocap_and_dead_reckoning(ekf_result):
     ekf = ekf_result["tracks"]["EKF (navdata only)"]
     dr = ekf_result["tracks"]["dead reckoning"]
     odo = ekf_result["tracks"]["ardrone_autonomy odometry"]
-    # measured on this slice: EKF 0.23 m and dead reckoning 0.22 m after 10 s airborne (navdata only,
-    # the EKF has nothing but the flow lever arm to correct the flow with; that moves it ~6 cm across
-    # the -321 deg turn), ardrone_autonomy's odometry 1.6 m
+    # measured on this slice: EKF and dead reckoning 0.20 m after 10 s airborne (navdata only, the
+    # EKF has nothing to correct the flow with), ardrone_autonomy's odometry 1.6 m
     assert ekf["drift_after_10s_m"] < 0.35
-    assert ekf["drift_after_10s_m"] <= 1.1 * dr["drift_after_10s_m"]
+    assert ekf["drift_after_10s_m"] <= 1.05 * dr["drift_after_10s_m"]
     assert odo["drift_after_10s_m"] > 2.0 * ekf["drift_after_10s_m"]
     assert ekf["velocity_rmse_m_s"] < 0.2 and ekf["height_rmse_m"] < 0.05
 

@@ -35,9 +35,9 @@ def _ekf_velocity_rmse(flight_dir, lever_m: float) -> float:
 
 
 def test_the_flow_lever_arm_fitted_on_the_first_turn_halves_the_ekf_velocity_error_in_the_second(flight_dir):
-    default = config.Settings().ekf.flow_lever_arm_m
-    assert -0.15 < default < 0.0          # behind the yaw axis, within the hull
-    with_lever = _ekf_velocity_rmse(flight_dir, default)
+    measured = SENSOR_MODELS["ardrone2"].flow_lever_arm_m     # fitted on the first turn (docs/real-drone.md)
+    assert -0.15 < measured < 0.0          # behind the yaw axis, within the hull
+    with_lever = _ekf_velocity_rmse(flight_dir, measured)
     without = _ekf_velocity_rmse(flight_dir, 0.0)
     # measured: 0.08 against 0.16 m/s (the drone's centre from the mocap pivot, ekf_real.centre_truth)
     assert with_lever < 0.7 * without

@@ -62,7 +62,7 @@ class Scenario:
     nav_velocity_sigma: float = 0.05
     nav_velocity_bias: tuple[float, float] = (0.03, -0.02)
     nav_flow_locked: bool = True        # False: textureless floor, the flow reads bias + noise whatever the motion
-    nav_flow_lever_m: float = -0.09     # the flow measures this far ahead of the yaw axis (the real AR.Drone 2's, docs/real-drone.md)
+    nav_flow_lever_m: float = 0.0       # the flow measures this far ahead of the yaw axis (the real AR.Drone 2: -0.09, docs/real-drone.md)
     nav_attitude_sigma: float = 0.2
     nav_attitude_bias: tuple[float, float] = (0.3, -0.2)
     nav_yaw_drift_deg_s: float = 0.3
