@@ -195,6 +195,11 @@ class State(Message):
     flying: bool = False
     battery_pct: int = 0
     source_t: float = 0.0       # time of the newest measurement folded in
+    # what the horizontal velocity rests on (the disturbance observer learns only from a
+    # velocity that sees the world); absent in recordings made before these fields:
+    # "unverified" and 0.0, which the observer treats as "do not learn"
+    flow: str = "unverified"    # the EKF's optical-flow check: locked | unverified | unlocked (no lock: misses the motion)
+    vision_fused_t: float = 0.0  # capture time of the newest visual pose fused (0.0: none yet)
 
 
 @dataclass(frozen=True, kw_only=True)

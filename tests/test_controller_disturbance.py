@@ -9,6 +9,7 @@ import math
 import pytest
 
 from dronehold.config import Settings
+from dronehold.controller import disturbance
 from dronehold.controller.disturbance import DisturbanceObserver
 from dronehold.controller.pid import Pid
 from dronehold.controller.position import PositionController, Target
@@ -20,9 +21,13 @@ DELAY = 0.1
 
 
 def _fly(obs: DisturbanceObserver, force, seconds: float, command=lambda t, obs: (0.0, 0.0), kind="move",
-         yaw_deg: float = 0.0, dt: float = 0.005, t0: float = 0.0, vision: str = "good"):
+         yaw_deg: float = 0.0, dt: float = 0.005, t0: float = 0.0, vision: str = "good", flow: str = "unverified",
+         velocity=None):
     """An airframe that flies the flight model (c1, c2, c3, the command delay) plus a world
-    force (constant, or force(t)); kind may be kind(t); returns its velocity at the end."""
+    force (constant, or force(t)); kind may be kind(t); vision "good": a pose fused 0.15 s
+    before every State (its usual latency), "stale": still "good" in the State (its 0.5 s
+    timeout) but none fused since t0, "lost": none since t0; velocity(t, v) is what
+    the EKF reports (default the truth). Returns its velocity at the end."""
     v, tilt, t, queue = [0.0, 0.0], [0.0, 0.0], t0, []
     c1, c2, c3 = C[0], C[1], C[2]
     psi = math.radians(yaw_deg)
@@ -42,8 +47,11 @@ def _fly(obs: DisturbanceObserver, force, seconds: float, command=lambda t, obs:
         f = force(t) if callable(force) else force
         for i in (0, 1):
             v[i] += dt * (c1 * (c2 * F[i] - v[i]) + f[i])
-        obs.update(State(t=t, vx=v[0], vy=v[1], yaw_deg=yaw_deg, roll_deg=math.degrees(phi),
-                         pitch_deg=math.degrees(theta), flying=True, vision=vision))
+        fused_t = t - 0.15 if vision == "good" else max(0.0, t0 - 0.15)
+        vx, vy = velocity(t, v) if velocity else v
+        obs.update(State(t=t, vx=vx, vy=vy, yaw_deg=yaw_deg, roll_deg=math.degrees(phi),
+                         pitch_deg=math.degrees(theta), flying=True, vision="good" if vision == "stale" else vision, flow=flow,
+                         vision_fused_t=fused_t))
     return v
 
 
@@ -74,14 +82,17 @@ def test_feedforward_cancels_the_force_and_is_capped():
     assert math.hypot(roll, fwd) == pytest.approx(s.control.disturbance_max_tilt)
 
 
-def test_observer_holds_through_firmware_hover_and_resets_on_the_ground():
+def test_observer_holds_through_firmware_hover_then_decays_and_resets_on_the_ground():
     obs = DisturbanceObserver(C, TILT, DELAY, 2.0)
     # hover commands from 6 s (ours act for control_s more), the force changes at 6.5 s
     _fly(obs, lambda t: (0.2, 0.0) if t < 6.5 else (-0.5, 0.0), 6.4, kind=lambda t: "move" if t < 6.0 else "hover")
     d = list(obs.d)
     assert d[0] == pytest.approx(0.2, abs=0.01) and not obs.tracking
-    _fly(obs, (-0.5, 0.0), 2.0, kind="hover", t0=6.4)         # the firmware flies: its tilt is unknown
-    assert obs.d == d and not obs.tracking
+    _fly(obs, (-0.5, 0.0), 0.6, kind="hover", t0=6.4)         # the firmware flies: its tilt is unknown
+    assert obs.d == d and not obs.tracking                     # held through a short spell
+    _fly(obs, (-0.5, 0.0), 4.0, kind="hover", t0=7.0)         # 4.9 s without learning: 3.9 s of decay
+    k = math.exp(-(11.0 - (6.0 + DELAY) - disturbance.HOLD_S) / disturbance.DECAY_S)   # learnt until 6.1 s
+    assert obs.d[0] == pytest.approx(d[0] * k, rel=0.05) and obs.d[0] > 0.0   # fades, never learns the hover
     obs.update(State(t=100.0, flying=False))
     assert obs.d == [0.0, 0.0]
 
@@ -112,12 +123,47 @@ def test_pid_does_not_wind_up_while_saturated():
     assert terms.output == 0.5 and terms.i < 0.06
 
 
-def test_observer_holds_while_the_velocity_is_the_flows_alone():
+def test_observer_takes_back_what_it_learnt_on_a_velocity_blind_to_the_world():
     # vision lost: the EKF's velocity is the optical flow's, which over a plain floor reads ~0
-    # (no lock); learning from it would invent a force against every command
-    obs = DisturbanceObserver(C, TILT, DELAY, 2.0)
-    _fly(obs, (0.2, 0.0), 6.0)
+    # (no lock); learning from it would invent a force against every command. The State
+    # says so a few frames late (no fused pose for VISION_FRESH_S): what was learnt after the
+    # newest fused pose is taken back
+    obs = DisturbanceObserver(C, TILT, DELAY, 5.0)
+    push = lambda t, obs: (0.3, 0.0)
+    _fly(obs, (0.2, 0.0), 6.0, push)
     learned = list(obs.d)
     assert learned[0] == pytest.approx(0.2, abs=0.03)
-    _fly(obs, (-0.6, 0.3), 2.0, t0=6.0, vision="lost")
-    assert obs.d == learned
+    dead_flow = lambda t, v: (0.0, 0.0)
+    # the last pose fused at 5.85 s; from 6.0 s the velocity reads the dead flow's 0
+    _fly(obs, (0.2, 0.0), 0.5, push, t0=6.0, vision="stale", velocity=dead_flow)
+    assert not obs.tracking and obs.d[0] == pytest.approx(learned[0], abs=0.01)
+    # without the take-back the 0.15 s learnt on the dead flow would have moved it far
+    again = DisturbanceObserver(C, TILT, DELAY, 5.0)
+    _fly(again, (0.2, 0.0), 6.0, push)
+    _fly(again, (0.2, 0.0), 0.14, push, t0=6.0, vision="stale", velocity=dead_flow)
+    assert again.tracking and again.d[0] < learned[0] - 0.3
+
+
+@pytest.mark.parametrize("flow", ["unlocked", "locked"])
+def test_observer_learns_only_while_the_flow_check_does_not_say_unlocked(flow):
+    # an unlocked flow: the velocity is the visual positions' rate, shrunk by a map scale the
+    # EKF has not found (the corridor: 0.6x); it must not be read as a force against the command
+    obs = DisturbanceObserver(C, TILT, DELAY, 5.0)
+    shrunk = lambda t, v: (0.6 * v[0], 0.6 * v[1])
+    _fly(obs, (0.0, 0.0), 4.0, lambda t, obs: (0.3 * math.sin(2.0 * t), 0.0), flow=flow, velocity=shrunk)
+    if flow == "unlocked":
+        assert obs.d == [0.0, 0.0] and not obs.tracking
+    else:
+        assert obs.tracking and max(abs(v) for v in obs.d) > 0.05     # locked: it learns (here the fake force)
+
+
+def test_an_old_recordings_state_teaches_nothing():
+    # States recorded before the flow/vision_fused_t fields decode with their defaults
+    import msgpack
+
+    from dronehold.messages import decode
+    old = State(t=1.0, vx=0.3, flying=True, vision="good").to_dict()
+    del old["flow"], old["vision_fused_t"]
+    st = decode(msgpack.packb(old, use_bin_type=True))
+    assert st.flow == "unverified" and st.vision_fused_t == 0.0
+    assert not disturbance.sees_world(st)

@@ -283,6 +283,11 @@ class DelayedFusion:
         """The flow check has enough moving windows and found the flow locked."""
         return not self._flow_unlocked and len(self._flow_errors) >= FLOW_CHECK_SAMPLES // 2
 
+    @property
+    def flow_state(self) -> str:
+        """The flow check's verdict as the State carries it: locked | unverified | unlocked."""
+        return "unlocked" if self._flow_unlocked else "locked" if self.flow_verified else "unverified"
+
     def _check_flow(self, e: VisionEntry) -> None:
         """Compare the horizontal displacement of the visual poses over ~FLOW_CHECK_WINDOW_S
         with the navdata odometry's. For windows where vision saw the drone move, the

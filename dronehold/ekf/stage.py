@@ -378,7 +378,8 @@ class EkfStage(Stage):
                     yaw_deg=float(x[YAW]), yaw_rate_deg_s=float(x[DYAW]), covariance=P.ravel().tolist(),
                     vision=self._vision_state(nav.t), scale=float(self.scale),
                     scale_confidence=float(self.scale_confidence), flying=is_flying(nav),
-                    battery_pct=int(nav.battery_pct), source_t=float(nav.t))
+                    battery_pct=int(nav.battery_pct), source_t=float(nav.t), flow=self.fusion.flow_state,
+                    vision_fused_t=float(self._t_last_fused or 0.0))
 
     def _publish(self, nav: Navdata, ahead_s: float = 0.0) -> list[Message]:
         """State and PredictedState at ahead_s past the newest navdata (> 0: tick's bridge)."""
@@ -420,7 +421,7 @@ class EkfStage(Stage):
             "vision_fused": c.vision_fused, "vision_gated": c.vision_rejected,
             "vision_reanchored": c.vision_reanchored, "floor_steps": c.floor_steps, "yaw_steps": c.yaw_steps,
             "vision_altitude_rejected": self.sonar.rejected, "anchors_rejected": self.sonar.anchors_rejected,
-            "flow": "unlocked" if self.fusion.flow_unlocked else "locked" if self.fusion.flow_verified else "unverified",
+            "flow": self.fusion.flow_state,
             "navdata_late": c.navdata_late, "duplicates": self.duplicates, "too_old": c.too_old,
             "navdata_us": round(float(np.median(self._navdata_us)), 1) if self._navdata_us else 0.0,
             "vision_us": round(float(np.median(self._vision_us)), 1) if self._vision_us else 0.0,
