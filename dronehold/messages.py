@@ -198,7 +198,7 @@ class State(Message):
     # what the horizontal velocity rests on (the disturbance observer learns only from a
     # velocity that sees the world); absent in recordings made before these fields:
     # "unverified" and 0.0, which the observer treats as "do not learn"
-    flow: str = "unverified"    # the EKF's optical-flow check: locked | unverified | unlocked (no lock: misses the motion)
+    flow: str = "unverified"    # the EKF's optical-flow check: locked | unverified | suspect (undecided, misses so far) | unlocked (misses the motion)
     vision_fused_t: float = 0.0  # capture time of the newest visual pose fused (0.0: none yet)
 
 

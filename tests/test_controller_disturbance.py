@@ -144,14 +144,14 @@ def test_observer_takes_back_what_it_learnt_on_a_velocity_blind_to_the_world():
     assert again.tracking and again.d[0] < learned[0] - 0.3
 
 
-@pytest.mark.parametrize("flow", ["unlocked", "locked"])
-def test_observer_learns_only_while_the_flow_check_does_not_say_unlocked(flow):
+@pytest.mark.parametrize("flow", ["unlocked", "suspect", "locked"])
+def test_observer_learns_only_while_the_flow_check_does_not_find_the_flow_unlocked(flow):
     # an unlocked flow: the velocity is the visual positions' rate, shrunk by a map scale the
     # EKF has not found (the corridor: 0.6x); it must not be read as a force against the command
     obs = DisturbanceObserver(C, TILT, DELAY, 5.0)
     shrunk = lambda t, v: (0.6 * v[0], 0.6 * v[1])
     _fly(obs, (0.0, 0.0), 4.0, lambda t, obs: (0.3 * math.sin(2.0 * t), 0.0), flow=flow, velocity=shrunk)
-    if flow == "unlocked":
+    if flow in ("unlocked", "suspect"):
         assert obs.d == [0.0, 0.0] and not obs.tracking
     else:
         assert obs.tracking and max(abs(v) for v in obs.d) > 0.05     # locked: it learns (here the fake force)

@@ -126,7 +126,8 @@ def test_hold_in_wind_median_over_three_seeds():
     from dronehold.bench.hold import fly
 
     rms = []
-    settings = Settings().replace(control={"disturbance_observer": True})     # off by default: docs/disturbance.md
+    settings = Settings()
+    assert settings.control.disturbance_observer                       # the default
     for seed in (1, 2, 3):
         trace = fly(settings, SCENES_DIR / "room.toml", PROFILES["wind"], "dronehold", seed, push_m=0.2,
                     push_dir_deg=90.0, duration_s=0.0, pre_push_s=6.0)

@@ -22,7 +22,9 @@ the model's c3 lag.
 
 What it learns from: only a velocity that sees the world (`sees_world`): a visual
 pose fused less than VISION_FRESH_S before the State, and the EKF's optical-flow
-check not saying "unlocked" (State.flow). Otherwise the EKF's horizontal velocity is
+check not finding the flow unlocked, nor suspecting it before its verdict (State.flow
+"locked" or "unverified": over the room's textured floor the hold moves too little for
+a verdict, so "locked" alone would never learn there). Otherwise the EKF's horizontal velocity is
 something the observer must not explain with a force: coasting without vision it is
 the optical flow's alone (over a plain floor a flow without lock reads ~0 whatever
 the drone does), and with an unlocked flow it is the visual positions' rate, which
@@ -98,9 +100,9 @@ ROLLBACK_S = 1.0           # estimates kept to take back what was learnt after t
 
 def sees_world(state: State) -> bool:
     """The State's horizontal velocity rests on the world: a visual pose fused recently
-    and an optical flow the EKF's check has not found unlocked (module docstring)."""
+    and an optical flow the EKF's check has not found (or suspected) unlocked (module docstring)."""
     return (state.vision != "lost" and state.vision_fused_t > 0.0
-            and state.t - state.vision_fused_t <= VISION_FRESH_S and state.flow != "unlocked")
+            and state.t - state.vision_fused_t <= VISION_FRESH_S and state.flow in ("locked", "unverified"))
 
 
 class DisturbanceObserver:

@@ -51,6 +51,9 @@ FLOW_CHECK_MIN_MOTION_M = 0.1   # windows in which vision saw less motion say no
 FLOW_CHECK_SAMPLES = 45      # median over this many moving windows
 FLOW_UNLOCKED_RATIO = 0.7    # the flow misses more than this share of the motion: no lock
 FLOW_LOCKED_RATIO = 0.4      # ... less than this: locked again
+FLOW_SUSPECT_SAMPLES = 5     # before the check decides: this many windows whose median misses more than
+                             # FLOW_UNLOCKED_RATIO make the flow "suspect" for the State (the filter's own
+                             # weighting waits for the verdict; the disturbance observer does not learn on it)
 RESUME_DRIFT_M_S = 0.2       # a seeded start: how fast the firmware's hover may have drifted while no filter ran
 YAW_STEP_MAX_GAP_S = 0.1     # a yaw step is judged between packets at most this far apart
 COAST_GRACE_S = 0.25         # no fused pose for longer than this is a coast (poses come 100-150 ms late)
@@ -178,6 +181,7 @@ class DelayedFusion:
         self._flow_errors: deque[float] = deque(maxlen=FLOW_CHECK_SAMPLES)
         self.flow_miss_ratio = 0.0
         self._flow_unlocked = False
+        self._flow_suspect = False
         self._seed: tuple[float, np.ndarray, np.ndarray] | None = None
 
     def seed(self, t: float, x: np.ndarray, P: np.ndarray) -> None:
@@ -285,8 +289,13 @@ class DelayedFusion:
 
     @property
     def flow_state(self) -> str:
-        """The flow check's verdict as the State carries it: locked | unverified | unlocked."""
-        return "unlocked" if self._flow_unlocked else "locked" if self.flow_verified else "unverified"
+        """The flow check's verdict as the State carries it: locked | unverified | suspect
+        (undecided, but the windows so far say it misses the motion) | unlocked."""
+        if self._flow_unlocked:
+            return "unlocked"
+        if self.flow_verified:
+            return "locked"
+        return "suspect" if self._flow_suspect else "unverified"
 
     def _check_flow(self, e: VisionEntry) -> None:
         """Compare the horizontal displacement of the visual poses over ~FLOW_CHECK_WINDOW_S
@@ -311,7 +320,11 @@ class DelayedFusion:
             return
         self._flow_errors.append(float(np.linalg.norm(dv - do)) / moved)
         if len(self._flow_errors) < FLOW_CHECK_SAMPLES // 2:
-            return                          # a median of a few windows is vision noise, not the flow
+            # a median of a few windows is vision noise, not the flow: no verdict, only a suspicion
+            self._flow_suspect = (len(self._flow_errors) >= FLOW_SUSPECT_SAMPLES
+                                  and float(np.median(self._flow_errors)) > FLOW_UNLOCKED_RATIO)
+            return
+        self._flow_suspect = False
         self.flow_miss_ratio = float(np.median(self._flow_errors))
         if self.flow_miss_ratio > FLOW_UNLOCKED_RATIO:
             self._flow_unlocked = True
