@@ -218,7 +218,7 @@ class ControlSettings:
     command_on_vision: bool = setting(True, doc="also command at once on the first state after a new visual pose (false: only every command_period_s)")
     disturbance_observer: bool = setting(True, doc="HOLD/GOTO cancel the horizontal disturbance (wind, lean, trim) estimated from the EKF's velocity and the commanded tilt, learnt only while that velocity sees the world (a fresh visual pose, a flow not unlocked; docs/disturbance.md)")
     disturbance_bandwidth_rad_s: float = setting(5.0, min=0.1, max=20.0, doc="the observer's poles at -w: it lags a changing disturbance by ~2/w, so 2/w ~ the 0.26 s command-to-tilt lag (faster buys nothing the airframe can follow); the gusts' corner is 0.5 rad/s")
-    disturbance_max_tilt: float = setting(0.3, min=0.0, max=1.0, doc="cap on the feed-forward tilt (PCMD fraction): max_tilt minus this is left to the PIDs")
+    disturbance_max_tilt: float = setting(0.3, min=0.0, max=1.0, doc="cap on the feed-forward tilt (PCMD fraction): max_tilt minus this is left to the PIDs (0.2 = ~0.42 m/s^2, three sigma of the wind profile's gust drag)")
 
 
 @dataclass(frozen=True)
