@@ -51,6 +51,9 @@ FLOW_CHECK_MIN_MOTION_M = 0.1   # windows in which vision saw less motion say no
 FLOW_CHECK_SAMPLES = 45      # median over this many moving windows
 FLOW_UNLOCKED_RATIO = 0.7    # the flow misses more than this share of the motion: no lock
 FLOW_LOCKED_RATIO = 0.4      # ... less than this: locked again
+FLOW_SUSPECT_SAMPLES = 5     # before the check decides: this many windows whose median misses more than
+                             # FLOW_UNLOCKED_RATIO make the flow "suspect" for the State (the filter's own
+                             # weighting waits for the verdict; the disturbance observer does not learn on it)
 RESUME_DRIFT_M_S = 0.2       # a seeded start: how fast the firmware's hover may have drifted while no filter ran
 YAW_STEP_MAX_GAP_S = 0.1     # a yaw step is judged between packets at most this far apart
 COAST_GRACE_S = 0.25         # no fused pose for longer than this is a coast (poses come 100-150 ms late)
@@ -75,6 +78,8 @@ class NoiseModel:
     nav_velocity_unlocked_m_s: float         # velocity noise while the optical flow has no lock
     flow_unverified_drift_m_s: float         # coasting on an unverified flow: drift it may hide
     yaw_step_deg: float                      # a navdata yaw jump this much beyond the predicted turn is a re-base
+    flow_lever_m: float = 0.0                # the flow's measuring point ahead of the yaw axis (sensors.body_velocity)
+    nav_velocity_per_yaw_rate: float = 0.0   # velocity noise added per rad/s of yaw rate (the flow's error grows in turns)
 
     @classmethod
     def from_settings(cls, e: EkfSettings) -> "NoiseModel":
@@ -85,7 +90,8 @@ class NoiseModel:
                    vision_gate_sigma=e.vision_gate_sigma, reanchor_after=e.vision_reanchor_after,
                    reanchor_spread_m=e.vision_reanchor_spread_m, command_timeout_s=e.command_timeout_s,
                    nav_velocity_unlocked_m_s=e.nav_velocity_unlocked_sigma_m_s,
-                   flow_unverified_drift_m_s=e.flow_unverified_drift_m_s, yaw_step_deg=e.yaw_step_deg)
+                   flow_unverified_drift_m_s=e.flow_unverified_drift_m_s, yaw_step_deg=e.yaw_step_deg,
+                   flow_lever_m=e.flow_lever_arm_m, nav_velocity_per_yaw_rate=e.nav_velocity_sigma_per_yaw_rate)
 
 
 @dataclass
@@ -178,6 +184,7 @@ class DelayedFusion:
         self._flow_errors: deque[float] = deque(maxlen=FLOW_CHECK_SAMPLES)
         self.flow_miss_ratio = 0.0
         self._flow_unlocked = False
+        self._flow_suspect = False
         self._seed: tuple[float, np.ndarray, np.ndarray] | None = None
 
     def seed(self, t: float, x: np.ndarray, P: np.ndarray) -> None:
@@ -283,6 +290,16 @@ class DelayedFusion:
         """The flow check has enough moving windows and found the flow locked."""
         return not self._flow_unlocked and len(self._flow_errors) >= FLOW_CHECK_SAMPLES // 2
 
+    @property
+    def flow_state(self) -> str:
+        """The flow check's verdict as the State carries it: locked | unverified | suspect
+        (undecided, but the windows so far say it misses the motion) | unlocked."""
+        if self._flow_unlocked:
+            return "unlocked"
+        if self.flow_verified:
+            return "locked"
+        return "suspect" if self._flow_suspect else "unverified"
+
     def _check_flow(self, e: VisionEntry) -> None:
         """Compare the horizontal displacement of the visual poses over ~FLOW_CHECK_WINDOW_S
         with the navdata odometry's. For windows where vision saw the drone move, the
@@ -306,7 +323,11 @@ class DelayedFusion:
             return
         self._flow_errors.append(float(np.linalg.norm(dv - do)) / moved)
         if len(self._flow_errors) < FLOW_CHECK_SAMPLES // 2:
-            return                          # a median of a few windows is vision noise, not the flow
+            # a median of a few windows is vision noise, not the flow: no verdict, only a suspicion
+            self._flow_suspect = (len(self._flow_errors) >= FLOW_SUSPECT_SAMPLES
+                                  and float(np.median(self._flow_errors)) > FLOW_UNLOCKED_RATIO)
+            return
+        self._flow_suspect = False
         self.flow_miss_ratio = float(np.median(self._flow_errors))
         if self.flow_miss_ratio > FLOW_UNLOCKED_RATIO:
             self._flow_unlocked = True
@@ -403,15 +424,15 @@ class DelayedFusion:
                 # the flow misses most of the motion (textureless floor, darkness): it would
                 # out-vote the camera at 200 Hz; keep it only as a weak hint
                 sigma_v = max(sigma_v, n.nav_velocity_unlocked_m_s)
-            psi = math.radians(x[YAW])
-            vx_pred = x[DX] * math.sin(psi) + x[DY] * math.cos(psi)
-            vy_pred = x[DX] * math.cos(psi) - x[DY] * math.sin(psi)
+            if n.nav_velocity_per_yaw_rate > 0.0:
+                sigma_v = math.hypot(sigma_v, n.nav_velocity_per_yaw_rate * math.radians(abs(float(x[DYAW]))))
+            vx_pred, vy_pred = sensors.body_velocity(x, n.flow_lever_m)
             use_v = max(abs(e.vx_m_s - vx_pred), abs(e.vy_m_s - vy_pred)) <= n.nav_velocity_gate_m_s
             if not use_v:
                 self.counters.velocity_gated += 1
             m = sensors.navdata_measurement(x, e.vx_m_s, e.vy_m_s, e.roll_deg, e.pitch_deg, yaw_obs, z_obs,
                                             sigma_v, n.nav_attitude_deg, n.nav_yaw_deg, n.nav_altitude_m,
-                                            use_velocity=use_v)
+                                            use_velocity=use_v, flow_lever_m=n.flow_lever_m)
             self.ekf.update(m)
             self._coast_variance(e.t)
         x = self.ekf.x
