@@ -195,6 +195,8 @@ class State(Message):
     flying: bool = False
     battery_pct: int = 0
     source_t: float = 0.0       # time of the newest measurement folded in
+    pose_t: float = 0.0         # capture time of the newest visual pose fused in (0: none yet)
+    pose_t_arrival: float = 0.0   # ... and its frame's arrival at the link (latency accounting)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -409,13 +411,29 @@ def _valid(tp: Any, value: Any) -> bool:
     return isinstance(value, tp)
 
 
-_HINTS: dict[type, dict[str, Any]] = {}
+def _checker(tp: Any):
+    """`_valid(tp, .)` specialised once per field type: the common scalar types get
+    a direct test instead of the typing introspection on every value."""
+    if tp is float:
+        return lambda v: (type(v) is float or type(v) is int) or (isinstance(v, (int, float)) and not isinstance(v, bool))
+    if tp is int:
+        return lambda v: type(v) is int or (isinstance(v, int) and not isinstance(v, bool))
+    if tp is str or tp is bytes or tp is bool:
+        return lambda v: isinstance(v, tp)
+    return lambda v: _valid(tp, v)
 
 
-def _hints(cls: type) -> dict[str, Any]:
-    if cls not in _HINTS:
-        _HINTS[cls] = typing.get_type_hints(cls)
-    return _HINTS[cls]
+# per message class: field name -> (validator, is a float field), built on first use
+_FIELDS: dict[type, dict[str, tuple[Any, bool]]] = {}
+
+
+def _fields(cls: type) -> dict[str, tuple[Any, bool]]:
+    spec = _FIELDS.get(cls)
+    if spec is None:
+        hints = typing.get_type_hints(cls)
+        spec = _FIELDS[cls] = {f.name: (_checker(hints[f.name]), hints[f.name] is float)
+                               for f in dataclasses.fields(cls)}
+    return spec
 
 
 def encode(msg: Message) -> bytes:
@@ -435,20 +453,19 @@ def from_dict(d: Any) -> Message:
     cls = _REGISTRY.get(name) if isinstance(name, str) else None
     if cls is None:
         raise MessageError(f"unknown message type {name!r}")
-    hints = _hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
+    spec = _fields(cls)
     kwargs = {}
     for key, value in d.items():
-        if key in ("v", "type"):
+        if key == "v" or key == "type":
             continue
-        if key not in names:
+        check = spec.get(key)
+        if check is None:
             raise MessageError(f"{name}: unknown field {key!r}")
-        tp = hints[key]
-        if not _valid(tp, value):
+        valid, is_float = check
+        if not valid(value):
+            tp = typing.get_type_hints(cls)[key]
             raise MessageError(f"{name}.{key}: expected {getattr(tp, '__name__', tp)}, got {type(value).__name__}")
-        if tp is float:
-            value = float(value)
-        kwargs[key] = value
+        kwargs[key] = float(value) if is_float else value
     return cls(**kwargs)
 
 
