@@ -32,6 +32,13 @@ class _FlightEkf(ExtendedKalmanFilter):
         # u carries the already computed x+ (the Jacobian had to be evaluated at x)
         self.x = u
 
+    def predict(self, u=0):
+        """filterpy's `predict` (x from `predict_x`, P = F P F^T + Q, the same
+        products) without its copies of the prior, which nothing reads: the
+        re-propagation over late measurements predicts ~40 000 times a minute."""
+        self.x = u
+        self.P = np.dot(self.F, self.P).dot(self.F.T) + self.Q
+
     def update_with(self, z: np.ndarray, H: np.ndarray, hx: np.ndarray, R: np.ndarray, residual) -> None:
         """filterpy's `update` (the same products in the same order) but S inverted by
         numpy: filterpy's calls scipy.linalg.inv, whose threaded OpenBLAS stalls on a busy

@@ -46,8 +46,6 @@ DEG = math.pi / 180.0
 # state indices, named so the sensor models and the stage read like the maths
 X, Y, Z, DX, DY, DZ, ROLL, PITCH, YAW, DYAW = range(10)
 N_STATE = 10
-_EYE = np.eye(N_STATE)
-_EYE3 = np.eye(3)
 
 
 @dataclass(frozen=True)
@@ -68,23 +66,26 @@ class FlightModel:
         """One prediction step: returns (x+, F = df/dx), x a flat (10,) array."""
         c1, c2, c3, c4, c5, c6, c7, c8 = self.c
         px, py, pz, vx, vy, vz, phi, theta, psi, dpsi = x.tolist()   # python floats: cheaper maths
-        F = _EYE.copy()
+        # F is built from python floats in one np.array call (element-wise numpy
+        # assignment was half the cost of a step; the arithmetic is the same)
+        f_att = f_dyaw = f_dz = 1.0
         nphi, ntheta, ndpsi, nvz = phi, theta, dpsi, vz
         if u is not None:
             ur = min(0.5, max(-0.5, u[0]))
             up = min(0.5, max(-0.5, u[1]))
             nphi = phi + dt * c3 * (c4 * ur - phi)
             ntheta = theta + dt * c3 * (c4 * up - theta)
-            F[ROLL, ROLL] = F[PITCH, PITCH] = 1.0 - dt * c3
+            f_att = 1.0 - dt * c3
             ndpsi = dpsi + dt * c5 * (c6 * u[2] - dpsi)
-            F[DYAW, DYAW] = 1.0 - dt * c5
+            f_dyaw = 1.0 - dt * c5
             gaz = u[3] * 2.0 if u[3] < 0.0 else u[3]
             nvz = vz + dt * c7 * (c8 * gaz - vz)
-            F[DZ, DZ] = 1.0 - dt * c7
+            f_dz = 1.0 - dt * c7
         npsi = wrap_deg(psi + dt * dpsi)
-        F[YAW, DYAW] = dt
 
         nvx, nvy = vx, vy
+        f_v = 1.0
+        xr = xp = xy = yr = yp = yy = 0.0          # d(dx+, dy+)/d(roll, pitch, yaw)
         if flying:
             sp, cp = math.sin(phi * DEG), math.cos(phi * DEG)
             st, ct = math.sin(theta * DEG), math.cos(theta * DEG)
@@ -94,19 +95,25 @@ class FlightModel:
             nvx = vx + dt * c1 * (c2 * fx - vx)
             nvy = vy + dt * c1 * (c2 * fy - vy)
             k = dt * c1 * c2 * DEG     # d(dx+)/d(angle in deg) = k * dF/d(angle in rad)
-            F[DX, DX] = F[DY, DY] = 1.0 - dt * c1
-            F[DX, ROLL] = k * (cs * cp * ct)
-            F[DX, PITCH] = k * (-cs * sp * st - ss * ct)
-            F[DX, YAW] = k * (-ss * sp * ct - cs * st)
-            F[DY, ROLL] = k * (-ss * cp * ct)
-            F[DY, PITCH] = k * (ss * sp * st - cs * ct)
-            F[DY, YAW] = k * (-cs * sp * ct + ss * st)
+            f_v = 1.0 - dt * c1
+            xr, xp, xy = k * (cs * cp * ct), k * (-cs * sp * st - ss * ct), k * (-ss * sp * ct - cs * st)
+            yr, yp, yy = k * (-ss * cp * ct), k * (ss * sp * st - cs * ct), k * (-cs * sp * ct + ss * st)
 
         # p+ = p + dt*(v + v+)/2, so dp+/dx = dt/2 * (dv/dx + dv+/dx)
         half = 0.5 * dt
-        F[X:Z + 1] = half * F[DX:DZ + 1]
-        F[X:Z + 1, DX:DZ + 1] += half * _EYE3
-        F[X, X] = F[Y, Y] = F[Z, Z] = 1.0
+        F = np.array([
+            # x    y    z    dx                     dy                     dz                     roll       pitch      yaw        dyaw
+            [1.0, 0.0, 0.0, half * f_v + half * 1.0, 0.0, 0.0, half * xr, half * xp, half * xy, 0.0],
+            [0.0, 1.0, 0.0, 0.0, half * f_v + half * 1.0, 0.0, half * yr, half * yp, half * yy, 0.0],
+            [0.0, 0.0, 1.0, 0.0, 0.0, half * f_dz + half * 1.0, 0.0, 0.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0, f_v, 0.0, 0.0, xr, xp, xy, 0.0],
+            [0.0, 0.0, 0.0, 0.0, f_v, 0.0, yr, yp, yy, 0.0],
+            [0.0, 0.0, 0.0, 0.0, 0.0, f_dz, 0.0, 0.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, f_att, 0.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, f_att, 0.0, 0.0],
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, dt],
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, f_dyaw],
+        ])
         xn = np.array([px + half * (vx + nvx), py + half * (vy + nvy), pz + half * (vz + nvz),
                        nvx, nvy, nvz, nphi, ntheta, npsi, ndpsi])
         return xn, F
