@@ -144,6 +144,23 @@ def read_messages(path: str | os.PathLike, topics: list[str] | None = None,
     yield from _iter(p, topics, on_bad)
 
 
+def count_messages(path: str | os.PathLike, topics: list[str] | None = None) -> dict[str, int]:
+    """Records per topic (= message TYPE) without decoding them: what replay needs
+    of the pipeline outputs it recomputes anyway."""
+    counts: dict[str, int] = {}
+    with open(path, "rb") as f:
+        it = NonSeekingReader(f).iter_messages(topics=topics, log_time_order=False)
+        while True:
+            try:
+                _schema, channel, _rec = next(it)
+            except StopIteration:
+                break
+            except Exception:  # truncated chunk at the end of a crashed recording
+                break
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    return counts
+
+
 def _iter(p: Path, topics, on_bad) -> Iterator[messages.Message]:
     with open(p, "rb") as f:
         reader = NonSeekingReader(f)

@@ -27,12 +27,13 @@ from pathlib import Path
 from dronehold import config
 from dronehold import messages as m
 from dronehold.progress import Progress
-from dronehold.recorder.mcapfile import RecordingError, read_messages
+from dronehold.recorder.mcapfile import RecordingError, count_messages, read_messages
 from dronehold.runtime.process import LinkRunner, StageSpec
 
 log = logging.getLogger(__name__)
 
 INBOUND_CHANNELS = ("navdata", "video", "control")
+DECODED_TOPICS = (m.LinkBytes.TYPE, m.OperatorRequest.TYPE, m.Truth.TYPE)
 PIPELINE_WAIT_S = 20.0     # process replay: longest wait for the stages to come up
 
 
@@ -49,7 +50,7 @@ class Recording:
     """The parts of a recording replay needs, loaded once."""
     inbound: list[ReplayPacket]            # navdata + video, recorded arrival order, original times
     at_sent: list[m.LinkBytes]             # AT datagrams the original flight sent
-    outputs: dict[str, list[m.Message]]    # recorded pipeline outputs by type (command, state, ...)
+    outputs: dict[str, int]                # recorded pipeline outputs: how many of each type (command, state, ...)
     requests: list[m.OperatorRequest]
     truth: list[m.Truth]
     bad: int = 0
@@ -69,7 +70,9 @@ def load_recording(path: str | Path) -> Recording:
     def bad(_exc: Exception) -> None:
         rec.bad += 1
 
-    for msg in read_messages(path, on_bad=bad):
+    # only what is replayed is decoded; the pipeline outputs, recomputed by the
+    # replay, are merely counted (decoding them was a third of the replay's start)
+    for msg in read_messages(path, topics=list(DECODED_TOPICS), on_bad=bad):
         if isinstance(msg, m.LinkBytes):
             if msg.channel in INBOUND_CHANNELS:
                 rec.inbound.append(ReplayPacket(msg.channel, msg.t, msg.data))
@@ -79,8 +82,7 @@ def load_recording(path: str | Path) -> Recording:
             rec.requests.append(msg)
         elif isinstance(msg, m.Truth):
             rec.truth.append(msg)
-        else:
-            rec.outputs.setdefault(msg.TYPE, []).append(msg)
+    rec.outputs = {k: n for k, n in sorted(count_messages(path).items()) if k not in DECODED_TOPICS}
     rec.inbound.sort(key=lambda p: p.t_deliver)
     if not rec.inbound:
         raise RecordingError(f"{path}: no navdata or video records to replay")
@@ -268,7 +270,7 @@ def replay_lockstep(path: str | Path, settings: config.Settings, show_progress: 
         "inbound_records": len(rec.inbound),
         "bad_records": rec.bad,
         "computed": {k: len(v) for k, v in computed.items()},
-        "recorded": {k: len(v) for k, v in rec.outputs.items()},
+        "recorded": dict(rec.outputs),
         "at_datagrams_now": len(source.at_received),
         "at_datagrams_recorded": len(rec.at_sent),
         "cpu_ms_per_frame": {k: round(v.get("cpu_ms_per_frame", 0.0), 2) for k, v in compute.items()},
