@@ -9,14 +9,16 @@ what it wants, the failsafes may override it (hover / land), and one `Command`
 comes out with the mode, the failsafe names as `cause` and the target.
 
 Vision-paced commands: a good/bad VisualPose is folded into the steering state
-by the EKF, which publishes on its next navdata. The first steering state made
-from a navdata newer than every navdata seen when the pose arrived is taken to
-include it (exact in lockstep, where messages are handled in order; in the
-process runtime the EKF and the controller see the bus in nearly the same
-order, and a state it misses by one navdata is 5 ms later). `vision_in_state`
-then reports True once, the stage steps at once with `send_now`, and every
-command carries that frame's arrival as `frame_t_arrival` (the frame whose
-pose is in its state, not merely the newest one seen).
+by the EKF, which publishes right after fusing it, the state naming the frame
+(`State.pose_t_arrival`); a steering state naming a frame newer than the one
+in use holds a new pose. A pose the EKF did not fuse (gated) reaches no state
+by name: then the first steering state made from a navdata newer than every
+navdata seen when the pose arrived is taken to include it (exact in lockstep,
+where messages are handled in order; in the process runtime a state it misses
+by one navdata is 5 ms later). `vision_in_state` then reports True once, the
+stage steps at once with `send_now`, and every command carries that frame's
+arrival as `frame_t_arrival` (the frame whose pose is in its state, not merely
+the newest one seen).
 
 Operator requests handled here: takeoff, land, emergency, ftrim, hold, goto,
 teleop, set_gains. Emergency produces its command immediately, never waiting for
@@ -121,7 +123,7 @@ class Controller:
             if self.control.steer_on == "predicted":
                 self.steer = msg
                 self.failsafes.on_state(self._state_fresh_t(produced_t), msg.vision, msg.covariance)
-                self._take_pose(produced_t)
+                self._take_pose(produced_t, msg.pose_t_arrival)
         elif isinstance(msg, State):
             self._advance(msg.t)
             self.latest = msg
@@ -130,7 +132,7 @@ class Controller:
             if self.control.steer_on == "state":
                 self.steer = msg
                 self.failsafes.on_state(self._state_fresh_t(msg.t), msg.vision, msg.covariance)
-                self._take_pose(msg.t)
+                self._take_pose(msg.t, msg.pose_t_arrival)
         elif isinstance(msg, Navdata):
             self._advance(msg.t_arrival)
             self.ctrl_major = msg.ctrl_state >> 16
@@ -162,10 +164,17 @@ class Controller:
                               kind="error", severity="warning")]
         return []
 
-    def _take_pose(self, state_nav_t: float) -> None:
-        """A steering state from navdata captured at state_nav_t arrived: it holds the
-        pending pose if that navdata is newer than all seen when the pose came."""
-        if self._pose_frame_t and state_nav_t > self._pose_after_nav_t:
+    def _take_pose(self, state_nav_t: float, state_frame_t: float) -> None:
+        """A steering state from navdata captured at state_nav_t, holding the pose of
+        the frame that arrived at state_frame_t, arrived: it holds a new pose if it
+        names a newer frame, or (a pose it does not name) if that navdata is newer than
+        all seen when the pending pose came."""
+        if state_frame_t > self.frame_t_arrival:
+            self.frame_t_arrival = state_frame_t
+            if self._pose_frame_t <= state_frame_t:
+                self._pose_frame_t = 0.0
+            self._vision_new = True
+        elif self._pose_frame_t and state_nav_t > self._pose_after_nav_t:
             self.frame_t_arrival = self._pose_frame_t
             self._pose_frame_t = 0.0
             self._vision_new = True

@@ -4,6 +4,9 @@ Runs under either runtime (`dronehold.stage.Stage`). For every navdata packet
 that is the newest so far it publishes the filter at "now" (that packet's
 capture time) as `State`, and the filter predicted to now + delays.control_s
 with the queued commands as `PredictedState` (what the controller steers on).
+Right after it fuses a visual pose it publishes the pair again (same "now", the
+pose folded in, `State.pose_t` / `pose_t_arrival` naming it), so the controller
+can answer the frame at once instead of at the next navdata.
 Late visual poses, out-of-order navdata and commands go through
 `dronehold.ekf.delay.DelayedFusion`, which applies each at its own time.
 
@@ -85,6 +88,8 @@ class EkfStage(Stage):
         self.map_id: int | None = None
         self.vision = "lost"                 # the tracker's newest quality
         self._t_last_fused: float | None = None
+        self._pose_t = 0.0                   # capture time of the newest fused pose ...
+        self._pose_t_arrival = 0.0           # ... and its frame's arrival (State.pose_t, pose_t_arrival)
         self._last_nav: Navdata | None = None
         self._last_publish_t: float | None = None
         self._seen: dict[tuple[int, float], None] = {}   # recent (drone_seq, t), drops duplicates
@@ -133,9 +138,13 @@ class EkfStage(Stage):
             return self._on_navdata(msg)
         if isinstance(msg, VisualPose):
             t0 = time.perf_counter()   # profiling only (info()), never used as time
-            self._on_visual_pose(msg)
+            fused = self._on_visual_pose(msg)
             self._vision_us.append((time.perf_counter() - t0) * 1e6)
             del self._vision_us[:-200]
+            if fused and self._last_nav is not None:
+                # the shortest path from a frame to its command: publish now, not on the
+                # next navdata (up to ~20 ms later when WiFi bunches the packets)
+                return self._publish(self._last_nav) + self._take_events()
         elif isinstance(msg, Command):
             self._on_command(msg)
         elif isinstance(msg, MapUpdate):
@@ -249,18 +258,19 @@ class EkfStage(Stage):
         self.scale += max(-step, min(step, self._scale_target - self.scale))
 
     # ------------------------------------------------------------- vision
-    def _on_visual_pose(self, vp: VisualPose) -> None:
+    def _on_visual_pose(self, vp: VisualPose) -> bool:
+        """Check and fuse one pose; True when the filter took it in (fused or re-anchored)."""
         self.vision = vp.quality if vp.quality in ("good", "bad", "lost") else "lost"
         if self.vision == "lost" or not vp.T_map_from_cam:
             self.vision = "lost"
             self.scale_estimator.break_group()
-            return
+            return False
         if not math.isfinite(vp.t):
             raise MessageError("visual_pose with a non-finite time")
         if len(vp.T_map_from_cam) != 16 or not all(math.isfinite(v) for v in vp.T_map_from_cam):
             raise MessageError("visual_pose.T_map_from_cam must be 16 finite numbers")
         if self.fusion.t_now is None:
-            return
+            return False
         T_map_from_cam = np.array(vp.T_map_from_cam, float).reshape(4, 4)
         R = T_map_from_cam[:3, :3]
         if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
@@ -271,7 +281,7 @@ class EkfStage(Stage):
         if anchor is None:
             anchor = self._self_anchor(vp, T_map_from_cam)
             if anchor is None:
-                return
+                return False
         T_wc = anchor.world_from_map_pose(T_map_from_cam, self.scale)
         position, roll, pitch, yaw = body_from_camera_pose(T_wc, self.settings.camera.offset_m)
         R_pos = self._vision_covariance(vp, anchor)
@@ -286,12 +296,14 @@ class EkfStage(Stage):
                             f"{self.sonar.streak} visual poses in a row put the drone {verdict.residual_m:+.2f} m off the "
                             f"sonar altitude: map {vp.map_id} or its anchor is wrong, re-initialise the map (init_map)",
                             force=True)
-            return
+            return False
         action = self.fusion.add_vision(VisionEntry(vp.t, position, math.degrees(yaw), R_pos))
         if action in ("fuse", "reanchor"):
             self._t_last_fused = vp.t
             self.sonar.record(vp.t, verdict)
             self._last_fused_pose = (vp.t, vp.map_id, T_map_from_cam, float(R_pos[2, 2]))
+            if vp.t >= self._pose_t:
+                self._pose_t, self._pose_t_arrival = vp.t, vp.t_arrival
         if action == "reject":
             self._event(vp.t, "vision_gated", f"visual pose rejected by the gate ({self.fusion.counters.vision_rejected} so far)")
         elif action == "reanchor":
@@ -300,6 +312,7 @@ class EkfStage(Stage):
             self.scale_estimator.break_window()
         if self.vision == "good" and action in ("fuse", "reanchor"):
             self._scale_sample(vp.t, anchor, T_map_from_cam, roll, pitch, yaw)
+        return action in ("fuse", "reanchor")
 
     def _body_position(self, anchor: WorldFromMap, T_map_from_cam: np.ndarray) -> np.ndarray:
         T_wc = anchor.world_from_map_pose(T_map_from_cam, self.scale)
@@ -378,7 +391,8 @@ class EkfStage(Stage):
                     yaw_deg=float(x[YAW]), yaw_rate_deg_s=float(x[DYAW]), covariance=P.ravel().tolist(),
                     vision=self._vision_state(nav.t), scale=float(self.scale),
                     scale_confidence=float(self.scale_confidence), flying=is_flying(nav),
-                    battery_pct=int(nav.battery_pct), source_t=float(nav.t))
+                    battery_pct=int(nav.battery_pct), source_t=float(nav.t),
+                    pose_t=float(self._pose_t), pose_t_arrival=float(self._pose_t_arrival))
 
     def _publish(self, nav: Navdata, ahead_s: float = 0.0) -> list[Message]:
         """State and PredictedState at ahead_s past the newest navdata (> 0: tick's bridge)."""
