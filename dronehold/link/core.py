@@ -653,6 +653,7 @@ class LinkCore(LinkStage):
             "commands": c.get("commands", 0),
             "commands_superseded": c.get("commands_superseded", 0),
             "latency_ms": self.latency.summary(),
+            "latency_samples_ms": self.latency.take_new(),     # since the previous call: the heartbeat's
             "commands_invalid": c.get("command_invalid", 0),
             "command_stale": self._stale,
             "comwdg_sent": c.get("comwdg_sent", 0),

@@ -443,6 +443,9 @@ class LinkRunner(StageRunner):
         # the core's summary comes through io.stats() (under the IO's lock: its threads feed the meter)
         lat = stats.get("latency_ms")
         info["latency_ms"] = lat if isinstance(lat, dict) and not self._meter_here else self.latency.summary()
+        new = self.latency.take_new() if self._meter_here else stats.get("latency_samples_ms")
+        if isinstance(new, dict) and new:
+            info["latency_samples_ms"] = new      # every sample since the last heartbeat (bench latency)
         return info
 
     def step(self, timeout_s: float) -> None:
