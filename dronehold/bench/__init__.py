@@ -20,6 +20,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "tui": ("dronehold.bench.tui", "TUI frames drawn per second under a 10 Hz telemetry feed"),
     "link": ("dronehold.bench.link", "link cost per navdata packet and per video frame at real rates"),
     "chaos": ("dronehold.bench.chaos", "faults at random during a process-runtime HOLD (kills, hangs, dropouts, garbage, floods); soak"),
+    "latency": ("dronehold.bench.latency", "process runtime vs dronehold sim: frame / navdata arrival -> AT datagram, p50/p95/p99, per hop"),
     "fuzz": ("dronehold.bench.fuzz", "mutated navdata, PaVE, AT, config dump, messages, API requests: crashes, hangs, rejections"),
 }
 
