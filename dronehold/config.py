@@ -84,7 +84,7 @@ class LinkSettings:
     video_threads: int = setting(1, min=1, max=4, doc="H.264 slice threads")
     command_stale_s: float = setting(0.25, min=0.05, max=2.0, doc="no Command for this long -> the link sends hover (PCMD flag 0)")
     emergency_max_sends: int = setting(10, min=1, max=100, doc="REF emergency bit held until navdata shows emergency, at most this many sends")
-    send_early: bool = setting(True, doc="a command made on a fresh visual pose goes out at once, not at the next send slot")
+    send_early: bool = setting(True, doc="a new command (a PCMD the drone does not have yet) goes out at once, not at the next send slot")
     early_send_gap_s: float = setting(0.005, min=0.0, max=0.03, doc="an early send waits until this long after the previous AT datagram")
 
 

@@ -206,8 +206,9 @@ def test_lockstep_frame_to_at_has_no_scheduled_wait_left(paced):
     # the longest navdata gap, usually a few ms
     assert frame.max() <= 1000.0 * nav_gap_s + 1e-6, (frame.max(), nav_gap_s)
     assert np.percentile(frame, 50) <= 5.0, np.percentile(frame, [50, 99])
-    # the 30 ms cadence still feeds the drone's watchdog; early sends add at most one per pose
-    assert gaps.max() <= 0.0301 and len(gaps) <= 3.0 * (1 / 0.03 + 30) + 2
+    # the 30 ms cadence still feeds the drone's watchdog; early sends add at most one per
+    # command (every 20 ms and one per pose)
+    assert gaps.max() <= 0.0301 and len(gaps) <= 3.0 * (1 / 0.03 + 1 / 0.02 + 30) + 2
 
 
 def test_lockstep_scheduled_only_commands_wait_for_their_slots(paced):

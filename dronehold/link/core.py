@@ -59,10 +59,10 @@ the AT datagrams to send now, each also queued as `LinkBytes("at")` for
 
 `on_message` returns the Events a command causes; `urgent` is set after an
 emergency so the caller sends at once instead of at the next period. A Command
-with `send_now` (the controller made it on a fresh visual pose) sets `urgent`
-too when `link.send_early` is on, with `urgent_gap_s` = `link.early_send_gap_s`:
-the IO sends at once but not sooner than that after its previous send (an
-emergency has no gap). Between early sends the 30 ms cadence still runs, so the
+the drone does not have yet (a PCMD other than the one last sent, or `send_now`:
+made on a fresh visual pose) sets `urgent` too when `link.send_early` is on, with
+`urgent_gap_s` = `link.early_send_gap_s`: the IO sends at once but not sooner
+than that after its previous send (an emergency has no gap). Between early sends the 30 ms cadence still runs, so the
 drone's watchdog is fed as before.
 
 Resume (a restarted link process, `resume`): the drone is the owner of the
@@ -144,13 +144,14 @@ class LinkCore(LinkStage):
         # command
         self._flying = False                   # REF level
         self._pcmd: tuple[int, float, float, float, float] = (0, 0.0, 0.0, 0.0, 0.0)
+        self._sent_pcmd: tuple[int, float, float, float, float] | None = None   # in the last AT datagram
         self._command_t: float | None = None   # when the newest Command arrived (None: not yet stamped)
         self._have_command = False
         self._stale = False
         self._emergency_sends_left = 0
         self._reset_sends_left = 0             # REF bit 8 sends to leave emergency before a take-off
         self._one_shots: list[str] = []        # "ftrim", "calib"
-        self.urgent = False                    # something must go out now (emergency, send_now command): the IO sends at once
+        self.urgent = False                    # something must go out now (emergency, a new command): the IO sends at once
         self.urgent_gap_s = 0.0                # ... but not sooner than this after its previous send (0: emergency)
         self.latency = LatencyMeter()
         self._unsent: Command | None = None    # the newest Command no AT datagram has carried yet
@@ -359,9 +360,6 @@ class LinkCore(LinkStage):
         if self._unsent is not None:
             self._count("commands_superseded")     # replaced before any datagram carried it
         self._unsent = msg
-        if msg.send_now and self.settings.link.send_early and not self.urgent:
-            self.urgent = True
-            self.urgent_gap_s = self.settings.link.early_send_gap_s
         if msg.kind == "move":
             self._pcmd = (at.PCMD_PROGRESSIVE, *(float(v) for v in values))
         elif msg.kind == "hover":
@@ -382,6 +380,12 @@ class LinkCore(LinkStage):
             self._emergency(t, msg.cause or f"command from {msg.mode}")
         elif msg.kind in ("ftrim", "calib"):
             self._one_shots.append(msg.kind)
+        # a command the drone does not have yet goes out now, not at the next 30 ms slot
+        # (the same PCMD again changes nothing on the drone: the cadence carries it)
+        if (self.settings.link.send_early and not self.urgent and msg.kind != "emergency"
+                and (msg.send_now or self._pcmd != self._sent_pcmd)):
+            self.urgent = True
+            self.urgent_gap_s = self.settings.link.early_send_gap_s
 
     def _emergency(self, t: float, why: str) -> None:
         self._flying = False
@@ -612,6 +616,7 @@ class LinkCore(LinkStage):
                                          kind="failsafe", active=stale, rate_limited=False)
         flag, roll, pitch, gaz, yaw = (0, 0.0, 0.0, 0.0, 0.0) if stale else self._pcmd
         commands.append(self.encoder.pcmd(flag, roll, pitch, gaz, yaw))
+        self._sent_pcmd = (flag, roll, pitch, gaz, yaw)
         if self._unsent is not None:
             self.latency.sent(self._unsent, now)
             self._unsent = None

@@ -3,7 +3,7 @@ channels and the 30 ms send loop. The daemon's link stage process runs one.
 
 Threads (all poll with short timeouts, so `stop()` returns promptly):
 - send: every `link.send_period_s` (or at once when the core flags an
-  emergency or a command made on a fresh visual pose, the latter no sooner
+  emergency or a new command (one the drone does not have yet), the latter no sooner
   than `link.early_send_gap_s` after the previous send) asks the core for
   `datagrams_due(now)` and sends them to host:at_port over UDP; a send out of
   turn restarts the cadence;
