@@ -336,6 +336,10 @@ _DECODERS = {
 }
 
 
+_OPTION_HEADER = struct.Struct("<HH")
+_U32 = struct.Struct("<I")
+
+
 def checksum_of(data: bytes) -> int:
     """Unsigned 32-bit sum of the bytes."""
     if len(data) < 256:
@@ -358,24 +362,26 @@ def parse(data: bytes) -> NavdataPacket:
     options: list[tuple[int, bytes]] = []
     offset = HEADER_BYTES
     checksum = None
-    while offset < len(data):
-        if offset + OPTION_HEADER_BYTES > len(data):
-            raise ProtocolError(f"navdata option header at byte {offset} runs past the end ({len(data)})")
-        tag, size = struct.unpack_from("<HH", data, offset)
+    n = len(data)          # once: a full packet has ~30 options and this loop runs 200 times a second
+    while offset < n:
+        if offset + OPTION_HEADER_BYTES > n:
+            raise ProtocolError(f"navdata option header at byte {offset} runs past the end ({n})")
+        tag, size = _OPTION_HEADER.unpack_from(data, offset)
         if size < OPTION_HEADER_BYTES:
             raise ProtocolError(f"navdata option {tag_name(tag)} at byte {offset} has size {size} (< 4)")
-        if offset + size > len(data):
+        end = offset + size
+        if end > n:
             raise ProtocolError(f"navdata option {tag_name(tag)} at byte {offset} (size {size}) "
-                                f"runs past the end ({len(data)})")
+                                f"runs past the end ({n})")
         if tag == CHECKSUM_TAG:
             if size != CHECKSUM_OPTION_BYTES:
                 raise ProtocolError(f"navdata checksum option has size {size}, not 8")
-            if offset + size != len(data):
-                raise ProtocolError(f"{len(data) - offset - size} bytes follow the navdata checksum option")
-            checksum = struct.unpack_from("<I", data, offset + OPTION_HEADER_BYTES)[0]
+            if end != n:
+                raise ProtocolError(f"{n - end} bytes follow the navdata checksum option")
+            checksum = _U32.unpack_from(data, offset + OPTION_HEADER_BYTES)[0]
             break
-        options.append((tag, data[offset + OPTION_HEADER_BYTES:offset + size]))
-        offset += size
+        options.append((tag, data[offset + OPTION_HEADER_BYTES:end]))
+        offset = end
     if checksum is None:
         raise ProtocolError("navdata packet has no checksum option")
     decoded: dict = {}
