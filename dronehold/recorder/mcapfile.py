@@ -146,8 +146,20 @@ def read_messages(path: str | os.PathLike, topics: list[str] | None = None,
 
 def count_messages(path: str | os.PathLike, topics: list[str] | None = None) -> dict[str, int]:
     """Records per topic (= message TYPE) without decoding them: what replay needs
-    of the pipeline outputs it recomputes anyway."""
+    of the pipeline outputs it recomputes anyway. A complete file says in its
+    summary; one cut short by a crash is scanned."""
     counts: dict[str, int] = {}
+    try:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        if summary is not None and summary.statistics is not None:
+            for cid, n in summary.statistics.channel_message_counts.items():
+                topic = summary.channels[cid].topic
+                if topics is None or topic in topics:
+                    counts[topic] = counts.get(topic, 0) + n
+            return counts
+    except Exception:  # no usable summary (a crashed recording): count by reading
+        counts = {}
     with open(path, "rb") as f:
         it = NonSeekingReader(f).iter_messages(topics=topics, log_time_order=False)
         while True:

@@ -244,6 +244,7 @@ def replay_lockstep(path: str | Path, settings: config.Settings, show_progress: 
     # operator requests of the original flight are replayed at their times too
     requests = sorted(rec.requests, key=lambda r: r.t)
     wall0 = time.perf_counter()
+    cpu0 = time.process_time()
     step = 0.5
     t = 0.0
     ri = 0
@@ -259,6 +260,7 @@ def replay_lockstep(path: str | Path, settings: config.Settings, show_progress: 
         bar.update(source.progress, f"{min(t, source.t_end):.1f} of {source.t_end:.1f} s")
     bar.close()
     wall = time.perf_counter() - wall0
+    cpu = time.process_time() - cpu0
     compute = runtime.compute_stats()
     runtime.close()
     duration = source.t_end - 0.0
@@ -267,6 +269,9 @@ def replay_lockstep(path: str | Path, settings: config.Settings, show_progress: 
         "duration_s": duration,
         "wall_s": wall,
         "speed_x_realtime": duration / wall if wall > 0 else float("inf"),
+        # the same on CPU time: what the machine's load does not change (a shared machine's wall clock does)
+        "cpu_s": cpu,
+        "speed_x_realtime_cpu": duration / cpu if cpu > 0 else float("inf"),
         "inbound_records": len(rec.inbound),
         "bad_records": rec.bad,
         "computed": {k: len(v) for k, v in computed.items()},
