@@ -209,3 +209,37 @@ def test_replay_loading_decodes_what_it_replays_and_counts_the_rest(tmp_path):
     assert [p.data for p in rec.inbound] == [b"n%d" % i for i in range(5)]
     assert len(rec.at_sent) == 1 and [r.action for r in rec.requests] == ["hold"]
     assert rec.outputs == {"predicted_state": 5, "state": 5}
+
+
+# ------------------------------------------------------------------ bench latency
+
+def test_bench_latency_follows_each_frame_hop_by_hop(tmp_path):
+    from dronehold.bench.latency import BusWatch, percentiles
+    from dronehold.messages import Frame, Heartbeat
+
+    watch = BusWatch(f"ipc://{tmp_path}/nobody.sock")       # never started: fed by hand
+    try:
+        watch.measuring = True
+        for i in range(3):
+            f = 1.0 + 0.033 * i
+            watch._take(Navdata(t=f - 0.01, t_arrival=f), f)
+            watch._take(Frame(t=f - 0.1, t_arrival=f), f + 0.008)
+            watch._take(VisualPose(t=f - 0.1, t_arrival=f, quality="good"), f + 0.020)
+            watch._take(PredictedState(t=f + 0.09, source_t=f - 0.01, pose_t_arrival=f), f + 0.023)
+            watch._take(PredictedState(t=f + 0.09, source_t=f - 0.01, pose_t_arrival=f), f + 0.030)  # not the first
+            watch._take(Command(t=f + 0.025, frame_t_arrival=f), f + 0.025)
+        watch._take(VisualPose(t=2.0, t_arrival=2.0, quality="lost"), 2.01)       # a lost pose: no frame
+        for k, n in ((1, 100), (2, 130)):
+            watch._take(Heartbeat(t=float(k), stage="link", info={"video_frames": n, "latency_samples_ms": {
+                "frame_to_at": [float(k)], "command_to_at": [2.0 * k]}}), float(k))
+    finally:
+        watch.stop()
+    hops = watch.hops()
+    assert hops["link_decode"] == pytest.approx([8.0] * 3) and hops["tracker"] == pytest.approx([12.0] * 3)
+    assert hops["ekf"] == pytest.approx([3.0] * 3) and hops["controller"] == pytest.approx([2.0] * 3)
+    assert hops["navdata_ekf"] == pytest.approx([23.0] * 3)
+    # the first link heartbeat of the window carries samples from before it: only the second counts
+    assert watch.samples == {"frame_to_at": [2.0], "command_to_at": [4.0]} and hops["link_send"] == [4.0]
+    assert watch.sim_fps() == pytest.approx(30.0)
+    assert percentiles([]) == {"p50": None, "p95": None, "p99": None}
+    assert percentiles([1.0, 2.0, 3.0])["p50"] == 2.0

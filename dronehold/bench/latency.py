@@ -148,7 +148,8 @@ class BusWatch:
 
     def stop(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=2.0)
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
         self._sub.close()
 
     def hops(self) -> dict[str, list[float]]:
