@@ -35,6 +35,7 @@ log = logging.getLogger(__name__)
 INBOUND_CHANNELS = ("navdata", "video", "control")
 DECODED_TOPICS = (m.LinkBytes.TYPE, m.OperatorRequest.TYPE, m.Truth.TYPE)
 PIPELINE_WAIT_S = 20.0     # process replay: longest wait for the stages to come up
+PROGRESS_MIN_S = 5.0       # fast replay: a progress bar for recordings longer than this
 
 
 @dataclass(frozen=True)
@@ -248,7 +249,8 @@ def replay_lockstep(path: str | Path, settings: config.Settings, show_progress: 
     step = 0.5
     t = 0.0
     ri = 0
-    bar = Progress("replay", enabled=show_progress)
+    # a bar only where there is time to watch one
+    bar = Progress("replay", enabled=show_progress and source.t_end - source.time > PROGRESS_MIN_S)
     while t < source.t_end + 0.2:
         t += step
         while ri < len(requests) and requests[ri].t + source.offset <= t:
