@@ -62,8 +62,8 @@ emergency so the caller sends at once instead of at the next period. A Command
 the drone does not have yet (a PCMD other than the one last sent, or `send_now`:
 made on a fresh visual pose) sets `urgent` too when `link.send_early` is on, with
 `urgent_gap_s` = `link.early_send_gap_s`: the IO sends at once but not sooner
-than that after its previous send (an emergency has no gap). Between early sends the 30 ms cadence still runs, so the
-drone's watchdog is fed as before.
+than that after its previous send (an emergency has no gap). Between early
+sends the 30 ms cadence still runs, so the drone's watchdog is fed as before.
 
 Resume (a restarted link process, `resume`): the drone is the owner of the
 session, so the core takes it over from the first navdata instead of starting
