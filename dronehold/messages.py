@@ -202,6 +202,7 @@ class State(Message):
     # "unverified" and 0.0, which the observer treats as "do not learn"
     flow: str = "unverified"    # the EKF's optical-flow check: locked | unverified | suspect (undecided, misses so far) | unlocked (misses the motion)
     vision_fused_t: float = 0.0  # capture time of the newest visual pose fused (0.0: none yet)
+    pose_t_arrival: float = 0.0   # when that pose's frame arrived at the link (latency accounting)
 
 
 @dataclass(frozen=True, kw_only=True)
