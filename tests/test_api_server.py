@@ -7,6 +7,7 @@ clear DroneholdErrors; `dronehold keys` writes 0600 secrets."""
 from __future__ import annotations
 
 import random
+import time
 import socket
 import stat
 
@@ -38,6 +39,12 @@ def api_daemon(tmp_path_factory):
     sup = Supervisor(settings, [spec_for("api")])
     sup.start()
     assert sup.wait_running(20)
+    # the api reads heartbeats (its own too) at its telemetry tick: wait until it lists itself alive
+    deadline = time.monotonic() + 5.0
+    with Client(settings=settings) as c:
+        while not c.call("status", timeout_s=2.0)["stages"].get("api", {}).get("alive"):
+            assert time.monotonic() < deadline, "the api never listed itself alive"
+            sup.poll(0.1)
     yield sup, settings
     sup.shutdown()
 

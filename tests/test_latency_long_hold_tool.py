@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from dronehold.bench.proccpu import descendants
+
 from dronehold.messages import Telemetry
 
 pytestmark = pytest.mark.realtime   # real sockets or processes: one at a time (tests/conftest.py)
@@ -37,7 +39,7 @@ def test_cpu_of_a_process_tree_counts_a_busy_child(long_hold):
         assert child.stdout.readline().strip() == "done"
         sampler.stop()
         used = sampler.per_process()
-        assert child.pid in long_hold.descendants(os.getpid())
+        assert child.pid in descendants(os.getpid())
         assert 0.25 <= used[child.pid] <= 2.0, used
         assert used[-1] == pytest.approx(used[child.pid])        # the "sim" slot is the same process here
         assert long_hold.proc_cpu_s(10 ** 9) is None              # a pid that is gone

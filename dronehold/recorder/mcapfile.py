@@ -55,22 +55,22 @@ class RecordingWriter:
             self._file = open(self.path, "wb")
         except OSError as exc:
             raise RecordingError(f"{self.path}: cannot create recording: {exc.strerror}") from None
-        self._writer = Writer(self._file, chunk_size=chunk_size or settings.recorder.chunk_size,
-                              compression=CompressionType.ZSTD)
-        self._writer.start(profile=PROFILE, library=f"dronehold {__version__}")
-        self._channels: dict[str, int] = {}
-        self.count = 0
-        self.bytes_in = 0
-        meta = {"version": __version__, "schema_version": str(messages.SCHEMA_VERSION)}
-        meta.update(extra_metadata or {})
-        self._writer.add_metadata("dronehold", meta)
-        self._writer.add_metadata("config", {"toml": config.render_toml(settings)})
-        try:
-            cam_text = calibration_toml(camera_from_settings_or_file(settings))
-        except DroneholdError as exc:
-            cam_text = f"# calibration unavailable: {exc}\n"
-        self._writer.add_metadata("camera", {"toml": cam_text})
-        try:
+        try:        # the header (metadata: the whole configuration) can fill a disk before the first message
+            self._writer = Writer(self._file, chunk_size=chunk_size or settings.recorder.chunk_size,
+                                  compression=CompressionType.ZSTD)
+            self._writer.start(profile=PROFILE, library=f"dronehold {__version__}")
+            self._channels: dict[str, int] = {}
+            self.count = 0
+            self.bytes_in = 0
+            meta = {"version": __version__, "schema_version": str(messages.SCHEMA_VERSION)}
+            meta.update(extra_metadata or {})
+            self._writer.add_metadata("dronehold", meta)
+            self._writer.add_metadata("config", {"toml": config.render_toml(settings)})
+            try:
+                cam_text = calibration_toml(camera_from_settings_or_file(settings))
+            except DroneholdError as exc:
+                cam_text = f"# calibration unavailable: {exc}\n"
+            self._writer.add_metadata("camera", {"toml": cam_text})
             self.flush()
         except OSError as exc:
             try:
