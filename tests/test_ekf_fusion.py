@@ -55,9 +55,18 @@ def test_prediction_to_command_effect_time_beats_the_current_estimate(clean):
     assert fig["predicted_at_effect"] < 0.85 * fig["current_at_effect"]
 
 
-def test_one_state_and_prediction_per_navdata(clean):
+def _same_time_states_name_a_newer_pose(states) -> bool:
+    """A State at the time of the one before it is the fast path's, right after a fused
+    visual pose: it must name a newer pose than the one before it."""
+    return all(b.vision_fused_t > a.vision_fused_t for a, b in zip(states, states[1:]) if b.t == a.t)
+
+
+def test_one_state_and_prediction_per_navdata_and_per_fused_pose(clean):
     navs = sum(1 for _, m in clean.flight.deliveries if type(m).__name__ == "Navdata")
-    assert len(clean.states) == len(clean.predicted) == navs
+    poses = sum(1 for _, m in clean.flight.deliveries if type(m).__name__ == "VisualPose")
+    assert len(clean.states) == len(clean.predicted)
+    assert navs < len(clean.states) <= navs + poses
+    assert _same_time_states_name_a_newer_pose(clean.states)
     s = clean.states[-1]
     P = np.array(s.covariance).reshape(10, 10)
     assert np.allclose(P, P.T) and np.linalg.eigvalsh(P).min() > 0
@@ -144,7 +153,8 @@ def test_out_of_order_and_duplicate_navdata_match_a_clean_run():
     assert messy.stage.duplicates > 0
     assert messy.stage.fusion.counters.navdata_late > 0
     t = np.array([s.t for s in messy.states])
-    assert np.all(np.diff(t) > 0)                     # published states never go back in time
+    assert np.all(np.diff(t) >= 0)                    # published states never go back in time
+    assert _same_time_states_name_a_newer_pose(messy.states)
     a, b = sc.figures(clean_run)["filtered"], sc.figures(messy)["filtered"]
     assert b < a + 0.01
 
