@@ -117,7 +117,7 @@ def test_process_runtime_replay_at_real_time_gives_the_same_poses(recorded_fligh
     assert len(files) == 1, r.stderr[-2000:]
     proc = {p.frame_number: p for p in read_messages(files[0], topics=["visual_pose"]) if p.quality == "good"}
     common = sorted(set(lock) & set(proc))
-    assert len(common) > 0.5 * len(lock), (len(common), len(lock), len(proc))
+    assert len(common) > 0.5 * len(lock), (len(common), len(lock), len(proc), r.stderr[-3000:])
     A = np.array([np.array(proc[k].T_map_from_cam).reshape(4, 4)[:3, 3] for k in common])
     B = np.array([np.array(lock[k].T_map_from_cam).reshape(4, 4)[:3, 3] for k in common])
     s, R, t = umeyama_sim3(A, B)

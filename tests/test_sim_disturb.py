@@ -78,6 +78,9 @@ def test_server_applies_what_arrives_and_counts_garbage(tmp_path):
         while srv._disturb.applied < 1 and time.monotonic() < deadline:
             time.sleep(0.02)
         assert srv._disturb.applied == 1 and srv._disturb.rejected == 2
+        # the drone opens the window at its next step (the server may not have stepped yet)
+        while not drone._in_window("navdata_dropout", drone.time) and time.monotonic() < deadline:
+            time.sleep(0.02)
         assert drone._in_window("navdata_dropout", drone.time + 0.1)
     finally:
         srv.stop()

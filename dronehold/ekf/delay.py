@@ -42,7 +42,7 @@ import numpy as np
 from dronehold.config import EkfSettings
 from dronehold.ekf import sensors
 from dronehold.ekf.filter import Ekf
-from dronehold.ekf.model import DX, DY, DYAW, N_STATE, PITCH, ROLL, X, Y, YAW, Z, FlightModel
+from dronehold.ekf.model import DX, DY, DYAW, DZ, N_STATE, PITCH, ROLL, X, Y, YAW, Z, FlightModel
 from dronehold.geometry import wrap_deg
 
 
@@ -190,8 +190,8 @@ class DelayedFusion:
     def seed(self, t: float, x: np.ndarray, P: np.ndarray) -> None:
         """Start from (x, P), the estimate at t (a restarted EKF: the last published
         State), instead of from the first navdata alone: that packet then gives only
-        what changed while nobody filtered (velocity, tilt); position and yaw come
-        from the seed, their variance grown by RESUME_DRIFT_M_S over the gap."""
+        what changed while nobody filtered (horizontal velocity, tilt); position, climb
+        rate and yaw come from the seed, their variance grown by RESUME_DRIFT_M_S over the gap."""
         self._seed = (float(t), np.asarray(x, float).copy(), np.asarray(P, float).copy())
 
     # ------------------------------------------------------------- commands
@@ -389,6 +389,10 @@ class DelayedFusion:
             x[[X, Y, Z, YAW]] = xs[[X, Y, Z, YAW]]
             P[:3, :3] = Ps[:3, :3] + grow * np.eye(3)
             P[YAW, YAW] = Ps[YAW, YAW]
+            # navdata has no climb rate: without the seed's, the sonar's noise alone would set it
+            # while the first late poses are still older than the seed (a few cm of false climb)
+            x[DZ] = xs[DZ]
+            P[DZ, DZ] = min(Ps[DZ, DZ] + grow, P[DZ, DZ])
         psi = math.radians(x[YAW])
         x[DX] = e.vx_m_s * math.sin(psi) + e.vy_m_s * math.cos(psi)
         x[DY] = e.vx_m_s * math.cos(psi) - e.vy_m_s * math.sin(psi)

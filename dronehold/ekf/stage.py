@@ -121,9 +121,12 @@ class EkfStage(Stage):
                           st.yaw_rate_deg_s])
             self.fusion.seed(st.t, x, np.array(st.covariance, float).reshape(10, 10))
             self.sonar.start(st.z)          # the sonar reference goes on from the seeded height
-            self.scale = self._scale_target = self._scale_reported = st.scale
+            # State.scale is the effective figure (anchor x estimator); the filter keeps the estimator's part
+            anchor = self._anchors.get(self.map_id) if self.map_id is not None else None
+            own = st.scale / anchor.s if anchor is not None else st.scale
+            self.scale = self._scale_target = self._scale_reported = own
             self.scale_confidence = st.scale_confidence
-            self.scale_estimator.initial = st.scale
+            self.scale_estimator.initial = own
             self.scale_estimator.reset()
             parts.append(f"the last State (x {st.x:+.2f} y {st.y:+.2f} z {st.z:.2f} m, yaw {st.yaw_deg:+.1f} deg, "
                          f"scale {st.scale:.3f}) from the controller")
