@@ -89,6 +89,29 @@ def room_renderer():
 # figures stay those of a quiet machine. Without xdist nothing changes.
 
 _LOCKSTEP_NICE = 10
+_AUTOGROUP = "/proc/self/autogroup"
+
+
+def _own_autogroup() -> None:
+    """With the kernel's autogroup scheduling (on in most distributions) CPU is shared between
+    sessions first and a nice value counts only inside its session: `demo` starts the daemon and
+    the sim in sessions of their own, so a niced worker in the terminal's session would still get
+    as much CPU as the whole daemon. A worker in a session of its own, with that session's nice
+    value set, weighs what its nice value says."""
+    if os.path.exists(_AUTOGROUP) and os.getsid(0) != os.getpid():
+        try:
+            os.setsid()
+        except OSError:               # already a process group leader: stay in the shared session
+            pass
+
+
+def _set_priority(nice: int) -> None:
+    for set_it in (lambda: os.setpriority(os.PRIO_PROCESS, 0, nice),
+                   lambda: open(_AUTOGROUP, "w").write(str(nice)) if os.getsid(0) == os.getpid() else None):
+        try:
+            set_it()
+        except OSError:               # lowering a nice value again needs root: stay niced, still correct
+            pass
 
 
 @pytest.hookimpl(tryfirst=True)      # before xdist reads the group marks into the node ids
@@ -103,9 +126,6 @@ def _cpu_priority(request):
     if os.environ.get("PYTEST_XDIST_WORKER") is None:
         yield
         return
-    want = 0 if request.node.get_closest_marker("realtime") is not None else _LOCKSTEP_NICE
-    try:
-        os.setpriority(os.PRIO_PROCESS, 0, want)
-    except PermissionError:          # lowering the nice value again needs root: stay niced, still correct
-        pass
+    _own_autogroup()
+    _set_priority(0 if request.node.get_closest_marker("realtime") is not None else _LOCKSTEP_NICE)
     yield

@@ -184,8 +184,6 @@ class Controller:
             self.frame_t_arrival = self._pose_frame_t
             self._pose_frame_t = 0.0
             self._vision_new = True
-        # the clock is the newest time seen: a command made from a frame is not older than its arrival
-        self._advance(self.frame_t_arrival)
 
     def vision_in_state(self) -> bool:
         """True once after a steering state took in a new visual pose (see the module
