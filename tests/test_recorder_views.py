@@ -114,9 +114,10 @@ def test_foxglove_export_has_every_channel_with_its_schema(flight_with_truth, tm
     assert samples["/camera/front"][0]["format"] == "jpeg" and img.shape[:2] == (360, 640)
     assert {e["level"] for e in samples["/events"]} <= {1, 2, 3, 4, 5}
     assert all(0 <= s["level"] <= 2 for s in samples["/tracking/quality"])
-    # lockstep answers a frame in the same step, and the controller's clock there is the newest
-    # navdata arrival it saw, which may precede the frame's by up to one navdata period (5 ms)
-    assert samples["/latency"] and all(-5.0 <= lat["frame_to_command_ms"] < 1000 for lat in samples["/latency"])
+    # the channel carries the recording's figures (in lockstep a command is stamped with the controller's
+    # clock, its newest input, so the sign of these says nothing about latency: tests/test_latency_fastpath.py does)
+    f2c = [lat["frame_to_command_ms"] for lat in samples["/latency"]]
+    assert f2c and f2c == pytest.approx(flight.latency_series()["frame_to_command_ms"][:len(f2c)].tolist())
     assert counts["/estimate/pose"] == len(flight.states) and counts["/truth/pose"] == len(flight.truth)
 
 
