@@ -179,3 +179,22 @@ def test_recorder_passes_the_bus_bytes_through_unchanged(tmp_path):
         b.close()
     got = [m for m in read_messages(path) if m.t >= 1.0]
     assert got == sent
+
+
+def test_a_restarted_link_resumes_on_its_own_echo_not_at_the_deadline(tmp_path):
+    """The link has no sources: it resumes once its StageJoined came back through the bus (then
+    its publisher is connected), not after the 1 s fallback, which delayed every link restart."""
+    from dronehold.runtime.process import LinkRunner, StageSpec
+    b = Bus(tmp_path)
+    settings = b.settings.replace(drone={"host": "127.0.0.1"})
+    spec = StageSpec("link", "dronehold.link.core:LinkCore", "dronehold.runtime.process:LinkRunner", restart=1)
+    runner = LinkRunner.build(spec, settings, b.eps)
+    try:
+        runner.periodic()
+        assert runner.joining
+        while runner.joining:                     # what LinkRunner.run does before it starts the IO
+            runner.step(runner.periodic())
+        assert runner._heard_self, "resumed at the deadline: the join never heard its own StageJoined"
+    finally:
+        runner.close()
+        b.close()

@@ -507,6 +507,9 @@ class LinkRunner(StageRunner):
         return info
 
     def step(self, timeout_s: float) -> None:
+        if self.joining:                   # the IO has not started: only the join's snapshots and echo count
+            super().step(timeout_s)
+            return
         if self._io_fd < 0:
             self.publish(self.io.poll(min(timeout_s, self.POLL_S)) or [])
             for sock, _ in self.poller.poll(0):
