@@ -261,7 +261,7 @@ class RuntimeSettings:
     telemetry_endpoint: str = setting("", doc="telemetry (PUB); empty = ipc in runtime_dir")
     curve_keys_dir: str = setting("", doc="CURVE keys for tcp endpoints (dronehold keys); required for non-loopback binds")
     heartbeat_s: float = setting(0.2, min=0.01, max=5.0)
-    restart_backoff_s: float = setting(0.5, min=0.0, max=60.0)
+    restart_backoff_s: float = setting(0.1, min=0.0, max=60.0)
     restart_backoff_max_s: float = setting(10.0, min=0.0, max=600.0)
     telemetry_hz: float = setting(10.0, min=0.5, max=60.0)
     map_view_hz: float = setting(2.0, min=0.0, max=10.0, doc="map summaries for the TUI's map view at most this often (only when the map changed); 0 = none")
