@@ -75,3 +75,13 @@ def test_yaw_drifts_slowly():
     rs = _series(s, body, n=200 * 30)      # half a minute
     err_deg = math.degrees(abs(math.remainder(rs[-1].yaw - body.yaw, 2 * math.pi)))
     assert 0.02 < err_deg < 3.0
+
+
+@pytest.mark.parametrize("minutes", [12.0, 40.0])
+def test_battery_drains_over_the_flight_minutes_of_a_full_pack(minutes):
+    """12 min is the AR.Drone 2's pack; a long benchmark flies on a longer one (a tethered supply)."""
+    s = Sensors(_scene(), np.random.default_rng(2), battery_pct=100.0, flight_minutes=minutes)
+    body = _body(0.0, 0.0, 1.0)
+    s.sample(body, 0.0, True)
+    s.sample(body, 60.0, True)                     # one minute of flight
+    assert s.battery_pct == pytest.approx(100.0 - 100.0 / minutes, abs=1e-6)

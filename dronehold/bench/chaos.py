@@ -46,6 +46,7 @@ from dronehold.app.demo import DemoStack, Truth, fly_mission, free_port
 from dronehold.client import Client
 from dronehold.errors import DroneholdError
 from dronehold.sim import disturb
+from dronehold.sim.sensors import FLIGHT_MINUTES
 
 FAULTS = ("kill", "stop", "video", "navdata", "garbage", "flood")
 PIPELINE = ("link", "tracker", "mapper", "ekf", "controller")
@@ -290,8 +291,10 @@ def main(argv: list[str]) -> int:
     say = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
     rundir = tempfile.mkdtemp(prefix="dronehold-chaos-")
     ep = f"tcp://127.0.0.1:{free_port()}"
+    # a real pack lasts about 12 minutes: a longer run flies as on a tethered supply (its battery would land it)
+    flight_minutes = max(FLIGHT_MINUTES, 2.0 * args.minutes + 5.0)
     stack = DemoStack(settings, args.config, args.scene, args.seed, ephemeral_ports=True, runtime_dir=rundir,
-                      sim_args=["--disturb-endpoint", ep])
+                      sim_args=["--disturb-endpoint", ep, "--flight-minutes", f"{flight_minutes:g}"])
     with stack.connected("bench-chaos", 120.0) as (client, truth):
         chaos = Chaos(stack, client, truth, ep, random.Random(args.seed), kinds, _parse_every(args.every), say)
         mission = fly_mission(client, args.minutes * 60.0, say, truth, during_hold=chaos.during_hold,

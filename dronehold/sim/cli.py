@@ -11,6 +11,7 @@ from dronehold.errors import DroneholdError
 from dronehold.sim.core import SimDrone
 from dronehold.sim.scene import Scene
 from dronehold.sim.server import SimServer
+from dronehold.sim.sensors import FLIGHT_MINUTES
 
 log = logging.getLogger("dronehold.sim")
 
@@ -39,6 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--fps", type=int, choices=(15, 30), default=None, help="video frame rate (default [drone] video_fps)")
     ap.add_argument("--seconds", type=float, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
     ap.add_argument("--battery", type=float, default=90.0, help="battery percentage at start")
+    ap.add_argument("--flight-minutes", type=float, default=FLIGHT_MINUTES,
+                    help=f"minutes of flight on a full battery (default {FLIGHT_MINUTES:g}, the AR.Drone 2's pack; "
+                    "a long benchmark flies as on a tethered supply with a larger value)")
     return ap
 
 
@@ -56,9 +60,12 @@ def main(argv: list[str]) -> int:
             raise DroneholdError(f"--{name.replace('_', '-')} {v} is not a port number")
     if not 0.0 < args.battery <= 100.0:
         raise DroneholdError(f"--battery {args.battery} must be within (0, 100]")
+    if not args.flight_minutes > 0.0:
+        raise DroneholdError(f"--flight-minutes {args.flight_minutes} must be positive")
     scene_file = config.scene_path(args.scene)
     scene = Scene.load(scene_file)
-    drone = SimDrone(scene, settings, seed=args.seed, video_fps=args.fps, battery_pct=args.battery)
+    drone = SimDrone(scene, settings, seed=args.seed, video_fps=args.fps, battery_pct=args.battery,
+                     flight_minutes=args.flight_minutes)
     server = SimServer(drone, args.host,
                        at_port=d.at_port if args.at_port is None else args.at_port,
                        navdata_port=d.navdata_port if args.navdata_port is None else args.navdata_port,

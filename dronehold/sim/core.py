@@ -45,7 +45,7 @@ from dronehold.sim import physics
 from dronehold.sim.firmware import Firmware
 from dronehold.sim.physics import Body
 from dronehold.sim.scene import Disturbance, Scene, Wind
-from dronehold.sim.sensors import SENSOR_MODELS, Reading, Sensors
+from dronehold.sim.sensors import FLIGHT_MINUTES, SENSOR_MODELS, Reading, Sensors
 
 log = logging.getLogger(__name__)
 
@@ -116,7 +116,8 @@ class SimCounters:
 
 class SimDrone:
     def __init__(self, scene: Scene, settings: Settings, seed: int = 0, *, video: bool = True,
-                 battery_pct: float = 90.0, video_fps: int | None = None) -> None:
+                 battery_pct: float = 90.0, video_fps: int | None = None,
+                 flight_minutes: float = FLIGHT_MINUTES) -> None:
         self.scene = scene
         self.settings = settings
         self.seed = seed
@@ -124,7 +125,7 @@ class SimDrone:
         self._rng_wind = np.random.default_rng([seed, scene.seed, 2])
         self._rng_video = np.random.default_rng([seed, scene.seed, 3])
         self.sensors = Sensors(scene, np.random.default_rng([seed, scene.seed, 4]), battery_pct,
-                               SENSOR_MODELS[settings.sim.sensor_model])
+                               SENSOR_MODELS[settings.sim.sensor_model], flight_minutes)
         self.firmware = Firmware(settings)
         self.counters = SimCounters()
         ground, _ = scene.floor_below(*scene.start_xy_m)

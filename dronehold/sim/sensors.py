@@ -33,7 +33,7 @@ YAW_DRIFT_RAD_PER_SQRT_S = math.radians(0.08)
 YAW_DRIFT_RATE_RAD_S = math.radians(0.4) / 60.0
 FLOW_MIN_QUALITY = 0.12                      # below: no lock
 ULTRASONIC_MIN_M, ULTRASONIC_MAX_M = 0.2, 6.0
-BATTERY_FLYING_PCT_S = 100.0 / (12 * 60)     # ~12 minutes of flight
+FLIGHT_MINUTES = 12.0                        # on a full battery (the AR.Drone 2's 1000 mAh pack)
 BATTERY_IDLE_PCT_S = 100.0 / (3 * 3600)
 
 
@@ -80,7 +80,7 @@ class Reading:
 
 class Sensors:
     def __init__(self, scene: Scene, rng: np.random.Generator, battery_pct: float = 90.0,
-                 model: SensorModel = SensorModel()) -> None:
+                 model: SensorModel = SensorModel(), flight_minutes: float = FLIGHT_MINUTES) -> None:
         self.scene = scene
         self.rng = rng
         self.model = m = model
@@ -96,6 +96,7 @@ class Sensors:
         self.flow = np.zeros(2)
         self.vz_filtered = 0.0
         self.battery_pct = float(battery_pct)
+        self._flying_pct_s = 100.0 / (60.0 * flight_minutes)
         self.last_t: float | None = None
 
     def ftrim(self) -> None:
@@ -117,7 +118,7 @@ class Sensors:
         self.last_t = t
         rng, m = self.rng, self.model
         # battery
-        self.battery_pct = max(0.0, self.battery_pct - dt * (BATTERY_FLYING_PCT_S if flying else BATTERY_IDLE_PCT_S))
+        self.battery_pct = max(0.0, self.battery_pct - dt * (self._flying_pct_s if flying else BATTERY_IDLE_PCT_S))
         # attitude
         att_noise = math.radians(m.attitude_noise_deg)
         roll = body.roll + self.attitude_bias[0] + rng.normal(0.0, att_noise)
