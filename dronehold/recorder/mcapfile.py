@@ -30,7 +30,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from mcap.reader import NonSeekingReader, make_reader
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 
 from dronehold import __version__, config, messages
 from dronehold.camera import calibration_toml, camera_from_settings_or_file
@@ -56,8 +56,11 @@ class RecordingWriter:
         except OSError as exc:
             raise RecordingError(f"{self.path}: cannot create recording: {exc.strerror}") from None
         try:        # the header (metadata: the whole configuration) can fill a disk before the first message
+            # no message indexes: the writer keeps every chunk's index in memory for the summary, and with
+            # them that is 1.7 kB a chunk (1.2 MB a minute of flight), without 0.5 kB; every chunk holds
+            # every busy topic anyway, so a topic's read scans the same chunks
             self._writer = Writer(self._file, chunk_size=chunk_size or settings.recorder.chunk_size,
-                                  compression=CompressionType.ZSTD)
+                                  compression=CompressionType.ZSTD, index_types=IndexType.ALL & ~IndexType.MESSAGE)
             self._writer.start(profile=PROFILE, library=f"dronehold {__version__}")
             self._channels: dict[str, int] = {}
             self.count = 0
