@@ -13,7 +13,8 @@ For every frame (`Tracker.track`):
 4. Fine stage: re-project with the updated pose, search up to `fine_points`
    over all levels within `fine_radius_px` (half of it after a coarse stage),
    and compute the final pose and its covariance (`tracker.pose`).
-5. Quality from found/searched: good >= quality_good, lost < quality_lost.
+5. Quality from found/searched: good >= quality_good, lost < quality_lost
+   unless TRACKED_MIN_INLIERS inliers hold the pose (then bad).
    After `lost_frames_before_reloc` lost frames the `Relocaliser`'s keyframe
    poses are tried as priors too; with several priors each is screened by
    the coarse stage alone and only the best goes through the fine stage.
@@ -68,6 +69,10 @@ ADAPTIVE_MARGIN_PX = 2.5
 ADAPTIVE_MIN_PX = 3.0
 ADAPTIVE_EDGE_FRACTION = 0.75
 ADAPTIVE_MIN_MATCHES = 20
+# a pose fitted to this many inliers is not "lost" whatever the found/searched ratio: on blurred
+# real frames most of a big map's points in view go unmatched while the inliers still fix the
+# pose (ORB-SLAM accepts a relocalised pose on 50 inliers); the renders match ~0.75 of them
+TRACKED_MIN_INLIERS = 50
 
 
 @dataclass
@@ -369,7 +374,7 @@ class Tracker:
         inl = res.weights > 0
         found = int(inl.sum())
         ratio = found / max(searched, 1)
-        if found < MIN_POINTS or ratio < s.quality_lost:
+        if found < MIN_POINTS or (ratio < s.quality_lost and found < TRACKED_MIN_INLIERS):
             quality = "lost"
         elif ratio >= s.quality_good:
             quality = "good"
