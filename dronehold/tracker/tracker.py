@@ -13,8 +13,7 @@ For every frame (`Tracker.track`):
 4. Fine stage: re-project with the updated pose, search up to `fine_points`
    over all levels within `fine_radius_px` (half of it after a coarse stage),
    and compute the final pose and its covariance (`tracker.pose`).
-5. Quality from found/searched: good >= quality_good, lost < quality_lost
-   unless TRACKED_MIN_INLIERS inliers hold the pose (then bad).
+5. Quality from found/searched: good >= quality_good, lost < quality_lost.
    After `lost_frames_before_reloc` lost frames the `Relocaliser`'s keyframe
    poses are tried as priors too; with several priors each is screened by
    the coarse stage alone and only the best goes through the fine stage.
@@ -69,10 +68,6 @@ ADAPTIVE_MARGIN_PX = 2.5
 ADAPTIVE_MIN_PX = 3.0
 ADAPTIVE_EDGE_FRACTION = 0.75
 ADAPTIVE_MIN_MATCHES = 20
-# a pose fitted to this many inliers is not "lost" whatever the found/searched ratio: on blurred
-# real frames most of a big map's points in view go unmatched while the inliers still fix the
-# pose (ORB-SLAM accepts a relocalised pose on 50 inliers); the renders match ~0.75 of them
-TRACKED_MIN_INLIERS = 50
 # relocalisation screens its candidates with this many times coarse_points (down to finer
 # levels when needed): on a blurred frame 50 candidates rarely give the 12 inliers a candidate
 # needs, so the screening found nothing even where the camera was back at a keyframe's view;
@@ -381,7 +376,7 @@ class Tracker:
         inl = res.weights > 0
         found = int(inl.sum())
         ratio = found / max(searched, 1)
-        if found < MIN_POINTS or (ratio < s.quality_lost and found < TRACKED_MIN_INLIERS):
+        if found < MIN_POINTS or ratio < s.quality_lost:
             quality = "lost"
         elif ratio >= s.quality_good:
             quality = "good"
