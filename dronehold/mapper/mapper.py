@@ -4,8 +4,7 @@ PTAM's MapMaker, without threads or messages: `MapperStage` (stage.py) feeds it
 keyframes and turns what changed into `MapUpdate` deltas; `dronehold vo` and the
 tests drive it through that stage. It owns the `Map`, uses `twoview` to
 initialise, `associate` to re-find existing points in a new keyframe,
-`epipolar` to add new points (searched in the EPIPOLAR_REFERENCES nearest
-keyframes), and `ba` for local bundle adjustment after each
+`epipolar` to add new points, and `ba` for local bundle adjustment after each
 keyframe, sliced global bundle adjustment and data-association refinement
 (`refine_step`) when idle. Everything it changes is
 recorded in `self.delta` until the stage takes it (`take_delta`).
@@ -45,8 +44,6 @@ AUTO_DISTANCE_MARGIN = 0.8
 # idle refinement: keyframes whose points are searched in a keyframe, and the number
 # of new observations that is worth another global BA
 REFINE_NEIGHBOURS = 3
-# a new keyframe's new points are searched along epipolar lines in this many nearest keyframes
-EPIPOLAR_REFERENCES = 2
 REFINE_MIN_NEW = 20
 # idle refinement searches at most this many points per call (one stage tick):
 # ~0.1 ms each, so a tick stays ~30 ms
@@ -263,18 +260,16 @@ class MapMaker:
         for pid in found.missed_ids:
             m.points[int(pid)].n_missed += 1
         clock.lap("refind")
-        # new points along epipolar segments in the nearest keyframes
+        # new points along epipolar segments in the nearest keyframe
         n_new = 0
-        for ref_id in neighbours[:EPIPOLAR_REFERENCES]:
-            # several references: the nearest keyframe of a turning, hand-held camera often
-            # has too little baseline, a further one more (each corner is mapped once)
-            ref = m.keyframes[ref_id]
+        if neighbours:
+            ref = m.keyframes[neighbours[0]]
             d_med, spread = m.scene_depth(kf.id) if kf.points else m.scene_depth(ref.id)
             seen = sorted(kf.points)
             existing = np.array([m.points[i].obs[kf.id].uv for i in seen]).reshape(-1, 2)
             levels = np.array([m.points[i].level for i in seen], np.int64)
             new = search_new_points(self.camera, kf, ref, *depth_range(d_med, spread), existing, self.epipolar_params, levels)
-            n_new += self._add_new_points(m, kf, ref, new)
+            n_new = self._add_new_points(m, kf, ref, new)
         clock.lap("epipolar")
         self.delta.new_keyframes.append(kf.id)
         ba = None

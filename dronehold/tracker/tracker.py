@@ -68,11 +68,6 @@ ADAPTIVE_MARGIN_PX = 2.5
 ADAPTIVE_MIN_PX = 3.0
 ADAPTIVE_EDGE_FRACTION = 0.75
 ADAPTIVE_MIN_MATCHES = 20
-# relocalisation screens its candidates with this many times coarse_points (down to finer
-# levels when needed): on a blurred frame 50 candidates rarely give the 12 inliers a candidate
-# needs, so the screening found nothing even where the camera was back at a keyframe's view;
-# it runs on lost frames only
-RELOC_COARSE_FACTOR = 4
 
 
 @dataclass
@@ -216,8 +211,7 @@ class Tracker:
         if len(priors) > 2 or reloc:
             # several candidate poses (lost, relocalising): screen them with the cheap
             # coarse stage and run the fine stage only from the best one
-            screened = [(self._coarse(pyr, T0, timings, RELOC_COARSE_FACTOR * self.s.coarse_points), i)
-                        for i, T0 in enumerate(priors)]
+            screened = [(self._coarse(pyr, T0, timings), i) for i, T0 in enumerate(priors)]
             (n_in, T_best, proj), i_best = max(screened, key=lambda s: s[0][0])
             if n_in >= MIN_POINTS * 2:
                 best = self._fine(pyr, T_best, proj, True, timings)
@@ -279,7 +273,7 @@ class Tracker:
             timings["projection"] += (time.thread_time() - t0) * 1e3
         return self._fine(pyr, T, proj, coarse_done, timings, adapt=not coarse)
 
-    def _coarse(self, pyr: Pyramid, T: np.ndarray, timings: dict, n_points: int | None = None):
+    def _coarse(self, pyr: Pyramid, T: np.ndarray, timings: dict):
         """Coarse stage from prior T: (inliers, refined T, projection with the refined T).
         Inliers 0 (and T unchanged) when there are too few coarse-level points or matches."""
         s = self.s
@@ -287,21 +281,20 @@ class Tracker:
         cand = self.replica.candidates(invert(T))
         proj = self._project(cand, T)
         timings["projection"] += (time.thread_time() - t0) * 1e3
-        n_points = s.coarse_points if n_points is None else n_points
-        if n_points <= 0 or self.levels < 2 or len(proj.slots) == 0:
+        if s.coarse_points <= 0 or self.levels < 2 or len(proj.slots) == 0:
             return 0, T, proj
         # the coarsest levels that hold coarse_points candidates: a young map made on
         # blurred real footage has few points at the top levels, and a screening that
         # finds none there can never relocalise
         coarse_level = max(1, self.levels - 2)
         idx = np.flatnonzero(proj.level >= coarse_level)
-        while len(idx) < n_points and coarse_level > 0:
+        while len(idx) < s.coarse_points and coarse_level > 0:
             coarse_level -= 1
             idx = np.flatnonzero(proj.level >= coarse_level)
         if len(idx) < MIN_POINTS * 2:
             return 0, T, proj
-        if len(idx) > n_points:
-            idx = np.sort(self.rng.choice(idx, n_points, replace=False))
+        if len(idx) > s.coarse_points:
+            idx = np.sort(self.rng.choice(idx, s.coarse_points, replace=False))
         t0 = time.thread_time()
         m_slots, m_uv, m_lv, _ = self._search(pyr, proj, idx, s.coarse_radius_px)
         timings["search"] += (time.thread_time() - t0) * 1e3
