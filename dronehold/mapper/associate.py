@@ -54,6 +54,9 @@ def find_points(camera: Camera, m: Map, kf: MapKeyframe, point_ids: list[int],
     front = Xc[:, 2] > 1e-6
     uv = np.full((len(ids), 2), np.nan)
     uv[front] = camera.project(Xc[front])
+    # only points predicted inside the image are searched: one just in front of the camera
+    # plane projects ~1e23 px away, and its patch warp overflows to NaN
+    front &= camera.in_image(uv)
     levels = np.array([q.level for q in pts], np.int64)
     src_of = np.array([q.source_kf for q in pts], np.int64)
     uv_of = np.array([q.uv for q in pts], float)
