@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -106,12 +107,13 @@ def _own_autogroup() -> None:
 
 
 def _set_priority(nice: int) -> None:
-    for set_it in (lambda: os.setpriority(os.PRIO_PROCESS, 0, nice),
-                   lambda: open(_AUTOGROUP, "w").write(str(nice)) if os.getsid(0) == os.getpid() else None):
-        try:
-            set_it()
-        except OSError:               # lowering a nice value again needs root: stay niced, still correct
-            pass
+    """This process's nice value and, when it leads its own session, that session's."""
+    # lowering a nice value again needs root: without it the worker stays niced, still correct
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    if os.getsid(0) == os.getpid():
+        with contextlib.suppress(OSError), open(_AUTOGROUP, "w") as f:
+            f.write(str(nice))
 
 
 @pytest.hookimpl(tryfirst=True)      # before xdist reads the group marks into the node ids
